@@ -1,0 +1,77 @@
+"""The controller side of the CAN bus: safety envelope, 100 Hz command sender, ECU status."""
+
+from __future__ import annotations
+
+import asyncio
+
+import can
+
+from bridge.can_bus import CanSettings, open_bus
+from bridge.can_link import BusOpener, CanLink
+from bridge.command_sender import CommandSender
+from bridge.ecu_status import EcuStatusMonitor
+from bridge.safety import ActuatorRequest, EngagementState, SafetyEnvelope
+from vehicle.can_db import STEERING_COMMAND, frame_spec
+from vehicle.params import VehicleParams
+
+
+class CanBridge:
+    """Sends actuator requests through the envelope and tracks the ECUs' status frames."""
+
+    def __init__(self, settings: CanSettings, params: VehicleParams, *, opener: BusOpener = open_bus) -> None:
+        self.params = params
+        self.link = CanLink(settings, self._on_frame, opener=opener)
+        self.status = EcuStatusMonitor()
+        self.envelope = SafetyEnvelope(params, frame_spec(STEERING_COMMAND).period)
+        self.sender = CommandSender(self.link, self.envelope)
+
+    async def start(self) -> None:
+        await self.link.start()
+        self.sender.start()
+
+    async def close(self) -> None:
+        """Disengage, stop the sender, send a last disengaged tick (Enable=0, heartbeat), close."""
+        self.disengage("shutdown")
+        await asyncio.to_thread(self.sender.stop)
+        if self.link.connected:
+            self.sender.request = None
+            self.sender.tick(asyncio.get_running_loop().time())
+        await self.link.close()
+
+    async def __aenter__(self) -> CanBridge:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    def request(self, request: ActuatorRequest | None) -> None:
+        """The latest controller request (latest wins; sent at the next 100 Hz tick)."""
+        self.sender.request = request
+
+    def engage(self) -> bool:
+        """Explicit engage from the measured actuator state; False if the ECUs are not reporting."""
+        now = asyncio.get_running_loop().time()
+        steering, powertrain = self.status.steering, self.status.powertrain
+        if steering is None or powertrain is None:
+            return False
+        if not (self.status.alive("SteeringStatus", now) and self.status.alive("PowertrainStatus", now)):
+            return False
+        with self.sender.lock:
+            return self.envelope.engage(steering.value, powertrain.value)
+
+    def disengage(self, reason: str) -> None:
+        with self.sender.lock:
+            self.envelope.disengage(reason)
+
+    def degrade(self, reason: str) -> None:
+        """Start the minimum-risk stop."""
+        with self.sender.lock:
+            self.envelope.degrade(reason)
+
+    @property
+    def state(self) -> EngagementState:
+        return self.envelope.state
+
+    def _on_frame(self, msg: can.Message) -> None:
+        self.status.on_frame(msg, asyncio.get_running_loop().time())

@@ -1,0 +1,122 @@
+"""The `lvd` command line."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+
+from bridge.can_bench import run_bench
+from bridge.can_bus import CanSettings, CanSetupError
+from bridge.ecu_service import EcuService
+from vehicle.params import PRESETS, preset
+
+BENCH_CHANNEL = "lvd-bench"  # python-can virtual channel of the in-process bench
+ECU_REPORT_PERIOD = 1.0  # s between ecu-sim status lines
+
+
+def _add_can_arguments(parser: argparse.ArgumentParser, *, default_interface: str | None) -> None:
+    group = parser.add_argument_group("CAN bus (python-can conventions; unset -> CAN_* env / ~/.canrc)")
+    group.add_argument(
+        "--interface", default=default_interface, help="python-can interface (socketcan, pcan, virtual...)"
+    )
+    group.add_argument("--channel", default=None, help="channel, e.g. vcan0 or can0")
+    group.add_argument("--bitrate", type=int, default=None, help="bit/s (interfaces that need it)")
+    group.add_argument("--can-config-context", default=None, help="section of the python-can config file")
+
+
+def _can_settings(args: argparse.Namespace, default_channel: str | None = None) -> CanSettings:
+    channel = args.channel
+    if channel is None and args.interface == "virtual":
+        channel = default_channel
+    return CanSettings(
+        interface=args.interface,
+        channel=channel,
+        bitrate=args.bitrate,
+        config_context=args.can_config_context,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lvd", description="LVD-NMPC vehicle control service")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    bench = sub.add_parser("bench", help="CAN bench: scripted manoeuvre through the bridge to simulated ECUs")
+    _add_can_arguments(bench, default_interface="virtual")
+    bench.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
+    bench.add_argument("--duration", type=float, default=10.0, help="s (default 10)")
+    bench.add_argument(
+        "--external-ecus", action="store_true", help="do not start in-process ECUs (run `lvd ecu-sim` elsewhere)"
+    )
+
+    ecu = sub.add_parser("ecu-sim", help="simulated steering and powertrain ECUs on a CAN bus")
+    _add_can_arguments(ecu, default_interface=None)
+    ecu.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
+    ecu.add_argument("--duration", type=float, default=None, help="s; default: until SIGINT/SIGTERM")
+    return parser
+
+
+async def _bench(args: argparse.Namespace) -> int:
+    settings = _can_settings(args, BENCH_CHANNEL)
+    params = preset(args.vehicle)
+    print(f"lvd bench: {params.name} on {settings.describe()}, {args.duration:.1f} s", flush=True)
+    result = await run_bench(
+        params,
+        settings,
+        None if args.external_ecus else settings,
+        duration=args.duration,
+        report=lambda line: print(line, flush=True),
+    )
+    return 0 if result.engaged else 1
+
+
+async def _ecu_sim(args: argparse.Namespace) -> int:
+    settings = _can_settings(args)
+    params = preset(args.vehicle)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    if args.duration is not None:
+        loop.call_later(args.duration, stop.set)
+    async with EcuService(settings, params) as service:
+        print(f"lvd ecu-sim: {params.name} ECUs on {settings.describe()}", flush=True)
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), ECU_REPORT_PERIOD)
+            eps, pt = service.steering, service.powertrain
+            print(
+                f"EPS {eps.state.name}/{eps.fault.name} angle {eps.angle:+.3f} rad  "
+                f"PT {pt.state.name}/{pt.fault.name} speed {pt.speed:5.2f} m/s  "
+                f"controller={eps.controller_state} rx={service.link.counters['rx']} "
+                f"rejected={eps.monitor.rejected + pt.monitor.rejected}",
+                flush=True,
+            )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    if not args.verbose:
+        logging.getLogger("can").setLevel(logging.WARNING)  # python-can's INFO chatter per socket
+    runner = {"bench": _bench, "ecu-sim": _ecu_sim}[args.command]
+    try:
+        return asyncio.run(runner(args))
+    except CanSetupError as exc:
+        print(f"lvd {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

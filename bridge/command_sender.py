@@ -1,0 +1,93 @@
+"""The 100 Hz command sender: safety envelope -> E2E-stamped CAN frames, plus the heartbeat.
+
+Every tick builds new frames (fresh alive counter and CRC) from the envelope's output, so a hung
+controller shows up at the ECUs as a timeout, never as a frozen frame replayed by the kernel's
+broadcast manager. The tick runs in its own thread (`PeriodicThread`), not on the event loop:
+bench/can_cadence.py measured p99 jitter of 0.2 ms idle / 0.9 ms with a busy loop for the thread,
+1.6 / 3.6 ms for an asyncio task (epoll's 1 ms timer granularity), and 0.2 / 3.1 ms for python-can's
+`send_periodic(modifier_callback=...)`, which also blocks on a full transmit queue, logs a
+traceback per failed frame, sends missed ticks in a burst and is bound to one bus object (it
+cannot follow a reconnect).
+
+Thread safety: the envelope is only touched under `lock` (the tick thread steps it; the event
+loop engages, disengages and degrades it); `request` is replaced atomically (latest wins).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+import can
+
+from bridge.can_link import CanLink
+from bridge.periodic import PeriodicThread, TickStats
+from bridge.safety import ActuatorRequest, EnvelopeOutput, SafetyEnvelope
+from vehicle.can_db import (
+    CONTROLLER_HEARTBEAT,
+    LONGITUDINAL_COMMAND,
+    STEERING_COMMAND,
+    FrameEncoder,
+    frame_spec,
+)
+
+SEND_TIME_HISTORY = 6000  # last 60 s of tick times at 100 Hz, for cadence statistics
+
+
+def _frame(encoder: FrameEncoder, signals: dict[str, float | int]) -> can.Message:
+    return can.Message(
+        arbitration_id=encoder.spec.frame_id,
+        data=encoder.encode(signals),
+        is_extended_id=False,
+    )
+
+
+@dataclass
+class CommandSender:
+    """Sends the envelope's output every command period and the heartbeat at its own period."""
+
+    link: CanLink
+    envelope: SafetyEnvelope
+    request: ActuatorRequest | None = None  # latest controller request; latest wins
+    send_times: deque[float] = field(default_factory=lambda: deque(maxlen=SEND_TIME_HISTORY))
+    last_output: EnvelopeOutput | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self._steering = FrameEncoder(frame_spec(STEERING_COMMAND))
+        self._longitudinal = FrameEncoder(frame_spec(LONGITUDINAL_COMMAND))
+        self._heartbeat = FrameEncoder(frame_spec(CONTROLLER_HEARTBEAT))
+        self.period = self._steering.spec.period  # s, from the DBC
+        self._heartbeat_every = max(1, round(self._heartbeat.spec.period / self.period))
+        self._count = 0
+        self._thread: PeriodicThread | None = None
+
+    @property
+    def stats(self) -> TickStats:
+        return self._thread.stats if self._thread is not None else TickStats()
+
+    def tick(self, now: float) -> EnvelopeOutput:
+        """One command period: run the envelope and send its output."""
+        with self.lock:
+            out = self.envelope.step(self.request)
+        enable = int(out.enable)
+        self.link.send(_frame(self._steering, {"Enable": enable, "SteeringAngleCmd": out.steer_angle}))
+        self.link.send(_frame(self._longitudinal, {"Enable": enable, "TargetSpeed": out.speed}))
+        if self._count % self._heartbeat_every == 0:
+            self.link.send(_frame(self._heartbeat, {"State": int(out.state)}))
+        self._count += 1
+        self.send_times.append(now)
+        self.last_output = out
+        return out
+
+    def start(self) -> None:
+        """Start ticking in the sender thread."""
+        if self._thread is None:
+            self._thread = PeriodicThread(self.period, self.tick, name="can-commands")
+            self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the sender thread (waits for the tick in progress)."""
+        if self._thread is not None:
+            self._thread.stop()

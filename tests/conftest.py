@@ -1,0 +1,43 @@
+"""Shared test configuration: the `vcan` marker skips where no SocketCAN vcan0 exists."""
+
+from __future__ import annotations
+
+import os
+import socket
+
+import pytest
+
+VCAN_CHANNEL = os.environ.get("LVD_VCAN_CHANNEL", "vcan0")
+
+
+def _vcan_unavailable_reason() -> str | None:
+    """Why vcan tests cannot run here, or None when they can."""
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no AF_CAN"
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return (
+            f"the kernel has no SocketCAN ({exc.strerror}); run the vcan tests with "
+            "tests/vm/run_vcan.sh or on a Linux host with vcan"
+        )
+    try:
+        sock.bind((VCAN_CHANNEL,))
+    except OSError as exc:
+        return (
+            f"no {VCAN_CHANNEL} interface ({exc.strerror}); create it with "
+            f"`sudo ip link add dev {VCAN_CHANNEL} type vcan && sudo ip link set up {VCAN_CHANNEL}`"
+        )
+    finally:
+        sock.close()
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    reason = _vcan_unavailable_reason()
+    if reason is None:
+        return
+    skip = pytest.mark.skip(reason=f"vcan: {reason}")
+    for item in items:
+        if "vcan" in item.keywords:
+            item.add_marker(skip)
