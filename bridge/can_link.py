@@ -92,6 +92,7 @@ class CanLink:
         self._opener = opener
         self._backoff_initial = backoff_initial
         self._backoff_max = backoff_max
+        self._delay = backoff_initial  # next reopen wait; reset once a reopened bus carries traffic
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -151,6 +152,7 @@ class CanLink:
                 self._on_tx_error(can.CanOperationError(str(exc), exc.errno), generation)
                 return False
             self._consecutive_errors = 0
+            self._delay = self._backoff_initial
             self.counters["tx"] += 1
             return True
 
@@ -173,6 +175,7 @@ class CanLink:
 
     def _on_frame(self, msg: can.Message) -> None:
         self.counters["rx"] += 1
+        self._delay = self._backoff_initial
         if msg.is_error_frame:
             self.counters["rx_error_frames"] += 1
             if msg.arbitration_id & CAN_ERR_BUSOFF:
@@ -218,16 +221,17 @@ class CanLink:
         self._reconnect_task = self._loop.create_task(self._reconnect())
 
     async def _reconnect(self) -> None:
-        delay = self._backoff_initial
         try:
             while not self._closed:
-                await asyncio.sleep(delay)
+                await asyncio.sleep(self._delay)
+                # doubled before the attempt: a bus that opens but fails at once (an interface
+                # that is down) backs off too, until it carries traffic again
+                self._delay = min(self._backoff_max, self._delay * 2)
                 try:
                     bus = self._opener(self.settings)
                 except (CanSetupError, can.CanError, OSError) as exc:
                     self.counters["reopen_failures"] += 1
                     log.debug("reopen of %s failed: %s", self.settings.describe(), exc)
-                    delay = min(self._backoff_max, delay * 2)
                     continue
                 self._attach(bus)
                 self.counters["reconnects"] += 1
