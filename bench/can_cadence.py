@@ -5,8 +5,10 @@ python-can `virtual` bus, measured by a receiver on the same channel:
   ours     - our CommandSender (bridge/command_sender.py): its own PeriodicThread
   asyncio  - the same CommandSender ticked by an asyncio task (bridge.periodic.ticks) on the loop
   pycan    - python-can's `send_periodic` with a `modifier_callback` (its thread-based cyclic task)
-Scenarios: an idle event loop, and a busy one (a 3 ms blocking step every 20 ms on the loop,
-the shape of a 50 Hz controller step). The design budget is p99 jitter <= 2 ms, no missed ticks.
+Scenarios: an idle event loop; a busy one (a 3 ms blocking step every 20 ms on the loop, the
+shape of a 50 Hz controller step); and the busy one with the GIL switch interval that `lvd`
+sets (bridge.periodic.GIL_SWITCH_INTERVAL, 0.5 ms instead of CPython's 5 ms).
+The design budget is p99 jitter <= 2 ms and no missed ticks.
 
 Usage: .venv/bin/python bench/can_cadence.py [--seconds 5]
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import sys
 import threading
 import time
 import uuid
@@ -26,7 +29,7 @@ import numpy as np
 from bridge.can_bus import CanSettings
 from bridge.can_link import CanLink
 from bridge.command_sender import CommandSender
-from bridge.periodic import ticks
+from bridge.periodic import GIL_SWITCH_INTERVAL, ticks
 from bridge.safety import ActuatorRequest, SafetyEnvelope
 from vehicle.can_db import STEERING_COMMAND, FrameEncoder, frame_spec
 from vehicle.params import PASSENGER_CAR
@@ -147,24 +150,40 @@ async def _scenario(runner: Callable[[str, float], object], busy: bool, seconds:
 
 async def main(seconds: float) -> None:
     rows: dict[str, dict[str, float]] = {}
-    for busy in (False, True):
+    default_interval = sys.getswitchinterval()
+    for scenario, busy, interval in (
+        ("", False, default_interval),
+        ("_busy", True, default_interval),
+        ("_busy_tuned", True, GIL_SWITCH_INTERVAL),
+    ):
+        sys.setswitchinterval(interval)
         for name, runner in (("ours", _run_ours), ("asyncio", _run_asyncio), ("pycan", _run_pycan)):
-            key = f"{name}{'_busy' if busy else ''}"
+            key = f"{name}{scenario}"
             print(f"running {key} for {seconds:.0f} s ...", flush=True)
             rows[key] = await _scenario(runner, busy, seconds)
+    sys.setswitchinterval(default_interval)
     print()
     header = ("frames", "missed", "jit p50", "jit p99", "jit max", "bad ctr")
-    print(f"{'peer/scenario':<14} " + " ".join(f"{h:>8}" for h in header))
+    print(f"{'peer/scenario':<18} " + " ".join(f"{h:>8}" for h in header))
     for key, r in rows.items():
         print(
-            f"{key:<14} {r['frames']:8.0f} {r['missed']:8.0f} {r['p50_ms']:6.2f}ms {r['p99_ms']:6.2f}ms "
+            f"{key:<18} {r['frames']:8.0f} {r['missed']:8.0f} {r['p50_ms']:6.2f}ms {r['p99_ms']:6.2f}ms "
             f"{r['max_ms']:6.2f}ms {r['bad_counter']:8.0f}"
         )
     print()
-    print(" ".join(f"{key}_p99_jitter_ms={r['p99_ms']:.2f} {key}_missed={r['missed']:.0f}" for key, r in rows.items()))
+    # headline: the product's configuration (the tuned switch interval under load) against its peers
+    headline = {
+        "ours_p99_jitter_ms": rows["ours"]["p99_ms"],
+        "ours_busy_p99_jitter_ms": rows["ours_busy_tuned"]["p99_ms"],
+        "asyncio_p99_jitter_ms": rows["asyncio"]["p99_ms"],
+        "asyncio_busy_p99_jitter_ms": rows["asyncio_busy_tuned"]["p99_ms"],
+        "pycan_busy_p99_jitter_ms": rows["pycan_busy_tuned"]["p99_ms"],
+    }
+    missed = sum(r["missed"] for key, r in rows.items() if key.startswith("ours"))
+    print(" ".join(f"{k}={v:.2f}" for k, v in headline.items()) + f" ours_missed={missed:.0f}")
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=5.0, help="per peer and scenario (default 5)")
+    parser.add_argument("--seconds", type=float, default=4.0, help="per peer and scenario (default 4)")
     asyncio.run(main(parser.parse_args().seconds))

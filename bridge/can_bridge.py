@@ -11,11 +11,12 @@ from bridge.can_link import BusOpener, CanLink
 from bridge.command_sender import CommandSender
 from bridge.ecu_status import EcuStatusMonitor
 from bridge.safety import ActuatorRequest, EngagementState, SafetyEnvelope
+from bridge.service import AsyncService
 from vehicle.can_db import STEERING_COMMAND, frame_spec
 from vehicle.params import VehicleParams
 
 
-class CanBridge:
+class CanBridge(AsyncService):
     """Sends actuator requests through the envelope and tracks the ECUs' status frames."""
 
     def __init__(self, settings: CanSettings, params: VehicleParams, *, opener: BusOpener = open_bus) -> None:
@@ -38,12 +39,6 @@ class CanBridge:
             self.sender.tick(asyncio.get_running_loop().time())
         await self.link.close()
 
-    async def __aenter__(self) -> CanBridge:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.close()
 
     def request(self, request: ActuatorRequest | None) -> None:
         """The latest controller request (latest wins; sent at the next 100 Hz tick)."""

@@ -22,6 +22,7 @@ from collections.abc import Callable
 import can
 
 from bridge.can_bus import CanSettings, CanSetupError, open_bus
+from bridge.service import AsyncService
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +75,7 @@ def _is_gone(exc: can.CanError) -> bool:
     return exc.error_code in GONE_ERRNOS or "closed bus" in str(exc).lower()
 
 
-class CanLink:
+class CanLink(AsyncService):
     """A reconnecting python-can bus whose frames arrive as calls on the event loop."""
 
     def __init__(
@@ -127,12 +128,6 @@ class CanLink:
         if notifier is not None:  # let its reader thread (if any) finish off the loop
             await asyncio.to_thread(notifier.stop, 1.0)
 
-    async def __aenter__(self) -> CanLink:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.close()
 
     def send(self, msg: can.Message) -> bool:
         """Queue one frame without blocking; False (and counted) when it could not go out.

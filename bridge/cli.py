@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from bridge.can_bench import run_bench
 from bridge.can_bus import CanSettings, CanSetupError
 from bridge.ecu_service import EcuService
+from bridge.periodic import prefer_timely_threads
 from vehicle.params import PRESETS, preset
 
 BENCH_CHANNEL = "lvd-bench"  # python-can virtual channel of the in-process bench
@@ -108,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if not args.verbose:
         logging.getLogger("can").setLevel(logging.WARNING)  # python-can's INFO chatter per socket
+    prefer_timely_threads()
     runner = {"bench": _bench, "ecu-sim": _ecu_sim}[args.command]
     try:
         return asyncio.run(runner(args))

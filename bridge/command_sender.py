@@ -2,12 +2,12 @@
 
 Every tick builds new frames (fresh alive counter and CRC) from the envelope's output, so a hung
 controller shows up at the ECUs as a timeout, never as a frozen frame replayed by the kernel's
-broadcast manager. The tick runs in its own thread (`PeriodicThread`), not on the event loop:
-bench/can_cadence.py measured p99 jitter of 0.2 ms idle / 0.9 ms with a busy loop for the thread,
-1.6 / 3.6 ms for an asyncio task (epoll's 1 ms timer granularity), and 0.2 / 3.1 ms for python-can's
-`send_periodic(modifier_callback=...)`, which also blocks on a full transmit queue, logs a
-traceback per failed frame, sends missed ticks in a burst and is bound to one bus object (it
-cannot follow a reconnect).
+broadcast manager. The tick runs in its own thread (`PeriodicThread`), not on the event loop.
+bench/can_cadence.py, p99 jitter idle / with a 3 ms step on the loop every 20 ms (and the 0.5 ms
+GIL switch interval `lvd` sets): this thread 0.3 / 0.7 ms; an asyncio task 1.6 / 4.6 ms (epoll's
+1 ms timer granularity, then the step itself); python-can's `send_periodic(modifier_callback=...)`
+0.3 / 0.8 ms, but it blocks on a full transmit queue, logs a traceback per failed frame, sends
+missed ticks in a burst and is bound to one bus object (it cannot follow a reconnect).
 
 Thread safety: the envelope is only touched under `lock` (the tick thread steps it; the event
 loop engages, disengages and degrades it); `request` is replaced atomically (latest wins).

@@ -10,11 +10,12 @@ import can
 from bridge.can_bus import CanSettings, open_bus
 from bridge.can_link import BusOpener, CanLink
 from bridge.periodic import TickStats, ticks
+from bridge.service import AsyncService
 from vehicle.ecu import PowertrainEcu, SimulatedEcu, SteeringEcu
 from vehicle.params import VehicleParams
 
 
-class EcuService:
+class EcuService(AsyncService):
     """Simulated ECUs on one bus: commands in through the Notifier, status frames out cyclically."""
 
     def __init__(
@@ -56,12 +57,6 @@ class EcuService:
         self._tasks.clear()
         await self.link.close()
 
-    async def __aenter__(self) -> EcuService:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.close()
 
     def _on_frame(self, msg: can.Message) -> None:
         if msg.is_extended_id or msg.is_remote_frame:

@@ -11,12 +11,23 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import sys
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
+
+# s: how soon a thread that is busy in Python hands the GIL to a due tick thread (CPython's
+# default, 5 ms, let a 3 ms step on the loop push the 100 Hz tick's p99 jitter to ~3 ms;
+# 0.5 ms brought it to ~0.7 ms in bench/can_cadence.py)
+GIL_SWITCH_INTERVAL = 0.0005
+
+
+def prefer_timely_threads() -> None:
+    """Process-wide: shorten the GIL switch interval. Called by the process entry points only."""
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL)
 
 
 @dataclass

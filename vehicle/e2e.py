@@ -12,7 +12,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from cantools.autosar.end_to_end import compute_profile2_crc
+from cantools.autosar.end_to_end import apply_profile2_crc, compute_profile2_crc
 
 COUNTER_MODULO = 16  # 4-bit alive counter
 DEFAULT_MAX_DELTA_COUNTER = 2  # accept at most one lost frame between two received ones
@@ -40,9 +40,10 @@ def compute_crc(payload: bytes | bytearray, data_ids: tuple[int, ...]) -> int:
 
 def protect(payload: bytes | bytearray, data_ids: tuple[int, ...]) -> bytes:
     """`payload` (counter already in byte 1) with its CRC written into byte 0."""
-    out = bytearray(payload)
-    out[0] = compute_crc(out, data_ids)
-    return bytes(out)
+    protected = apply_profile2_crc(bytes(payload), data_ids[counter_of(payload)])
+    if protected is None:  # cantools returns None below two bytes
+        raise ValueError("an E2E-protected payload needs at least 2 bytes")
+    return bytes(protected)
 
 
 class E2EStatus(enum.Enum):
