@@ -54,9 +54,14 @@ class _Listener(can.Listener):
 
 
 class _GuardedNotifier(can.Notifier):
-    """can.Notifier whose `loop.add_reader` path (SocketCAN) reports receive errors to the
-    listeners like its thread path does, instead of raising into the event loop's handler
-    (python-can 4.x: the fd callback lets `bus.recv` exceptions escape)."""
+    """can.Notifier that reports receive errors to the listeners on both of its paths and
+    never lets them escape (python-can 4.x: the `loop.add_reader` path raises `bus.recv`
+    errors into the event loop's handler; the thread path reports them, then re-raises and
+    dies with a traceback on stderr)."""
+
+    def _rx_thread(self, bus: can.BusABC) -> None:
+        with contextlib.suppress(Exception):  # already handed to the listeners' on_error
+            super()._rx_thread(bus)
 
     def _on_message_available(self, bus: can.BusABC) -> None:
         try:
