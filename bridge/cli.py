@@ -14,6 +14,7 @@ from bridge.can_bench import run_bench
 from bridge.can_bus import CanSettings, CanSetupError
 from bridge.ecu_service import EcuService
 from bridge.periodic import prefer_timely_threads
+from replay.log_cli import add_log_commands, run_log_command
 from vehicle.params import PRESETS, preset
 
 BENCH_CHANNEL = "lvd-bench"  # python-can virtual channel of the in-process bench
@@ -59,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_can_arguments(ecu, default_interface=None)
     ecu.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
     ecu.add_argument("--duration", type=float, default=None, help="s; default: until SIGINT/SIGTERM")
+
+    add_log_commands(sub)
     return parser
 
 
@@ -109,6 +112,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if not args.verbose:
         logging.getLogger("can").setLevel(logging.WARNING)  # python-can's INFO chatter per socket
+    if args.command == "log":
+        return run_log_command(args)
     prefer_timely_threads()
     runner = {"bench": _bench, "ecu-sim": _ecu_sim}[args.command]
     try:
