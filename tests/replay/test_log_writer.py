@@ -3,9 +3,10 @@ chunks that reach the disk within their interval, and the lifecycle."""
 
 from __future__ import annotations
 
+import subprocess
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -186,18 +187,34 @@ def test_run_directories_do_not_collide(tmp_path: Path) -> None:
     assert a.run_dir.name[:15].replace("-", "").isdigit()  # YYYYmmdd-HHMMSS
 
 
-def test_an_io_error_stops_logging_without_raising_into_callers(tmp_path: Path) -> None:
-    writer = LogWriter(tmp_path, "ioerror", chunk_size=1024)
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """A real 256 KiB tmpfs: writes past it fail with ENOSPC, as on a full disk."""
+    mount_point = tmp_path / "small-disk"
+    mount_point.mkdir()
+    result = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount_point)], capture_output=True, text=True
+    )
+    if result.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {result.stderr.strip()}")
+    try:
+        yield mount_point
+    finally:
+        subprocess.run(["umount", "-l", str(mount_point)], check=False)
 
-    def broken(data: bytes | bytearray | memoryview) -> int:
-        raise OSError(28, "No space left on device")
 
-    assert writer._part is not None
-    writer._part.sink.write = broken  # type: ignore[method-assign]
-    for i in range(20):
-        writer.write(samples.camera(i, 500))
+def test_a_full_disk_stops_logging_without_raising_into_callers(small_disk: Path) -> None:
+    writer = LogWriter(small_disk, "diskfull", chunk_size=16_384, chunk_interval_s=0.05)
+    for i in range(200):  # 200 x ~6 kB of incompressible image data: far more than 256 KiB
+        writer.write(samples.camera(i, 6000))
+        if writer.stats.error is not None:
+            break
+        time.sleep(0.002)
     wait_for(lambda: writer.stats.error is not None)
     assert "No space left" in str(writer.stats.error)
     assert not writer.write(samples.odometry(1))  # dropped, counted, no exception
     writer.close()
     assert writer.stats.dropped["/lvd/odometry"] == 1
+    # what reached the disk before it filled up is still readable
+    frames = [r.value for r in read_log(writer.parts[0], topics=["/lvd/camera/front"])]
+    assert frames and frames == [samples.camera(i, 6000) for i in range(len(frames))]
