@@ -250,35 +250,33 @@ def path_labels(
     speed: FloatArray,
     max_speed: float,
     horizon: float = 3.0,
-    degree: int = 2,
 ) -> tuple[FloatArray, FloatArray]:
-    """The paper's (c, w) per sample: c from a least-squares fit y = a + b x + 0.5 c x^2 of the
-    path driven over the next `horizon` s, in the vehicle frame of the sample; w = v / v_max.
-    Where the path ahead is too short to fit (stopped, end of the log) c is 0.
+    """The paper's labels (c, w) per sample; w = v / v_max.
 
-    `degree` > 2 adds x^3 .. x^degree terms and still reports c = y''(0): the curvature at the
-    vehicle. The quadratic fit (the paper's road projection) is the best quadratic over the
-    horizon; on a circle it overestimates 1/R by about (theta^2 / 5) for a swept angle theta
-    (3 % at 0.4 rad, 12 % at 0.8 rad); degree 4 removes that bias."""
+    c is the curvature of the path driven over the next `horizon` s, from a polynomial
+    (first-degree, least-squares) fit of the path's tangent angle against arc length:
+    phi(s) = phi_0 + c s. On a constant-radius arc this is exactly 1/R whatever the angle swept;
+    a quadratic fit y = a + b x + 0.5 c x^2 in the vehicle frame (the paper's road projection)
+    over-bends by about theta^2 / 5 for a swept angle theta (12 % on a 100 m radius at 16 m/s),
+    so it is not used for the label. Where the path ahead is too short (stopped, end of the
+    log) c is 0. `heading` is accepted for symmetry with the odometry; the tangent comes from
+    the path itself, so the body slip angle does not bias it."""
     n = len(t)
     c = np.zeros(n)
     ends = np.searchsorted(t, t + horizon, side="right")
+    seg_dx, seg_dy = np.diff(x), np.diff(y)
+    seg_len = np.hypot(seg_dx, seg_dy)
+    tangent = np.unwrap(np.arctan2(seg_dy, seg_dx)) if n > 1 else np.zeros(0)
+    arc = np.concatenate(([0.0], np.cumsum(seg_len)))
     for i in range(n):
-        j = ends[i]
-        if j - i < 4:
+        j = min(ends[i], n) - 1  # segments i .. j-1 lie within the horizon
+        if j - i < 3:
             continue
-        dx, dy = x[i:j] - x[i], y[i:j] - y[i]
-        ch, sh = math.cos(heading[i]), math.sin(heading[i])
-        lx = ch * dx + sh * dy
-        ly = -sh * dx + ch * dy
-        if lx.max() - lx.min() < 1e-3 * max(1.0, float(np.abs(lx).max())) or lx.max() < 1e-2:
+        moving = seg_len[i:j] > 1e-6
+        if moving.sum() < 3 or arc[j] - arc[i] < 1e-2:
             continue
-        if j - i <= degree:
-            continue
-        scale = float(np.abs(lx).max())
-        u = lx / scale  # conditioning
-        design = np.stack([u**k for k in range(degree + 1)], axis=-1)
-        coef, *_ = np.linalg.lstsq(design, ly, rcond=None)
-        c[i] = 2.0 * coef[2] / scale**2
+        s_mid = 0.5 * (arc[i:j] + arc[i + 1 : j + 1]) - arc[i]
+        slope, _ = np.polyfit(s_mid[moving], tangent[i:j][moving], 1)
+        c[i] = slope
     w = np.clip(speed / max_speed, 0.0, 1.0)
     return c, w

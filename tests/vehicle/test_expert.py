@@ -92,8 +92,8 @@ def test_follows_a_slower_vehicle() -> None:
 @pytest.mark.parametrize(
     ("radius", "rtol"),
     [
-        (300.0, 0.05),  # 3 s at 24 m/s sweeps 0.25 rad: the quadratic fit is within 5 %
-        (100.0, 0.13),  # 3 s at 16 m/s sweeps 0.47 rad: the best quadratic over-bends by ~12 %
+        (300.0, 0.05),  # 3 s at 24 m/s sweeps 0.25 rad
+        (100.0, 0.05),  # 3 s at 16 m/s sweeps 0.47 rad
     ],
 )
 def test_label_c_matches_the_arc_curvature(radius: float, rtol: float) -> None:
@@ -109,7 +109,6 @@ def test_label_c_matches_the_arc_curvature(radius: float, rtol: float) -> None:
     inside = (s_entered > arc_start) & (s_ahead < arc_end)
     assert inside.sum() > 50
     np.testing.assert_allclose(c[inside], 1.0 / radius, rtol=rtol)
-    assert np.all(c[inside] >= 0.99 / radius)  # the bias only ever over-bends
     assert np.all((w >= 0) & (w <= 1))
     np.testing.assert_allclose(w, ep.speed / world.params.max_speed)
 
