@@ -14,10 +14,12 @@ from bridge.can_bench import run_bench
 from bridge.can_bus import CanSettings, CanSetupError
 from bridge.ecu_service import EcuService
 from bridge.periodic import prefer_timely_threads
+from bridge.sim_cli import add_sim_commands, run_sim_command
 from replay.log_cli import add_log_commands, run_log_command
 from vehicle.params import PRESETS, preset
 
 BENCH_CHANNEL = "lvd-bench"  # python-can virtual channel of the in-process bench
+SIM_CHANNEL = "lvd-sim"  # python-can virtual channel of `lvd sim run`
 ECU_REPORT_PERIOD = 1.0  # s between ecu-sim status lines
 
 
@@ -62,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     ecu.add_argument("--duration", type=float, default=None, help="s; default: until SIGINT/SIGTERM")
 
     add_log_commands(sub)
+    add_sim_commands(sub, _add_can_arguments)
     return parser
 
 
@@ -115,8 +118,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "log":
         return run_log_command(args)
     prefer_timely_threads()
-    runner = {"bench": _bench, "ecu-sim": _ecu_sim}[args.command]
     try:
+        if args.command == "sim":
+            return run_sim_command(args, _can_settings(args, SIM_CHANNEL) if args.sim_command == "run" else None)
+        runner = {"bench": _bench, "ecu-sim": _ecu_sim}[args.command]
         return asyncio.run(runner(args))
     except CanSetupError as exc:
         print(f"lvd {args.command}: error: {exc}", file=sys.stderr)
