@@ -6,7 +6,6 @@ import argparse
 import asyncio
 import contextlib
 import logging
-import signal
 import sys
 from collections.abc import Sequence
 
@@ -15,6 +14,7 @@ from bridge.can_bus import CanSettings, CanSetupError
 from bridge.ecu_service import EcuService
 from bridge.periodic import prefer_timely_threads
 from bridge.sim_cli import add_sim_commands, run_sim_command
+from bridge.stop_signal import stop_event
 from replay.log_cli import add_log_commands, run_log_command
 from vehicle.params import PRESETS, preset
 
@@ -85,12 +85,7 @@ async def _bench(args: argparse.Namespace) -> int:
 async def _ecu_sim(args: argparse.Namespace) -> int:
     settings = _can_settings(args)
     params = preset(args.vehicle)
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    if args.duration is not None:
-        loop.call_later(args.duration, stop.set)
+    stop = stop_event(args.duration)
     async with EcuService(settings, params) as service:
         print(f"lvd ecu-sim: {params.name} ECUs on {settings.describe()}", flush=True)
         while not stop.is_set():

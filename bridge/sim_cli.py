@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import signal
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -14,6 +13,7 @@ from typing import Any
 from bridge.can_bus import CanSettings
 from bridge.sim_record import params_for, record
 from bridge.sim_service import DEFAULT_VEHICLE, SimService
+from bridge.stop_signal import stop_event
 from bridge.zenoh_session import ZenohSettings
 from vehicle.params import PRESETS
 from vehicle.routes import route_names
@@ -86,12 +86,7 @@ async def _run(args: argparse.Namespace, can_settings: CanSettings) -> int:
     except ValueError as exc:
         print(f"lvd sim run: error: {exc}", file=sys.stderr)
         return 2
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    if args.duration is not None:
-        loop.call_later(args.duration, stop.set)
+    stop = stop_event(args.duration)
     service = SimService(
         zenoh_settings,
         can_settings,

@@ -145,16 +145,10 @@ def record_episode(
             t = k * dt
             stamp = stamp0 + t
             pose = plant.pose
-            s, off = world.locate(*pose, s_hint=s)
+            s, judged = world.judge(*pose, t, s_hint=s)
             rows.append((t, *pose, powertrain.speed))
-            if world.collides(*pose, t):
-                outcome = Outcome.COLLISION
-                break
-            if off:
-                outcome = Outcome.OFF_ROAD
-                break
-            if world.at_goal(s):
-                outcome = Outcome.GOAL
+            if judged is not Outcome.RUNNING:
+                outcome = judged
                 break
             if k == n_steps:
                 break

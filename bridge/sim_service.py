@@ -163,18 +163,8 @@ class SimService(AsyncService):
             self._check_world()
 
     def _check_world(self) -> None:
-        pose = self.plant.pose
-        self.s, off = self.world.locate(*pose, s_hint=self.s)
-        if self.outcome is not Outcome.RUNNING:
-            return
-        outcome = None
-        if self.world.collides(*pose, self.plant.t):
-            outcome = Outcome.COLLISION
-        elif off:
-            outcome = Outcome.OFF_ROAD
-        elif self.world.at_goal(self.s):
-            outcome = Outcome.GOAL
-        if outcome is not None:
+        self.s, outcome = self.world.judge(*self.plant.pose, self.plant.t, s_hint=self.s)
+        if self.outcome is Outcome.RUNNING and outcome is not Outcome.RUNNING:
             self.outcome = outcome
             log.info("sim: %s at t = %.1f s, s = %.1f m", outcome.name, self.plant.t, self.s)
 

@@ -219,16 +219,10 @@ def run_episode(
     t = 0.0
     while t < max_time:
         pose = plant.pose
-        s, off = world.locate(*pose, s_hint=s)
+        s, judged = world.judge(*pose, t, s_hint=s)
         rows.append((t, *pose, lag.speed, lag.steer, s))
-        if world.collides(*pose, t):
-            outcome = Outcome.COLLISION
-            break
-        if off:
-            outcome = Outcome.OFF_ROAD
-            break
-        if world.at_goal(s):
-            outcome = Outcome.GOAL
+        if judged is not Outcome.RUNNING:
+            outcome = judged
             break
         steer_cmd, speed_cmd = expert.act(pose, lag.speed, t, s)
         still = still + dt if (expert.blocked and lag.speed < 0.01 * p.max_speed) else 0.0

@@ -249,6 +249,17 @@ class World:
     def at_goal(self, s: float) -> bool:
         return s >= self.road.length - self.goal_tolerance
 
+    def judge(self, x: float, y: float, heading: float, t: float, s_hint: float | None = None) -> tuple[float, Outcome]:
+        """(arc length, COLLISION / OFF_ROAD / GOAL, or RUNNING) of a pose at time t."""
+        s, off = self.locate(x, y, heading, s_hint)
+        if self.collides(x, y, heading, t):
+            return s, Outcome.COLLISION
+        if off:
+            return s, Outcome.OFF_ROAD
+        if self.at_goal(s):
+            return s, Outcome.GOAL
+        return s, Outcome.RUNNING
+
 
 def _rng_for(road: Road, seed: int) -> np.random.Generator:
     tag = sum(ord(ch) * 31**i for i, ch in enumerate(road.name)) % (2**32)
