@@ -1,7 +1,7 @@
 """Zenoh session settings and opening, loopback-only unless a deployment opts out.
 
-Zenoh's defaults are unsafe for a vehicle: a peer listens on `tcp/[::]:0` (every interface) and
-a router on `tcp/[::]:7447`, with multicast scouting on. `build_config` therefore always
+Zenoh's defaults are unsafe for a vehicle: a peer listens on every interface (IPv6 any address,
+port 0) and a router on every interface at port 7447, with multicast scouting on. `build_config` therefore always
 switches multicast and gossip scouting off and always sets `listen/endpoints` and
 `connect/endpoints` explicitly — an empty list listens on (connects to) nothing; leaving the key
 unset would listen on [::]. Endpoints must be loopback (`tcp/127.0.0.1:<port>`,
@@ -133,7 +133,7 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     config.insert_json5("mode", json.dumps(settings.mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
-    # Always explicit, also when empty: unset, Zenoh's per-mode default listens on tcp/[::].
+    # Always explicit, also when empty: unset, Zenoh's per-mode default listens on every interface.
     config.insert_json5("listen/endpoints", json.dumps(settings.listen))
     config.insert_json5("connect/endpoints", json.dumps(settings.connect))
     config.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
