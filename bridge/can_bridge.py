@@ -12,7 +12,7 @@ from bridge.command_sender import CommandSender
 from bridge.ecu_status import EcuStatusMonitor
 from bridge.safety import ActuatorRequest, EngagementState, SafetyEnvelope
 from bridge.service import AsyncService
-from vehicle.can_db import STEERING_COMMAND, frame_spec
+from vehicle.can_db import POWERTRAIN_STATUS, STEERING_COMMAND, STEERING_STATUS, frame_spec
 from vehicle.params import VehicleParams
 
 
@@ -50,7 +50,7 @@ class CanBridge(AsyncService):
         steering, powertrain = self.status.steering, self.status.powertrain
         if steering is None or powertrain is None:
             return False
-        if not (self.status.alive("SteeringStatus", now) and self.status.alive("PowertrainStatus", now)):
+        if not (self.status.alive(STEERING_STATUS, now) and self.status.alive(POWERTRAIN_STATUS, now)):
             return False
         with self.sender.lock:
             return self.envelope.engage(steering.value, powertrain.value)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import can
@@ -12,6 +12,7 @@ from vehicle.e2e import E2EStatus
 from vehicle.ecu import EcuState, FaultCode
 
 STALE_PERIODS = 10  # a status older than this many of its periods is not alive
+COUNTER_HISTORY = 64  # alive counters kept per status frame, to check they advance
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,7 @@ class EcuStatusMonitor:
 
     verdicts: Counter[str] = field(default_factory=Counter)
     latest: dict[str, EcuStatus] = field(default_factory=dict)
-    counters_seen: dict[str, list[int]] = field(default_factory=dict)  # recent counters, for tests
+    counters_seen: dict[str, deque[int]] = field(default_factory=dict)  # last alive counters, per frame
 
     def __post_init__(self) -> None:
         self._decoders = {
@@ -50,9 +51,7 @@ class EcuStatusMonitor:
         status = EcuStatus(EcuState(int(s["State"])), FaultCode(int(s["FaultCode"])), float(s[signal]),
                            int(s["Counter"]), now)
         self.latest[name] = status
-        seen = self.counters_seen.setdefault(name, [])
-        seen.append(status.counter)
-        del seen[:-64]
+        self.counters_seen.setdefault(name, deque(maxlen=COUNTER_HISTORY)).append(status.counter)
         return status
 
     def rejected(self) -> int:
