@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: venv
-	$(BIN)/lvd bench --vehicle passenger-car --duration 10
+	$(BIN)/lvd demo
 
 test: venv
 	$(BIN)/python -m coverage run -m pytest

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 
 import can
 
@@ -25,6 +26,7 @@ class CanBridge(AsyncService):
         self.status = EcuStatusMonitor()
         self.envelope = SafetyEnvelope(params, frame_spec(STEERING_COMMAND).period)
         self.sender = CommandSender(self.link, self.envelope)
+        self.on_frame: Callable[[can.Message], None] | None = None  # observer of every frame received (loop)
 
     async def start(self) -> None:
         await self.link.start()
@@ -38,7 +40,6 @@ class CanBridge(AsyncService):
             self.sender.request = None
             self.sender.tick(asyncio.get_running_loop().time())
         await self.link.close()
-
 
     def request(self, request: ActuatorRequest | None) -> None:
         """The latest controller request (latest wins; sent at the next 100 Hz tick)."""
@@ -70,3 +71,5 @@ class CanBridge(AsyncService):
 
     def _on_frame(self, msg: can.Message) -> None:
         self.status.on_frame(msg, asyncio.get_running_loop().time())
+        if self.on_frame is not None:
+            self.on_frame(msg)

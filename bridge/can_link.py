@@ -107,6 +107,7 @@ class CanLink(AsyncService):
         self._generation = 0
         self._closed = False
         self._tx_lock = threading.RLock()  # one send at a time; the bus is swapped only under it
+        self.on_sent: Callable[[can.Message], None] | None = None  # observer of every frame sent (any thread)
         self._loop_thread: int | None = None
 
     @property
@@ -133,7 +134,6 @@ class CanLink(AsyncService):
         if notifier is not None:  # let its reader thread (if any) finish off the loop
             await asyncio.to_thread(notifier.stop, 1.0)
 
-
     def send(self, msg: can.Message) -> bool:
         """Queue one frame without blocking; False (and counted) when it could not go out.
 
@@ -154,7 +154,10 @@ class CanLink(AsyncService):
             self._consecutive_errors = 0
             self._delay = self._backoff_initial
             self.counters["tx"] += 1
-            return True
+        observer = self.on_sent
+        if observer is not None:
+            observer(msg)
+        return True
 
     def _on_tx_error(self, exc: can.CanError, generation: int) -> None:
         if _is_buffer_full(exc):

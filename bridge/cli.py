@@ -12,10 +12,17 @@ from collections.abc import Sequence
 from bridge.can_bench import run_bench
 from bridge.can_bus import CanSettings, CanSetupError
 from bridge.ecu_service import EcuService
+from bridge.log_lines import configure_logging
 from bridge.periodic import prefer_timely_threads
+from bridge.run_cli import add_run_commands, run_run_command
 from bridge.sim_cli import add_sim_commands, run_sim_command
+from bridge.status_cli import add_status_command, run_status_command
 from bridge.stop_signal import stop_event
+from bridge.train_cli import add_train_commands, run_train_command
+from replay.eval_cli import add_eval_commands, run_eval_command
+from replay.import_cli import add_import_commands, run_import_command
 from replay.log_cli import add_log_commands, run_log_command
+from replay.replay_cli import add_replay_commands, run_replay_command
 from vehicle.params import PRESETS, preset
 
 BENCH_CHANNEL = "lvd-bench"  # python-can virtual channel of the in-process bench
@@ -63,7 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
     ecu.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
     ecu.add_argument("--duration", type=float, default=None, help="s; default: until SIGINT/SIGTERM")
 
+    add_run_commands(sub, _add_can_arguments)
+    add_status_command(sub)
+    add_train_commands(sub)
     add_log_commands(sub)
+    add_replay_commands(sub)
+    add_eval_commands(sub)
+    add_import_commands(sub)
     add_sim_commands(sub, _add_can_arguments)
     return parser
 
@@ -104,16 +117,26 @@ async def _ecu_sim(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    args.argv = list(argv) if argv is not None else sys.argv[1:]  # the exact command, for reports
+    configure_logging(args.verbose)
     if not args.verbose:
         logging.getLogger("can").setLevel(logging.WARNING)  # python-can's INFO chatter per socket
     if args.command == "log":
         return run_log_command(args)
+    if args.command == "train":
+        return run_train_command(args)
+    if args.command == "eval":
+        return run_eval_command(args)
+    if args.command == "import":
+        return run_import_command(args)
+    if args.command == "replay":
+        return run_replay_command(args)
+    if args.command == "status":
+        return run_status_command(args)
     prefer_timely_threads()
     try:
+        if args.command in ("run", "engage", "demo"):
+            return run_run_command(args)
         if args.command == "sim":
             return run_sim_command(args, _can_settings(args, SIM_CHANNEL) if args.sim_command == "run" else None)
         runner = {"bench": _bench, "ecu-sim": _ecu_sim}[args.command]

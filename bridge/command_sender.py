@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -53,6 +54,8 @@ class CommandSender:
     send_times: deque[float] = field(default_factory=lambda: deque(maxlen=SEND_TIME_HISTORY))
     last_output: EnvelopeOutput | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # observer called in the sender thread after each tick's frames: (request used, envelope output)
+    on_tick: Callable[[ActuatorRequest | None, EnvelopeOutput], None] | None = None
 
     def __post_init__(self) -> None:
         self._steering = FrameEncoder(frame_spec(STEERING_COMMAND))
@@ -69,8 +72,9 @@ class CommandSender:
 
     def tick(self, now: float) -> EnvelopeOutput:
         """One command period: run the envelope and send its output."""
+        request = self.request
         with self.lock:
-            out = self.envelope.step(self.request)
+            out = self.envelope.step(request)
         enable = int(out.enable)
         self.link.send(_frame(self._steering, {"Enable": enable, "SteeringAngleCmd": out.steer_angle}))
         self.link.send(_frame(self._longitudinal, {"Enable": enable, "TargetSpeed": out.speed}))
@@ -79,6 +83,8 @@ class CommandSender:
         self._count += 1
         self.send_times.append(now)
         self.last_output = out
+        if self.on_tick is not None:
+            self.on_tick(request, out)
         return out
 
     def start(self) -> None:

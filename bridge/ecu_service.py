@@ -57,7 +57,6 @@ class EcuService(AsyncService):
         self._tasks.clear()
         await self.link.close()
 
-
     def _on_frame(self, msg: can.Message) -> None:
         if msg.is_extended_id or msg.is_remote_frame:
             return  # the DBC defines 11-bit data frames only; 0x00000100 is not SteeringCommand

@@ -48,8 +48,9 @@ class EcuStatusMonitor:
         if not decoded.status.accepted:
             return None
         s = decoded.signals
-        status = EcuStatus(EcuState(int(s["State"])), FaultCode(int(s["FaultCode"])), float(s[signal]),
-                           int(s["Counter"]), now)
+        status = EcuStatus(
+            EcuState(int(s["State"])), FaultCode(int(s["FaultCode"])), float(s[signal]), int(s["Counter"]), now
+        )
         self.latest[name] = status
         self.counters_seen.setdefault(name, deque(maxlen=COUNTER_HISTORY)).append(status.counter)
         return status

@@ -146,6 +146,20 @@ class SolverStats(BaseModel):
     fallback: bool = False  # the shifted previous solution was used
 
 
+class StateSample(BaseModel):
+    """The vehicle state a control step used (odometry + the steering angle), for replay."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    stamp: float = Field(ge=0.0)  # s, source time of the odometry
+    x: float  # m
+    y: float  # m
+    heading: float  # rad
+    speed: float  # m/s
+    yaw_rate: float = 0.0  # rad/s
+    steer: float = 0.0  # front-wheel angle, rad
+
+
 class Plan(Message):
     """One control step: the vision output (c, w), the paths and the MPC weights."""
 
@@ -160,12 +174,20 @@ class Plan(Message):
     q_diag: tuple[float, ...]
     r_diag: tuple[float, ...]
     solver: SolverStats
+    policy: str = ""  # lvd-nmpc, dwa-nmpc or pilotnet
+    state: StateSample | None = None  # the input of this step
+    steer_cmd: float = 0.0  # front-wheel angle requested, rad (before the safety envelope)
+    speed_cmd: float = 0.0  # target speed requested, m/s (before the safety envelope)
+    stop_requested: bool = False  # the controller asked for the minimum-risk stop
+    note: str | None = None  # why it fell back or asked to stop
 
 
 class InputHealth(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     alive: bool
+    freq_ok: bool = True  # measured rate at least the configured fraction of the expected rate
+    expected_hz: NonNegative | None = None  # None: an on-change input (the route)
     age_s: NonNegative | None = None  # since the last valid message; None = never
     rate_hz: NonNegative = 0.0
     rejected: int = Field(default=0, ge=0)  # invalid payloads
@@ -182,6 +204,9 @@ class Status(Message):
     inputs: dict[str, InputHealth] = {}
     counters: dict[str, int] = {}
     latencies_ms: dict[str, NonNegative] = {}
+    policy: str = ""
+    reasons: tuple[str, ...] = ()  # why the daemon is degraded (empty when healthy)
+    values: dict[str, float] = {}  # live values: speed (m/s), c (1/m), w, steer (rad), ...
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (CameraFrame, Odometry, Route, Plan, Status)

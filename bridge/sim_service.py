@@ -16,6 +16,7 @@ skipped and counted (latest wins, renders never queue).
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import time
@@ -51,6 +52,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_VEHICLE = "sim"
 ROUTE_PERIOD = 1.0  # s between Route re-publications
+PUBLISH_TIMES_KEPT = 2000  # camera frames whose publish time is kept (for latency benchmarks)
 
 
 @dataclass
@@ -96,6 +98,11 @@ class SimService(AsyncService):
         self.camera = make_camera(self.params, seed)
         self.ecu_service = EcuService(can_settings, self.params, opener=opener)
         self.counters = SimCounters()
+        # fault injection (the test bench's switches): False stops publishing that stream
+        self.publish_camera = True
+        self.publish_odometry = True
+        self.publish_route = True
+        self.publish_times: collections.OrderedDict[float, float] = collections.OrderedDict()  # stamp -> time.time()
         self.physics_ticks = TickStats()
         self.camera_ticks = TickStats()
         self.outcome = Outcome.RUNNING  # first terminal event seen (the simulation goes on)
@@ -109,6 +116,11 @@ class SimService(AsyncService):
         self._render: asyncio.Task[None] | None = None
         self._t0 = 0.0
         self._last = 0.0
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The simulator's Zenoh session (fault injection: a sensor driver publishing garbage)."""
+        return self._session
 
     @property
     def sim_time(self) -> float:
@@ -170,6 +182,8 @@ class SimService(AsyncService):
 
     async def _camera_loop(self) -> None:
         async for _ in ticks(1.0 / self.camera_hz, self.camera_ticks):
+            if not self.publish_camera:
+                continue
             if self._render is not None and not self._render.done():
                 self.counters.camera_skipped += 1
                 continue
@@ -187,6 +201,9 @@ class SimService(AsyncService):
             return
         if self._camera_pub is not None:
             self._camera_pub.publish(camera_frame(jpeg, self.camera.intrinsics, stamp, self.counters.camera))
+            self.publish_times[stamp] = time.time()
+            if len(self.publish_times) > PUBLISH_TIMES_KEPT:
+                self.publish_times.popitem(last=False)
             self.counters.camera += 1
 
     def _render_jpeg(self, pose: tuple[float, float, float], t: float, frame: int) -> bytes:
@@ -194,11 +211,11 @@ class SimService(AsyncService):
 
     async def _route_loop(self) -> None:
         async for _ in ticks(self.route_period):
-            if self._route_pub is not None:
+            if self._route_pub is not None and self.publish_route:
                 self._route_pub.publish(route_message(self.road, self.params, time.time(), self.counters.route))
                 self.counters.route += 1
 
     def _publish_odometry(self, odo: PlantOdometry) -> None:
-        if self._odometry_pub is not None:
+        if self._odometry_pub is not None and self.publish_odometry:
             self._odometry_pub.publish(odometry_message(odo, self.sigma, time.time(), self.counters.odometry))
             self.counters.odometry += 1

@@ -13,6 +13,15 @@ obstacle_cost: the costmap value (0..252) of the closest approach, inflated as c
 the biases by the resolution; here they are in metres, which is the same thing. The chosen command
 is then extended into the desired trajectory the MPC tracks: N points of dt, shape (N, 3).
 Vectorized over all samples with numpy; pure computation.
+
+In ROS the global planner routes the path round an obstacle and the local planner follows it; a
+path straight through an obstacle leaves plain DWA in a local minimum (it stops in front). So the
+local window of the path is re-routed here the way a global planner would: the points inside a
+cluster of (inflated) obstacles are pushed sideways along the path normal, on one side per cluster,
+to `detour_margin` beyond the collision radius. The side is the one the vehicle is already on, or,
+dead centre, the one whose detour is free (left on a tie). Where a pushed point still lies in an
+obstacle no detour is free there: the path is cut before it, the local goal becomes the last free
+point, and the planner stops in front of the blockage.
 """
 
 from __future__ import annotations
@@ -52,6 +61,8 @@ class DwaSettings(BaseModel):
     horizon_steps: int = Field(default=30, ge=1, description="N of the produced desired trajectory")
     dt: float = Field(default=0.1, gt=0, description="step of the produced desired trajectory, s")
     goal_tolerance: float = Field(default=0.1, gt=0, description="within this of the path's end the plan is to stop, m")
+    detour: bool = Field(default=True, description="re-route the path round obstacles on it (else plain DWA)")
+    detour_margin: float = Field(default=0.1, ge=0, description="re-routed path beyond the collision radius, m")
 
 
 @dataclass(frozen=True)
@@ -137,9 +148,13 @@ class Dwa:
         if obs.shape[0]:
             d = np.hypot(traj[:, :, None, 0] - obs[:, 0], traj[:, :, None, 1] - obs[:, 1]) - obs[:, 2]
             clearance = d.min(axis=(1, 2)) - self.footprint_radius  # [S]
+            now = float(d[0, 0].min()) - self.footprint_radius
         else:
             clearance = np.full(vv.size, np.inf)
-        collide = clearance < s.safety_margin
+            now = np.inf
+        # already within the safety margin (a tracking controller may cut a corner): the samples that
+        # get no closer are still valid, so the planner can leave instead of braking where it is
+        collide = clearance < min(s.safety_margin, max(now, 0.0))
         occ = np.where(
             clearance > s.inflation_radius, 0.0, 252.0 * np.exp(-s.cost_scaling_factor * np.maximum(clearance, 0.0))
         )
@@ -152,10 +167,18 @@ class Dwa:
         res = max(0.02, 0.25 * self.footprint_radius)
         s_win = np.arange(max(0.0, s_now - lookahead), min(path.length, s_now + 2.0 * lookahead) + res, res)
         s_win = np.minimum(s_win, path.length)
-        pts = path.sample(s_win)[:, :2]
+        samples = path.sample(s_win)
+        pts = samples[:, :2]
         if obs.shape[0]:
+            if s.detour:
+                pts = _reroute(pts, samples[:, 2], z0[:2], obs[:, :2], inflated, inflated + s.detour_margin)
             d_pts = np.hypot(pts[:, None, 0] - obs[:, 0], pts[:, None, 1] - obs[:, 1]) - inflated
             free = d_pts.min(axis=1) > 0.0
+            if s.detour:
+                # no free detour: the path ends before the first blocked point ahead
+                blocked_ahead = np.nonzero(~free & (s_win >= s_now))[0]
+                if blocked_ahead.size:
+                    free[blocked_ahead[0] :] = False
         else:
             free = np.ones(pts.shape[0], dtype=bool)
         if not np.any(free):
@@ -242,3 +265,91 @@ def _detour_distance(points: FloatArray, goal: FloatArray, centres: FloatArray, 
         around = tang + r * np.maximum(ang, 0.0)
         total += np.where(blocked, np.maximum(around - direct, 0.0), 0.0)
     return total
+
+
+def _clusters(centres: FloatArray, radii: FloatArray) -> list[NDArray[np.intp]]:
+    """Groups of circles that overlap (transitively): a detour goes round a group as a whole."""
+    k = centres.shape[0]
+    touch = np.hypot(*(centres[:, None, :] - centres[None, :, :]).transpose(2, 0, 1)) < radii[:, None] + radii[None, :]
+    label = np.arange(k)
+    for _ in range(k):  # label propagation: the smallest index in each connected group
+        new = np.where(touch, label[None, :], k).min(axis=1)
+        if np.array_equal(new, label):
+            break
+        label = new
+    return [np.nonzero(label == g)[0] for g in np.unique(label)]
+
+
+def _push_out(pts: FloatArray, normal: FloatArray, centres: FloatArray, radii: FloatArray, side: float) -> FloatArray:
+    """Move each point along side * normal until it is outside every circle (onto a boundary)."""
+    out = pts.copy()
+    for _ in range(centres.shape[0]):  # each pass leaves every circle a point is in; it ends in a few
+        d = out[:, None, :] - centres[None, :, :]  # [M, K, 2]
+        dn = (d * normal[:, None, :]).sum(axis=2)
+        d2 = (d * d).sum(axis=2)
+        inside = d2 < radii * radii - 1e-12
+        if not np.any(inside):
+            break
+        # the exit point along side * normal: |d + t n| = r with t of the sign of side; the farthest one
+        t = side * (-side * dn + np.sqrt(np.maximum(radii * radii - d2 + dn * dn, 0.0)))
+        step = np.where(inside, side * t, 0.0).max(axis=1)
+        out += (side * step)[:, None] * normal
+    return out
+
+
+def _reroute(
+    pts: FloatArray,
+    heading: FloatArray,
+    vehicle: FloatArray,
+    centres: FloatArray,
+    collide: FloatArray,
+    keep_out: FloatArray,
+) -> FloatArray:
+    """The path points pts[M, 2] (tangent heading[M]) re-routed round the obstacle clusters they cross.
+
+    collide: the collision radius of each obstacle (centre to the vehicle's centre), keep_out: the
+    radius the re-routed path keeps (m).
+    """
+    normal = np.stack((-np.sin(heading), np.cos(heading)), axis=1)
+    out = pts.copy()
+    for group in _clusters(centres, keep_out):
+        c, r = centres[group], keep_out[group]
+        d2 = ((out[:, None, :] - c[None, :, :]) ** 2).sum(axis=2)
+        hit = np.nonzero((d2 < r * r).any(axis=1))[0]
+        if hit.size == 0:
+            continue
+        # the side the vehicle is on, relative to the group at the nearest blocked point
+        i0 = hit[np.argmin(((out[hit] - vehicle) ** 2).sum(axis=1))]
+        offset = float(normal[i0] @ (vehicle - c.mean(axis=0)))
+        sides = [1.0 if offset > 0 else -1.0] if abs(offset) > 1e-3 else [1.0, -1.0]
+        best: FloatArray | None = None
+        best_blocked = np.inf
+        for side in sides:
+            cand = _push_out(out[hit], normal[hit], c, r, side)
+            gap = np.hypot(cand[:, None, 0] - centres[:, 0], cand[:, None, 1] - centres[:, 1]) - collide
+            n_blocked = int(np.count_nonzero(gap.min(axis=1) <= 0.0))
+            if n_blocked < best_blocked:  # ties keep the first: left
+                best, best_blocked = cand, n_blocked
+        assert best is not None
+        out[hit] = best
+    return out
+
+
+def box_obstacle(centre: ArrayLike, length: float, width: float, heading: float = 0.0) -> FloatArray:
+    """Circles [K, 3] (x, y, radius) that cover a length x width box (m) centred at `centre`, its
+    length along `heading` (rad): equal circles at most half the short side apart along the long
+    axis, each reaching the corners of its slice (they stick out at most 6 % of the short side)."""
+    if length <= 0 or width <= 0:
+        raise ValueError("a box needs a positive length and width")
+    c = np.asarray(centre, dtype=float).reshape(2)
+    long_, short = (length, width) if length >= width else (width, length)
+    axis = heading if length >= width else heading + 0.5 * np.pi
+    n = max(1, int(np.ceil(long_ / (0.5 * short))))
+    pitch = long_ / n
+    t = (np.arange(n) + 0.5) * pitch - 0.5 * long_
+    radius = float(np.hypot(0.5 * short, 0.5 * pitch))
+    out = np.empty((n, 3))
+    out[:, 0] = c[0] + t * np.cos(axis)
+    out[:, 1] = c[1] + t * np.sin(axis)
+    out[:, 2] = radius
+    return out

@@ -9,13 +9,22 @@ Problem (per tick, horizon N steps of dt):
          rate bounds on u_k - u_k-1 (k = 0 against the last applied command)
          |n_k . (p_k - p_d,k)| <= e_max + s_k, s_k >= 0   (soft cross-track bound)
 
-f is linearized about a guess trajectory (z_k+1 = A_k z_k + B_k u_k + c_k) and the QP is solved
-by OSQP. RTI mode (default) solves one QP per tick about the previous solution shifted by one
-step. Converged mode re-linearizes (SQP) until the input step is below `sqp_step_tol`: each QP gives
-a direction on the inputs, the step is halved until the nonlinear cost (states from a rollout, so the
-iterate stays dynamically feasible) does not increase; without such globalization the full-step SQP
-oscillated on passenger-car instances. The positions in the QP are relative to the vehicle (the
-model is translation invariant), which keeps the numbers small.
+f is linearized about a guess trajectory (zbar, ubar) and the QP is solved by OSQP. Its variables
+are the steps from the guess (dz_k+1 = A_k dz_k + B_k du_k - d_k, d_k the guess's defect), so they
+are small whatever the speed and position and OSQP's absolute tolerance is the one that matters.
+RTI mode (default) solves one QP per tick about the previous solution shifted by one step.
+Converged mode re-linearizes (SQP) until the input step is below `sqp_step_tol` (or, with
+`sqp_cost_tol`, a full step lands where the QP predicted): each QP gives a direction on the inputs,
+the step is halved until the nonlinear cost (states from a rollout, so the iterate stays dynamically
+feasible) does not increase; without such globalization the full-step SQP oscillated on
+passenger-car instances.
+
+Speed (a tick is a few hundred microseconds, and every numpy call costs ~2 us here whatever its
+size): the QP is scaled once at set-up (`QpScaling`, Ruiz as OSQP does it) and OSQP's own scaling is
+off, because OSQP re-equilibrates on every matrix update, about half of the tick; the fill uses few,
+fused numpy calls on preallocated arrays; OSQP starts from the shifted primal and dual; rho adapts on
+a fixed iteration interval (OSQP's default rule is time-based, so not reproducible); OSQP 1.x's
+duality-gap termination test is off (see `osqp_check_dualgap`).
 
 The desired states are (x, y, rho) with rho the body heading; on a curve the path tangent is the
 course rho + omega, so build z_d with `Path.desired_trajectory(..., cg_to_rear=l_r)` (it subtracts
@@ -49,6 +58,7 @@ consecutive failures the result asks for a stop (stop_requested=True).
 from __future__ import annotations
 
 import math
+import signal
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -58,7 +68,7 @@ import osqp
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from control.mpc_problem import QpStructure, build_structure
+from control.mpc_problem import QpScaling, QpStructure, build_structure, ruiz_scaling
 from control.reference import align_heading
 from vehicle.model import max_slip, slip_to_steer
 from vehicle.params import VehicleParams
@@ -67,6 +77,13 @@ FloatArray = NDArray[np.float64]
 
 _INF = 1e30
 _OSQP_SOLVED = 1  # osqp.SolverStatus.OSQP_SOLVED
+# OSQP_SOLVED_INACCURATE: the residuals met the tolerances relaxed by OSQP's `eps_*_inacc`. In RTI
+# the next tick starts from this iterate anyway; treating it as a failure stopped the car when a
+# new vision output moved the reference far (the QP's first iterations after a jump).
+_OSQP_SOLVED_INACCURATE = 2
+# OSQP_SIGINT: OSQP installs its own SIGINT handler for the length of a solve and swallows a Ctrl-C
+# (or `kill -INT`) that lands there; the tick is given up and the signal handed back to the process
+_OSQP_SIGINT = 10
 
 
 class MpcSettings(BaseModel):
@@ -82,6 +99,12 @@ class MpcSettings(BaseModel):
     mode: Literal["rti", "converged"] = "rti"
     sqp_max_iter: int = Field(default=10, ge=1, description="linearizations per tick in converged mode")
     sqp_step_tol: float = Field(default=1e-6, gt=0, description="converged when max |step| in (z, u) is below this")
+    sqp_cost_tol: float = Field(
+        default=0.0,
+        ge=0,
+        description="also converged after a full step whose nonlinear J matches the QP's prediction to this "
+        "fraction (the linearization is exact to tolerance along it); 0: the step test only",
+    )
     weight_floor: float = Field(default=0.02, gt=0, le=0.5)
     position_scale: float = Field(default=0.25, gt=0, description="m")
     heading_scale: float = Field(default=0.2, gt=0, description="rad")
@@ -94,11 +117,33 @@ class MpcSettings(BaseModel):
     deadline_s: float | None = Field(default=None, ge=0, description="a tick slower than this falls back")
     failure_limit: int = Field(default=5, ge=1, description="consecutive failures before stop_requested")
     osqp_max_iter: int = Field(default=10000, ge=1)
-    osqp_eps_abs: float = Field(default=1e-5, gt=0)
+    # the QP's variables are steps from the guess: small, so the absolute tolerance governs (scaled units)
+    osqp_eps_abs: float = Field(default=1e-4, gt=0)
     osqp_eps_rel: float = Field(default=1e-5, gt=0)
     osqp_polishing: bool = False
     osqp_check_termination: int = Field(
         default=5, ge=1, description="OSQP checks convergence every this many iterations"
+    )
+    osqp_check_dualgap: bool = Field(
+        default=False,
+        description="OSQP 1.x's duality-gap criterion on top of the residuals: with the L1 slack active (far off "
+        "the path) it held solves at thousands of iterations after both residuals were within tolerance",
+    )
+    qp_scaling: Literal["fixed", "osqp"] = Field(
+        default="fixed",
+        description="fixed: one Ruiz equilibration at set-up, reused every tick (OSQP's scaling off); "
+        "osqp: OSQP re-equilibrates on every update (slower: it redoes it each tick)",
+    )
+    warm_start_dual: bool = Field(default=True, description="RTI: start OSQP from the shifted previous dual too")
+    qp_scaling_iterations: int = Field(
+        default=2,
+        ge=0,
+        le=50,
+        description="Ruiz passes of the fixed scaling (2 already equilibrate this QP; 15 gave the same iterations)",
+    )
+    osqp_rho: float = Field(default=0.1, gt=0, description="OSQP's initial ADMM step")
+    osqp_adaptive_rho_interval: int = Field(
+        default=25, ge=0, description="iterations between rho updates (each refactors); 0: OSQP's time-based rule"
     )
 
 
@@ -254,7 +299,67 @@ class Mpc:
         self._q_u = self._q[st.iu : st.isl].reshape(n_h, 2)
         self._u_trk = self._u[st.r_trk : st.r_slk : 2]
         self._l_trk = self._l[st.r_trk + 1 : st.r_slk : 2]
-        self._ax_n = np.empty((n_h, 2, 2))
+        # the scaled copies OSQP sees (see QpScaling), and the rows whose bounds are infinite
+        self._scaling: QpScaling | None = None
+        self._ax_s = np.empty_like(self._ax)
+        self._px_s = np.empty_like(self._px)
+        self._q_s = np.empty_like(self._q)
+        self._l_s = np.empty_like(self._l)
+        self._u_s = np.empty_like(self._u)
+        self._l_fin = self._l > -_INF
+        self._u_fin = self._u < _INF
+        self._l_s[~self._l_fin] = -_INF
+        self._u_s[~self._u_fin] = _INF
+        # the dual of the shifted plan: every row block moves one step earlier, the last step repeats
+        shift = []
+        for r0, size in ((st.r_dyn, 3), (st.r_inp, 2), (st.r_rate, 2), (st.r_trk, 2), (st.r_slk, 1)):
+            k_next = np.minimum(np.arange(n_h) + 1, n_h - 1)
+            shift.append((r0 + size * k_next[:, None] + np.arange(size)).ravel())
+        self._dual_shift = np.concatenate(shift)
+        self._y_prev: FloatArray | None = None  # the last solution's dual, physical rows
+        # the linearization's gather maps (see _linearize): varying entries of A and the affine term
+        self._trig_arg = np.empty((4, n_h))
+        self._lin_terms = np.empty((8, n_h))
+        self._trig_fac = np.array([s.dt, s.dt, s.dt / self._lr, s.dt / self._lr])[:, None]
+        k_all = np.arange(n_h)
+        # B_k in B_ROWS/B_COLS order: dt cc, -dt v sc, dt sc, dt v cc, dt so / lr, dt v co / lr
+        b_src = np.array([0, 5, 1, 4, 2, 7])[None, :] * n_h + k_all[:, None]
+        b_sign = np.tile([1.0, -1.0, 1.0, 1.0, 1.0, 1.0], n_h)
+        # A_k (k >= 1), entries (0, 2) = -dt v sc and (1, 2) = dt v cc (the diagonal ones are constant)
+        a_src = np.array([5, 4])[None, :] * n_h + k_all[1:, None]
+        a_sign = np.tile([-1.0, 1.0], n_h - 1)
+        a_pos = st.a_pos_a.reshape(n_h - 1, 5)[:, 3:]
+        self._var_src = np.concatenate((b_src.ravel(), a_src.ravel()))
+        self._var_sign = np.concatenate((b_sign, a_sign))
+        self._var_pos = np.concatenate((st.a_pos_b, a_pos.ravel()))
+        # the normals' entries of A in a_pos_n order (k, side, x|y): (-sin, cos) twice per step
+        self._head_arg = np.empty((2, n_h))
+        self._nrm_src = (np.array([0, 1, 0, 1])[None, :] * n_h + k_all[:, None]).ravel()
+        self._nrm_sign = np.tile([-1.0, 1.0, -1.0, 1.0], n_h)
+        self._q2_z = np.zeros(3)  # 2 Q and 2 R of the weights OSQP holds
+        self._q2_u = np.zeros(2)
+        self._e_max = 0.0
+        self._err: tuple[FloatArray, FloatArray] = (np.zeros((n_h, 3)), np.zeros((n_h, 2)))
+        # the bounds as steps from the guess: constant templates minus the guess, into views of l and u
+        self._u_min_t = np.tile(self._u_min, (n_h, 1))
+        self._u_max_t = np.tile(self._u_max, (n_h, 1))
+        self._rate_lo_t = np.tile(self._rate_min * s.dt, (n_h, 1))
+        self._rate_hi_t = np.tile(self._rate_max * s.dt, (n_h, 1))
+        self._rate_lo_t[0] = self._du0_min
+        self._rate_hi_t[0] = self._du0_max
+        self._l_inp = self._l[st.r_inp : st.r_rate].reshape(n_h, 2)
+        self._u_inp = self._u[st.r_inp : st.r_rate].reshape(n_h, 2)
+        self._l_rate = self._l[st.r_rate : st.r_trk].reshape(n_h, 2)
+        self._u_rate = self._u[st.r_rate : st.r_trk].reshape(n_h, 2)
+        self._dub = np.empty((n_h, 2))
+        self._zero3 = np.zeros(3)  # h when none is given (never written)
+        self._x_ws = np.zeros(st.n)
+        self._w_pushed = math.nan  # the w whose weights OSQP holds
+        self._e_inv = np.ones(st.m)
+        self._e_min_inv = 1.0
+        self._qp_iters = 0
+        self._qp_failure = ""
+        self._info: Any = None
 
     # ------------------------------------------------------------------ public
 
@@ -262,6 +367,7 @@ class Mpc:
         """Forget the previous plan and set the last applied command."""
         self._prev_states = None
         self._prev_inputs = None
+        self._y_prev = None
         self._u_last = np.asarray(u_prev, dtype=float).reshape(2).copy()
         self._failures = 0
 
@@ -287,13 +393,14 @@ class Mpc:
                 up = np.asarray(u_prev, dtype=float).reshape(2)
                 if np.all(np.isfinite(up)):
                     self._u_last = up.copy()
-            z0 = np.asarray(state, dtype=float).reshape(3)
+            # copies: the tick keeps them (last_problem) and must not alias the caller's arrays
+            z0 = np.array(state, dtype=float).reshape(3)
             zd = np.asarray(desired, dtype=float)
             if zd.shape != (self.n_h, 3):
                 return self._fallback(t0, f"desired trajectory has shape {zd.shape}, want {(self.n_h, 3)}", None)
-            hv = np.zeros(3) if h is None else np.asarray(h, dtype=float).reshape(3)
+            hv = self._zero3 if h is None else np.array(h, dtype=float).reshape(3)
             wf = float(w)
-            ud_in = None if u_desired is None else np.asarray(u_desired, dtype=float).reshape(self.n_h, 2)
+            ud_in = None if u_desired is None else np.array(u_desired, dtype=float).reshape(self.n_h, 2)
             # a sum is NaN or inf whenever an element is
             finite = (
                 math.isfinite(float(z0.sum()))
@@ -318,22 +425,32 @@ class Mpc:
         v = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) / dt
         ratio = (self._lr / dt) * d[:, 2] / np.maximum(v, 1e-6)
         ud[1:, 0] = v
-        ud[1:, 1] = np.arcsin(np.clip(ratio, -1.0, 1.0))
+        ud[1:, 1] = np.arcsin(np.minimum(np.maximum(ratio, -1.0), 1.0))
         ud[0] = ud[1]
-        np.clip(ud, self._u_min, self._u_max, out=ud)
+        # np.clip costs several times more than these two (Python-level argument handling)
+        np.maximum(ud, self._u_min, out=ud)
+        np.minimum(ud, self._u_max, out=ud)
         return ud
 
     def _setup(self) -> osqp.OSQP:
         s = self.settings
         st = self.structure
+        if s.qp_scaling == "fixed":
+            self._scaling = ruiz_scaling(st, self._px, self._ax, self._q, s.qp_scaling_iterations)
+        else:
+            one = np.ones(st.n)
+            self._scaling = QpScaling(d=one, e=np.ones(st.m), c=1.0, a_fac=np.ones(self._ax.size), p_fac=one, q_fac=one)
+        self._e_inv = 1.0 / self._scaling.e
+        self._e_min_inv = float(self._e_inv.max())
+        self._scale(weights=True)
         solver = osqp.OSQP()
         extra = {"time_limit": s.deadline_s} if s.deadline_s else {}
         solver.setup(
-            st.p_matrix(self._px),
-            self._q,
-            st.a_matrix(self._ax),
-            self._l,
-            self._u,
+            st.p_matrix(self._px_s),
+            self._q_s,
+            st.a_matrix(self._ax_s),
+            self._l_s,
+            self._u_s,
             verbose=False,
             warm_starting=True,
             polishing=s.osqp_polishing,
@@ -341,71 +458,96 @@ class Mpc:
             eps_rel=s.osqp_eps_rel,
             max_iter=s.osqp_max_iter,
             check_termination=s.osqp_check_termination,
+            check_dualgap=s.osqp_check_dualgap,
+            scaling=10 if s.qp_scaling == "osqp" else 0,
+            rho=s.osqp_rho,
+            adaptive_rho_interval=s.osqp_adaptive_rho_interval,
             **extra,
         )
         return solver
 
+    def _scale(self, weights: bool) -> None:
+        """Fill the scaled copies OSQP sees from the physical QP data (P's diagonal only when asked)."""
+        sc = self._scaling
+        assert sc is not None
+        np.multiply(self._ax, sc.a_fac, out=self._ax_s)
+        # the infinite bounds keep the -inf / +inf written at set-up
+        np.multiply(self._l, sc.e, out=self._l_s, where=self._l_fin)
+        np.multiply(self._u, sc.e, out=self._u_s, where=self._u_fin)
+        np.multiply(self._q, sc.q_fac, out=self._q_s)
+        if weights:
+            np.multiply(self._px, sc.p_fac, out=self._px_s)
+
     def _linearize(self, zbar: FloatArray, ubar: FloatArray, hv: FloatArray) -> None:
-        """Fill the dynamics entries of A and the dynamics bounds from the guess (zbar_0 = z_0)."""
+        """Fill the dynamics entries of A and the dynamics bounds about the guess (zbar_0 = z_0).
+
+        The QP's variables are the steps dz, du from the guess: A_k dz_k + B_k du_k - dz_k+1 = -d_k,
+        d_k = f(zbar_k, ubar_k) + h - zbar_k+1 the guess's defect (dz_0 = 0). Few, fused numpy calls
+        (each costs microseconds here, whatever its size): one sine call gives every trigonometric
+        term, one gather every varying entry of A.
+        """
         st = self.structure
-        dt, lr = self.settings.dt, self._lr
-        v = ubar[:, 0]
         om = ubar[:, 1]
-        rho = zbar[:-1, 2]
-        course = rho + om
-        cc, sc = np.cos(course), np.sin(course)
-        so, co = np.sin(om), np.cos(om)
-        dvs = dt * v * sc
-        dvc = dt * v * cc
-        # A_k, k = 1..N-1: entries (0,0),(1,1),(2,2),(0,2),(1,2)
-        a = self._ax
-        n1 = self.n_h - 1
-        av = np.empty((n1, 5))
-        av[:, :3] = 1.0
-        av[:, 3] = -dvs[1:]
-        av[:, 4] = dvc[1:]
-        a[st.a_pos_a] = av.ravel()
-        bv = np.empty((self.n_h, 6))
-        bv[:, 0] = dt * cc
-        bv[:, 1] = -dvs
-        bv[:, 2] = dt * sc
-        bv[:, 3] = dvc
-        bv[:, 4] = dt * so / lr
-        bv[:, 5] = dt * v * co / lr
-        a[st.a_pos_b] = bv.ravel()
-        # c_k = f(zbar, ubar) + h - A zbar - B ubar, in closed form
-        c = np.empty((self.n_h, 3))
-        c[:, 0] = hv[0] + dvs * course
-        c[:, 1] = hv[1] - dvc * course
-        c[:, 2] = hv[2] - bv[:, 5] * om
-        # k = 0: A_0 z_0 moves to the bounds
-        z0 = zbar[0]
-        c[0, 0] += z0[0] - dvs[0] * z0[2]
-        c[0, 1] += z0[1] + dvc[0] * z0[2]
-        c[0, 2] += z0[2]
-        rhs = -c.ravel()
-        self._l[st.r_dyn : st.r_inp] = rhs
-        self._u[st.r_dyn : st.r_inp] = rhs
+        arg = self._trig_arg  # rows: course + pi/2, course, omega, omega + pi/2
+        np.add(zbar[:-1, 2], om, out=arg[1])
+        arg[2] = om
+        arg[0] = arg[1]
+        arg[3] = om
+        arg[0::3] += 0.5 * math.pi
+        m8 = self._lin_terms  # rows: dt cc, dt sc, dt so / lr, dt co / lr, then the same times v
+        np.multiply(np.sin(arg), self._trig_fac, out=m8[:4])
+        np.multiply(m8[:4], ubar[:, 0], out=m8[4:])
+        vals = m8.ravel()[self._var_src]
+        vals *= self._var_sign
+        self._ax[self._var_pos] = vals
+        # -d_k = zbar_k+1 - zbar_k - h - dt (v cc, v sc, v so / lr)
+        rhs = zbar[1:] - zbar[:-1]
+        rhs -= hv
+        rhs -= m8[4:7].T
+        flat = rhs.ravel()
+        self._l[st.r_dyn : st.r_inp] = flat
+        self._u[st.r_dyn : st.r_inp] = flat
+
+    def _bounds(self, zbar: FloatArray, ubar: FloatArray, zd: FloatArray, ud: FloatArray, sin_cos: FloatArray) -> None:
+        """The cost's linear term and the input, rate and tracking bounds, shifted to steps from the guess."""
+        st = self.structure
+        ez = zbar[1:] - zd  # the guess's state error
+        eu = ubar - ud
+        np.multiply(ez, self._q2_z, out=self._q_z)
+        np.multiply(eu, self._q2_u, out=self._q_u)
+        self._err = (ez, eu)
+        np.subtract(self._u_min_t, ubar, out=self._l_inp)
+        np.subtract(self._u_max_t, ubar, out=self._u_inp)
+        # rates: du_min <= (ubar_k + du_k) - (ubar_k-1 + du_k-1); k = 0 against the last applied command
+        dub = self._dub
+        dub[0] = ubar[0]
+        dub[0] -= self._u_last
+        np.subtract(ubar[1:], ubar[:-1], out=dub[1:])
+        np.subtract(self._rate_lo_t, dub, out=self._l_rate)
+        np.subtract(self._rate_hi_t, dub, out=self._u_rate)
+        # tracking: n . (zbar_k + dz_k - p_d,k) within +-(e_max + s_k)
+        npd = sin_cos[0] * ez[:, 0]
+        npd -= sin_cos[1] * ez[:, 1]  # n . (p_d - pbar) with n = (-sin, cos)
+        np.add(npd, self._e_max, out=self._u_trk)
+        np.subtract(npd, self._e_max, out=self._l_trk)
+        # the warm start's slack: the guess's excess over the bound (zero steps leave it there)
+        np.subtract(np.abs(npd), self._e_max, out=self._x_ws[st.isl :])
+        np.maximum(self._x_ws[st.isl :], 0.0, out=self._x_ws[st.isl :])
 
     def _guess(self, z0: FloatArray, ud: FloatArray, hv: FloatArray) -> tuple[FloatArray, FloatArray]:
         """The linearization trajectory (world frame): the shifted previous plan, else a rollout of u_d."""
         if self._prev_states is not None and self._prev_inputs is not None:
             zbar, ubar = self._shifted()
-            zbar[:, 2] += 2.0 * math.pi * round((z0[2] - zbar[0, 2]) / (2.0 * math.pi))
+            turns = round((float(z0[2]) - float(zbar[0, 2])) / (2.0 * math.pi))
+            if turns:
+                zbar[:, 2] += 2.0 * math.pi * turns
             zbar[0] = z0
             return zbar, ubar
         ubar = ud.copy()
-        zbar = np.empty((self.n_h + 1, 3))
-        zbar[0] = z0
-        dt, lr = self.settings.dt, self._lr
-        for k in range(self.n_h):
-            v, om = ubar[k]
-            course = zbar[k, 2] + om
-            zbar[k + 1] = zbar[k] + dt * np.array([v * math.cos(course), v * math.sin(course), v * math.sin(om) / lr])
-            zbar[k + 1] += hv
-        return zbar, ubar
+        return self._rollout(z0, ubar, hv), ubar
 
     def _shifted(self) -> tuple[FloatArray, FloatArray]:
+        """The previous plan one step on; its last input is held for one more step."""
         assert self._prev_states is not None and self._prev_inputs is not None
         zp, up = self._prev_states, self._prev_inputs
         dt, lr = self.settings.dt, self._lr
@@ -414,9 +556,10 @@ class Mpc:
         ubar[-1] = up[-1]
         zbar = np.empty_like(zp)
         zbar[:-1] = zp[1:]
-        v, om = up[-1]
-        course = zp[-1, 2] + om
-        zbar[-1] = zp[-1] + dt * np.array([v * math.cos(course), v * math.sin(course), v * math.sin(om) / lr])
+        v, om = up[-1].tolist()
+        x, y, rho = zp[-1].tolist()
+        course = rho + om
+        zbar[-1] = (x + dt * v * math.cos(course), y + dt * v * math.sin(course), rho + dt * v * math.sin(om) / lr)
         return zbar, ubar
 
     def _solve(
@@ -425,103 +568,74 @@ class Mpc:
         s = self.settings
         st = self.structure
         n_h = self.n_h
+        z0r = float(z0[2])
         zd = zd_world.copy()
-        zd[:, 2] = align_heading(zd[:, 2], float(z0[2]))
+        head = zd[:, 2]
+        if float(head.max() - head.min()) > math.pi and float(np.abs(head[1:] - head[:-1]).max()) > math.pi:
+            zd[:, 2] = align_heading(head, z0r)
+        else:  # already unwrapped (the usual case): shift by 2 pi k only
+            turns = round((z0r - float(head[0])) / (2.0 * math.pi))
+            if turns:
+                head += 2.0 * math.pi * turns
         ud = self._feed_forward(zd) if ud_in is None else ud_in
         zbar, ubar = self._guess(z0, ud, hv)
-        ox, oy = float(z0[0]), float(z0[1])
-        zbar[:, 0] -= ox
-        zbar[:, 1] -= oy
-        zd_rel = zd.copy()
-        zd_rel[:, 0] -= ox
-        zd_rel[:, 1] -= oy
 
-        # cost: P = 2 diag(Q, R, l2), q = -2 Q z_d, -2 R u_d, l1
+        # cost: P = 2 diag(Q, R, l2) (refilled only when w changes), q = 2 Q (zbar - z_d), 2 R (ubar - u_d), l1
         qd = max(w, s.weight_floor) * self._q_unit
         rd = max(1.0 - w, s.weight_floor) * self._r_unit
-        self._px_z[:] = 2.0 * qd
-        self._px_u[:] = 2.0 * rd
-        np.multiply(zd_rel, -2.0 * qd, out=self._q_z)
-        np.multiply(ud, -2.0 * rd, out=self._q_u)
-        # tracking bounds: normal of the desired path at each point
-        nrm = np.empty((n_h, 2))
-        np.sin(zd[:, 2], out=nrm[:, 0])
-        nrm[:, 0] *= -1.0
-        np.cos(zd[:, 2], out=nrm[:, 1])
-        self._ax_n[:] = nrm[:, None, :]
-        self._ax[st.a_pos_n] = self._ax_n.ravel()
+        new_weights = w != self._w_pushed
+        if new_weights:
+            self._px_z[:] = 2.0 * qd
+            self._px_u[:] = 2.0 * rd
+            self._q2_z = 2.0 * qd
+            self._q2_u = 2.0 * rd
+        # tracking bounds: normal n = (-sin, cos) of the desired heading at each point
+        arg = self._head_arg
+        arg[0] = head
+        np.add(head, 0.5 * math.pi, out=arg[1])
+        sin_cos = np.sin(arg)  # rows: sin, cos of the desired heading
+        self._ax[st.a_pos_n] = sin_cos.ravel()[self._nrm_src] * self._nrm_sign
         e_max = s.tracking_bound_min + w * (s.tracking_bound_max - s.tracking_bound_min)
-        npd = nrm[:, 0] * zd_rel[:, 0] + nrm[:, 1] * zd_rel[:, 1]
-        np.add(npd, e_max, out=self._u_trk)
-        np.subtract(npd, e_max, out=self._l_trk)
-        # first-step rate bound against the last applied command
+        self._e_max = e_max
         u_last = self._u_last
-        self._l[st.r_rate : st.r_rate + 2] = u_last + self._du0_min
-        self._u[st.r_rate : st.r_rate + 2] = u_last + self._du0_max
-        self._problem_args = (z0.copy(), zd, ud.copy(), qd, rd, nrm, e_max, hv.copy(), u_last.copy())
+        self._problem_args = (z0, zd, ud, qd, rd, sin_cos, e_max, hv, u_last)
 
-        max_it = 1 if s.mode == "rti" else s.sqp_max_iter
-        if max_it > 1:
-            zbar = self._rollout(zbar[0], ubar, hv)
-            merit = self._merit(zbar, ubar, zd_rel, ud, qd, rd, nrm, e_max)
-        qp_iters = 0
-        x: FloatArray = np.concatenate((zbar[1:].ravel(), ubar.ravel(), np.zeros(n_h)))
-        status = "unsolved"
-        prim_res = math.nan
-        n_sqp = 0
-        for it in range(max_it):
+        x = self._x_ws  # zero steps from the guess; _bounds sets the slack
+        if s.mode == "rti":
             self._linearize(zbar, ubar, hv)
-            if self._solver is None:
-                self._solver = self._setup()
-                ext = self._solver._solver
-            else:
-                ext = self._solver._solver
-                if it == 0:
-                    ext.update_data_vec(q=self._q, l=self._l, u=self._u)
-                    ext.update_data_mat(P_x=self._px, P_i=None, A_x=self._ax, A_i=None)
-                else:
-                    ext.update_data_vec(q=None, l=self._l, u=self._u)
-                    ext.update_data_mat(P_x=None, P_i=None, A_x=self._ax, A_i=None)
-            ext.warm_start(x, None)
-            ext.solve()
-            info = ext.info
-            n_sqp += 1
-            qp_iters += int(info.iter)
-            status_val = info.status_val
-            sol_x = ext.solution.x
-            x_new = np.array(sol_x)
-            if status_val != _OSQP_SOLVED or not math.isfinite(float(x_new.sum())):
-                status = str(info.status)
-                reason = f"osqp status {status}" if status_val != _OSQP_SOLVED else "non-finite solution"
-                return self._fallback(t0, reason, z0, qp_iters, n_sqp)
-            z_new = x_new[st.iz : st.iu].reshape(n_h, 3)
-            u_new = x_new[st.iu : st.isl].reshape(n_h, 2)
-            if max_it == 1:
-                zbar[1:] = z_new
-                ubar = u_new
-                x = x_new
-                break
-            # converged mode: a damped step on the inputs, accepted when the nonlinear cost (states
-            # from a rollout, so the iterate stays dynamically feasible) does not increase
-            direction = u_new - ubar
-            alpha = 1.0
-            for _ in range(10):
-                u_try = ubar + alpha * direction
-                z_try = self._rollout(zbar[0], u_try, hv)
-                c_try = self._merit(z_try, u_try, zd_rel, ud, qd, rd, nrm, e_max)
-                if c_try <= merit + 1e-12 * abs(merit):
-                    break
-                alpha *= 0.5
-            else:
-                break  # no descent along the QP direction: the guess is already optimal to tolerance
-            step_size = alpha * float(np.abs(direction).max())
-            zbar, ubar, merit = z_try, u_try, c_try
-            e = np.abs(nrm[:, 0] * (zbar[1:, 0] - zd_rel[:, 0]) + nrm[:, 1] * (zbar[1:, 1] - zd_rel[:, 1]))
-            x = np.concatenate((zbar[1:].ravel(), ubar.ravel(), np.maximum(e - e_max, 0.0)))
-            if step_size < s.sqp_step_tol:
-                break
+            self._bounds(zbar, ubar, zd, ud, sin_cos)
+            x_new = self._qp(x, first=True, new_weights=new_weights)
+            if x_new is None:
+                return self._fallback(t0, self._qp_failure, z0, self._qp_iters, 1)
+            qp_iters, n_sqp = self._qp_iters, 1
+            sc = self._scaling
+            assert sc is not None
+            cost = float(self._info.obj_val) / sc.c + self._quadratic_constant()
+            zbar[1:] += x_new[st.iz : st.iu].reshape(n_h, 3)
+            ubar += x_new[st.iu : st.isl].reshape(n_h, 2)
+            slack = x_new[st.isl :]
+        else:
+            nrm = np.stack((-sin_cos[0], sin_cos[1]), axis=1)
+            zbar, ubar, slack, qp_iters, n_sqp, failure = self._sqp(
+                x, zbar, ubar, hv, zd, ud, qd, rd, nrm, e_max, new_weights, sin_cos
+            )
+            if failure is not None:
+                return self._fallback(t0, failure, z0, qp_iters, n_sqp)
+            dz = zbar[1:] - zd
+            du = ubar - ud
+            cost = float(
+                (dz * dz * qd).sum()
+                + (du * du * rd).sum()
+                + s.slack_l1 * slack.sum()
+                + s.slack_l2 * (slack * slack).sum()
+            )
+        info = self._info
+        self._w_pushed = w
         status = str(info.status)
-        prim_res = float(info.prim_res)
+        sc = self._scaling
+        assert sc is not None
+        # OSQP's residual is in the scaled rows: |r| <= |E r| / min(E)
+        prim_res = float(info.prim_res) * self._e_min_inv
 
         elapsed = time.perf_counter() - t0
         if s.deadline_s is not None and elapsed > s.deadline_s:
@@ -529,23 +643,18 @@ class Mpc:
                 t0, f"deadline: {elapsed * 1e3:.3f} ms > {s.deadline_s * 1e3:.3f} ms", z0, qp_iters, n_sqp
             )
 
-        slack = x[st.isl :]
-        dz = zbar[1:] - zd_rel
-        du = ubar - ud
-        cost = float(
-            (dz * dz * qd).sum() + (du * du * rd).sum() + s.slack_l1 * slack.sum() + s.slack_l2 * (slack * slack).sum()
-        )
-        zbar[:, 0] += ox
-        zbar[:, 1] += oy
         states = zbar
-        inputs = ubar.copy()
+        inputs = ubar
         # OSQP meets the bounds to its tolerance: project the applied input exactly onto them
-        u0 = np.minimum(np.maximum(inputs[0], u_last + self._du0_min), u_last + self._du0_max)
-        u0 = np.minimum(np.maximum(u0, self._u_min), self._u_max)
-        inputs[0] = u0
+        v0, o0 = inputs[0].tolist()
+        ul_v, ul_o = u_last.tolist()
+        lo, hi = self._du0_min, self._du0_max
+        v0 = min(max(v0, ul_v + lo[0], self._u_min[0]), ul_v + hi[0], self._u_max[0])
+        o0 = min(max(o0, ul_o + lo[1], self._u_min[1]), ul_o + hi[1], self._u_max[1])
+        inputs[0] = (v0, o0)
         self._prev_states = states
         self._prev_inputs = inputs
-        self._u_last = u0.copy()
+        self._u_last = np.array((v0, o0))
         self._failures = 0
         stats = MpcStats(
             solve_time_s=time.perf_counter() - t0,
@@ -560,29 +669,147 @@ class Mpc:
             consecutive_failures=0,
             stop_requested=False,
         )
-        slip = float(u0[1])
         return MpcResult(
-            speed=float(u0[0]),
-            slip=slip,
-            steer=math.atan(self._steer_ratio * math.tan(slip)),
+            speed=v0,
+            slip=o0,
+            steer=math.atan(self._steer_ratio * math.tan(o0)),
             states=states,
             inputs=inputs,
             stats=stats,
         )
 
+    def _qp(self, x: FloatArray, first: bool, new_weights: bool) -> FloatArray | None:
+        """Push the filled QP to OSQP, solve it from x (and the shifted dual), return its solution.
+
+        None on failure (the reason in self._qp_failure). Iterations in self._qp_iters, info in self._info.
+        """
+        s = self.settings
+        if self._solver is None:
+            self._solver = self._setup()
+        else:
+            # q moves with the guess in every QP (steps from it); P only with w
+            push_p = first and new_weights
+            self._scale(weights=push_p)
+            ext = self._solver._solver
+            ext.update_data_vec(q=self._q_s, l=self._l_s, u=self._u_s)
+            ext.update_data_mat(P_x=self._px_s if push_p else None, P_i=None, A_x=self._ax_s, A_i=None)
+        ext = self._solver._solver
+        sc = self._scaling
+        assert sc is not None
+        if first and s.warm_start_dual and self._y_prev is not None:
+            ext.warm_start(x / sc.d, self._y_prev[self._dual_shift] * self._e_inv)
+        else:
+            ext.warm_start(x / sc.d, None)
+        ext.solve()
+        info = ext.info
+        self._info = info
+        self._qp_iters = int(info.iter)
+        sol = ext.solution
+        x_new: FloatArray = sol.x * sc.d
+        if info.status_val == _OSQP_SIGINT:
+            signal.raise_signal(signal.SIGINT)
+        if info.status_val not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE):
+            self._qp_failure = f"osqp status {info.status}"
+            return None
+        if not math.isfinite(float(x_new.sum())):
+            self._qp_failure = "non-finite solution"
+            return None
+        if s.warm_start_dual:
+            self._y_prev = sol.y * sc.e
+        return x_new
+
+    def _sqp(
+        self,
+        x: FloatArray,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        hv: FloatArray,
+        zd: FloatArray,
+        ud: FloatArray,
+        qd: FloatArray,
+        rd: FloatArray,
+        nrm: FloatArray,
+        e_max: float,
+        new_weights: bool,
+        sin_cos: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, FloatArray, int, int, str | None]:
+        """Converged mode: damped SQP on the inputs from a rollout of the guess.
+
+        Each QP gives a step on the inputs; it is halved until the nonlinear cost (states from a
+        rollout, so the iterate stays dynamically feasible) does not increase.
+        Returns (states, inputs, slack, QP iterations, QPs, failure reason or None).
+        """
+        s = self.settings
+        st = self.structure
+        n_h = self.n_h
+        zbar = self._rollout(zbar[0], ubar, hv)
+        merit = self._merit(zbar, ubar, zd, ud, qd, rd, nrm, e_max)
+        qp_iters = 0
+        n_sqp = 0
+        slack = np.zeros(n_h)
+        for it in range(s.sqp_max_iter):
+            self._linearize(zbar, ubar, hv)
+            self._bounds(zbar, ubar, zd, ud, sin_cos)
+            x_new = self._qp(x, first=it == 0, new_weights=new_weights)
+            n_sqp += 1
+            qp_iters += self._qp_iters
+            if x_new is None:
+                return zbar, ubar, slack, qp_iters, n_sqp, self._qp_failure
+            direction = x_new[st.iu : st.isl].reshape(n_h, 2)
+            sc = self._scaling
+            assert sc is not None
+            j_model = float(self._info.obj_val) / sc.c + self._quadratic_constant()  # the QP's J of its step
+            alpha = 1.0
+            for _ in range(10):
+                u_try = ubar + alpha * direction
+                z_try = self._rollout(zbar[0], u_try, hv)
+                c_try = self._merit(z_try, u_try, zd, ud, qd, rd, nrm, e_max)
+                if c_try <= merit + 1e-12 * abs(merit):
+                    break
+                alpha *= 0.5
+            else:
+                break  # no descent along the QP direction: the guess is already optimal to tolerance
+            step_size = alpha * float(np.abs(direction).max())
+            zbar, ubar, merit = z_try, u_try, c_try
+            e = np.abs(nrm[:, 0] * (zbar[1:, 0] - zd[:, 0]) + nrm[:, 1] * (zbar[1:, 1] - zd[:, 1]))
+            slack = np.maximum(e - e_max, 0.0)
+            # the full step landed where the QP predicted: the linearization is exact to tolerance there
+            if step_size < s.sqp_step_tol or (alpha == 1.0 and abs(merit - j_model) <= s.sqp_cost_tol * merit):
+                break
+        return zbar, ubar, slack, qp_iters, n_sqp, None
+
+    def _quadratic_constant(self) -> float:
+        """What the QP's objective leaves out: sum Q ez^2 + R eu^2 of the guess (= q' e / 2)."""
+        st = self.structure
+        ez, eu = self._err
+        return 0.5 * (
+            float(np.dot(self._q[st.iz : st.iu], ez.ravel())) + float(np.dot(self._q[st.iu : st.isl], eu.ravel()))
+        )
+
     def _rollout(self, z0: FloatArray, u: FloatArray, hv: FloatArray) -> FloatArray:
-        """z_0 .. z_N of the nominal model plus h (a scalar loop: used in converged mode only)."""
-        dt, lr = self.settings.dt, self._lr
-        hx, hy, hr = (float(c) for c in hv)
-        out = np.empty((u.shape[0] + 1, 3))
-        x, y, rho = (float(c) for c in z0)
-        out[0] = x, y, rho
-        for k, (v, om) in enumerate(u.tolist()):
-            course = rho + om
-            x += dt * v * math.cos(course) + hx
-            y += dt * v * math.sin(course) + hy
-            rho += dt * v * math.sin(om) / lr + hr
-            out[k + 1] = x, y, rho
+        """z_0 .. z_N of the nominal model plus h under inputs u [N, 2].
+
+        Vectorized: the heading rate does not depend on the state, so the headings are a cumulative
+        sum, and then so are the positions (the same explicit Euler steps as vehicle.model.step).
+        """
+        dt = self.settings.dt
+        n = u.shape[0]
+        out = np.empty((n + 1, 3))
+        out[0] = z0
+        v = u[:, 0]
+        om = u[:, 1]
+        # rows: dt v sin(om) / lr + h_rho, then dt v cos(course) + h_x, dt v sin(course) + h_y
+        np.cumsum(v * np.sin(om) * (dt / self._lr) + hv[2], out=out[1:, 2])
+        out[1:, 2] += z0[2]
+        ang = np.empty((2, n))
+        np.add(out[:-1, 2], om, out=ang[0])
+        np.add(ang[0], 0.5 * math.pi, out=ang[1])
+        sc = np.sin(ang)  # sin, cos of the course
+        sc *= dt * v
+        np.cumsum(sc[1] + hv[0], out=out[1:, 0])
+        np.cumsum(sc[0] + hv[1], out=out[1:, 1])
+        out[1:, 0] += z0[0]
+        out[1:, 1] += z0[1]
         return out
 
     def _merit(
@@ -609,19 +836,21 @@ class Mpc:
         """The nonlinear problem of the last tick that reached the solver (None before one did)."""
         if self._problem_args is None:
             return None
-        z0, zd, ud, qd, rd, nrm, e_max, hv, u_prev = self._problem_args
+        z0, zd, ud, qd, rd, sin_cos, e_max, hv, u_prev = self._problem_args
         s = self.settings
+        # the tick's arrays are its own (fresh each tick, never written after it): no copies, except
+        # the shared zero h
         return ProblemData(
             z0=z0,
             z_desired=zd,
             u_desired=ud,
             q_diag=qd,
             r_diag=rd,
-            normals=nrm,
+            normals=np.stack((-sin_cos[0], sin_cos[1]), axis=1),
             e_max=e_max,
             slack_l1=s.slack_l1,
             slack_l2=s.slack_l2,
-            h=hv,
+            h=hv.copy() if hv is self._zero3 else hv,
             u_prev=u_prev,
             u_min=self._u_min.copy(),
             u_max=self._u_max.copy(),
@@ -651,6 +880,7 @@ class Mpc:
         inputs[0] = u0
         self._prev_states = states
         self._prev_inputs = inputs
+        self._y_prev = None
         self._u_last = u0.copy()
         stop = self._failures >= self.settings.failure_limit
         stats = MpcStats(

@@ -1,15 +1,15 @@
 """The fixed sparse structure of the MPC's QP and the index maps used to refill it in place.
 
-Decision vector x (n = 6N):
-    z_1 .. z_N   (3N)  predicted states (x, y, rho), positions relative to the current vehicle position
-    u_0 .. u_N-1 (2N)  inputs (v, omega)
-    s_1 .. s_N   (N)   slack of the soft cross-track bound, m
+Decision vector x (n = 6N), steps from the linearization guess (zbar, ubar):
+    dz_1 .. dz_N   (3N)  state steps (x, y, rho)
+    du_0 .. du_N-1 (2N)  input steps (v, omega)
+    s_1 .. s_N     (N)   slack of the soft cross-track bound, m (not a step)
 
-Constraint rows (m = 10N), l <= A x <= u:
-    dynamics   3N  A_k z_k - z_k+1 + B_k u_k = -c_k           (k = 0 has z_0 fixed: moved to the bounds)
-    inputs     2N  u_min <= u_k <= u_max
-    rates      2N  du_min <= u_k - u_k-1 <= du_max             (k = 0: u_0 against the last applied command)
-    tracking   2N  n_k . p_k - s_k <= e_max + n_k . p_d,k  and  n_k . p_k + s_k >= -e_max + n_k . p_d,k
+Constraint rows (m = 10N), l <= A x <= u (the bounds hold the guess's part):
+    dynamics   3N  A_k dz_k - dz_k+1 + B_k du_k = -d_k, d_k the guess's defect (dz_0 = 0)
+    inputs     2N  u_min <= ubar_k + du_k <= u_max
+    rates      2N  du_min <= (ubar_k + du_k) - (ubar_k-1 + du_k-1) <= du_max   (k = 0: against the last command)
+    tracking   2N  n_k . (pbar_k + dp_k - p_d,k) -/+ s_k within -/+ e_max (one row per side)
     slack      N   s_k >= 0
 
 P is diagonal (so upper-triangular). The sparsity of A never changes: every entry that may vary
@@ -155,3 +155,46 @@ def build_structure(horizon: int) -> QpStructure:
         a_pos_b=pos("b"),
         a_pos_n=pos("normal"),
     )
+
+
+@dataclass(frozen=True)
+class QpScaling:
+    """A fixed diagonal scaling of the QP: x = D x~, rows scaled by E, cost by c (OSQP's convention).
+
+    The scaled QP is  min 1/2 x~' (c D P D) x~ + (c D q)' x~  s.t.  E l <= E A D x~ <= E u.
+    OSQP's own scaling re-runs its Ruiz equilibration on every matrix update (about half of a tick's
+    time at N = 30); the linearization moves the entries little from tick to tick, so one
+    equilibration at set-up serves every later tick.
+    """
+
+    d: FloatArray  # [n] variable scaling
+    e: FloatArray  # [m] constraint row scaling
+    c: float  # cost scaling
+    a_fac: FloatArray  # [nnz(A)] E_i D_j of each stored entry of A, in CSC data order
+    p_fac: FloatArray  # [n] c D_j^2, the factor of P's diagonal
+    q_fac: FloatArray  # [n] c D_j
+
+
+def ruiz_scaling(st: QpStructure, p_diag: FloatArray, a_data: FloatArray, q: FloatArray, iters: int = 15) -> QpScaling:
+    """Ruiz equilibration of the KKT matrix [[P, A'], [A, 0]] (inf-norms), as OSQP does it, then
+    the cost scaling 1 / max(mean column norm of P, |q|_inf). Run once at set-up (vectorized)."""
+    n, m = st.n, st.m
+    cols = np.repeat(np.arange(n), np.diff(st.a_indptr))
+    rows = st.a_indices
+    abs_a = np.abs(a_data)
+    abs_p = np.abs(p_diag)
+    d = np.ones(n)
+    e = np.ones(m)
+    for _ in range(iters):
+        a_s = abs_a * e[rows] * d[cols]
+        col_a = np.zeros(n)
+        np.maximum.at(col_a, cols, a_s)
+        row_a = np.zeros(m)
+        np.maximum.at(row_a, rows, a_s)
+        col = np.maximum(col_a, abs_p * d * d)
+        d /= np.sqrt(np.clip(col, 1e-4, 1e4))
+        e /= np.sqrt(np.clip(row_a, 1e-4, 1e4))
+    p_s = abs_p * d * d
+    q_s = np.abs(q) * d
+    c = 1.0 / float(np.clip(max(float(p_s.mean()), float(q_s.max())), 1e-4, 1e4))
+    return QpScaling(d=d, e=e, c=c, a_fac=e[rows] * d[cols], p_fac=c * d * d, q_fac=c * d)

@@ -1,4 +1,4 @@
-"""`lvd log info FILE` and `lvd log recover FILE -o OUT`.
+"""`lvd log info FILE`, `lvd log recover FILE -o OUT` and `lvd log export FILE --format csv`.
 
 The `lvd` CLI (bridge/cli.py) wires these in with
 
@@ -14,10 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
+from replay.csv_export import export_csv
 from replay.log_format import LogFormatError
 from replay.log_tools import format_info, log_info, recover_log
 from replay.log_writer import COMPRESSION_TYPES
@@ -39,6 +42,14 @@ def add_log_commands(subparsers: Any) -> argparse.ArgumentParser:
     recover.add_argument("--compression", choices=sorted(COMPRESSION_TYPES), default="zstd")
     recover.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
     recover.set_defaults(log_handler=_recover)
+
+    export = sub.add_parser("export", help="numeric channels to one CSV file per channel (pandas, spreadsheets)")
+    export.add_argument("file", help="a part-NNNN.mcap file or a run directory")
+    export.add_argument("--format", choices=["csv"], default="csv", help="output format (csv)")
+    export.add_argument("--out", default=None, help="output directory (default: <file stem>-csv next to the log)")
+    export.add_argument("--topics", nargs="+", default=None, help="exactly these channels (default: numeric ones)")
+    export.add_argument("--quiet", action="store_true", help="no progress output")
+    export.set_defaults(log_handler=_export)
     return parser
 
 
@@ -70,6 +81,25 @@ def _recover(args: argparse.Namespace) -> int:
         f"{report.output}; {report.bytes_lost} byte(s) lost"
         + (f", {report.bad_chunks} bad chunk(s) skipped" if report.bad_chunks else "")
     )
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    source = Path(args.file)
+    out = Path(args.out) if args.out else source.with_name(source.stem + "-csv")
+
+    def progress(messages: int, log_time_s: float) -> None:
+        if not args.quiet:
+            at = "done" if math.isnan(log_time_s) else f"log time {log_time_s:.3f} s"
+            print(f"lvd log export: {messages} message(s) read, {at}", file=sys.stderr, flush=True)
+
+    report = export_csv(source, out, topics=args.topics, progress=progress)
+    for line in report.damage:
+        print(f"lvd log export: warning: {line}", file=sys.stderr)
+    for topic, path in sorted(report.files.items()):
+        print(f"{path}  {report.rows[topic]} rows  ({topic})")
+    if not report.files:
+        print(f"lvd log export: nothing to export from {source} (no numeric channel with messages)", file=sys.stderr)
     return 0
 
 

@@ -41,3 +41,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "vcan" in item.keywords:
             item.add_marker(skip)
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--update-refs",
+        action="store_true",
+        default=False,
+        help="regenerate the reference data (the golden demo log) instead of checking against it",
+    )

@@ -28,9 +28,7 @@ async def test_bench_tracks_the_manoeuvre(params: VehicleParams) -> None:
     assert steer_err < 0.1 * params.max_steer + params.max_steer_rate * (params.steer_time_constant + 0.03)
     peak_cmd = max(abs(s.steer_cmd) for s in active)
     assert peak_cmd > 0.15 * params.max_steer  # the manoeuvre really steered
-    assert max(abs(s.speed_meas - s.speed_cmd) for s in active) < params.max_accel * (
-        params.speed_time_constant + 0.1
-    )
+    assert max(abs(s.speed_meas - s.speed_cmd) for s in active) < params.max_accel * (params.speed_time_constant + 0.1)
     assert max(s.speed_meas for s in active) > 0.05 * params.max_speed
     assert result.samples[-1].speed_meas < 0.05 * params.max_speed  # braked to a stop at the end
     # statuses decoded with advancing counters

@@ -95,9 +95,7 @@ def test_starts_disengaged_at_rest() -> None:
     env = make()
     assert state_of(env) is S.DISENGAGED
     assert dict(env.counters) == dict.fromkeys(COUNTER_NAMES, 0)
-    assert env.step(None) == EnvelopeOutput(
-        enable=False, steer_angle=0.0, speed=0.0, state=S.DISENGAGED, reason=""
-    )
+    assert env.step(None) == EnvelopeOutput(enable=False, steer_angle=0.0, speed=0.0, state=S.DISENGAGED, reason="")
     assert env.counters["ticks"] == 1
 
 
@@ -537,9 +535,7 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
     for op in operations:
         if op[0] == "engage":
             measured_steer, measured_speed = op[1], op[2]
-            allowed = (
-                model is not S.ENGAGED and math.isfinite(measured_steer) and math.isfinite(measured_speed)
-            )
+            allowed = model is not S.ENGAGED and math.isfinite(measured_steer) and math.isfinite(measured_speed)
             assert env.engage(measured_steer, measured_speed) is allowed
             if allowed:
                 model = S.ENGAGED

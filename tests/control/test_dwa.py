@@ -1,4 +1,4 @@
-"""DWA: reaches the goal on a clear path, leaves the path around an obstacle, never collides."""
+"""DWA: reaches the goal on a clear path, goes round obstacles on it, stops only where no detour is free."""
 
 from __future__ import annotations
 
@@ -7,17 +7,19 @@ import math
 import numpy as np
 import pytest
 
-from control.dwa import Dwa, DwaSettings
+from control.dwa import Dwa, DwaSettings, box_obstacle
 from control.mpc import Mpc
 from control.reference import straight
 from vehicle.model import step
 from vehicle.params import MODEL_CAR
 
 
-def _drive(obstacles: list[tuple[float, float, float]], ticks: int = 300) -> tuple[np.ndarray, float, float, bool]:
+def _drive(
+    obstacles: list[tuple[float, float, float]], ticks: int = 300, settings: DwaSettings | None = None
+) -> tuple[np.ndarray, float, float, bool]:
     params = MODEL_CAR
     path = straight(8.0)
-    dwa = Dwa(params)
+    dwa = Dwa(params, settings)
     z = np.zeros(3)
     u = np.zeros(2)
     clearance = math.inf
@@ -53,10 +55,93 @@ def test_avoids_an_obstacle_on_the_path(side: float) -> None:
     assert at_goal and abs(z[0] - 8.0) < 0.2
 
 
-def test_never_collides_with_an_obstacle_dead_ahead() -> None:
-    # dead centre: plain DWA may stop in front of it (a local minimum), but never drives into it
-    _, clearance, _, _ = _drive([(4.0, 0.0, 0.3)], ticks=150)
+def test_plain_dwa_never_collides_with_an_obstacle_dead_ahead() -> None:
+    # dead centre, without the detour: plain DWA may stop in front of it (a local minimum), but never drives into it
+    _, clearance, _, _ = _drive([(4.0, 0.0, 0.3)], ticks=150, settings=DwaSettings(detour=False))
     assert clearance > 0.5 * MODEL_CAR.width
+
+
+def test_goes_round_an_obstacle_dead_ahead() -> None:
+    z, clearance, deviation, at_goal = _drive([(4.0, 0.0, 0.3)])
+    assert clearance > 0.5 * MODEL_CAR.width
+    assert deviation > 0.3 + 0.5 * MODEL_CAR.width  # it went round, not through
+    assert at_goal and abs(z[0] - 8.0) < 0.2
+
+
+def _box_gap(z: np.ndarray, centre: tuple[float, float], length: float, width: float) -> float:
+    """Distance of the vehicle's footprint circle to an axis-aligned box, m (negative: contact)."""
+    dx = max(abs(z[0] - centre[0]) - 0.5 * length, 0.0)
+    dy = max(abs(z[1] - centre[1]) - 0.5 * width, 0.0)
+    return math.hypot(dx, dy) - 0.5 * MODEL_CAR.width
+
+
+def test_closed_loop_with_the_mpc_goes_round_a_dead_centre_box_and_back() -> None:
+    # DWA -> desired trajectory -> MPC -> kinematic model, a 0.4 m box dead centre on a straight path
+    params = MODEL_CAR
+    path = straight(12.0)
+    centre, size = (4.0, 0.0), 0.4
+    obstacles = box_obstacle(centre, size, size)
+    dwa = Dwa(params)
+    mpc = Mpc(params)
+    mpc.reset((0.0, 0.0))
+    z = np.zeros(3)
+    u = np.zeros(2)
+    gap = math.inf
+    deviation = 0.0
+    slowest = math.inf
+    for k in range(300):
+        plan = dwa.plan(z, u, path, obstacles)
+        r = mpc.step(z, plan.desired, w=0.5)
+        assert not r.fallback
+        u = np.array([r.speed, r.slip])
+        z = step(z, u, 0.1, params.cg_to_rear)
+        gap = min(gap, _box_gap(z, centre, size, size))
+        deviation = max(deviation, abs(float(z[1])))
+        if k >= 10 and z[0] < 8.0:  # after starting, until well past the box
+            slowest = min(slowest, float(u[0]))
+        if plan.at_goal and r.speed < 1e-3:
+            break
+    assert gap > 0.03  # no contact, with a margin
+    assert deviation > 0.5 * size + 0.5 * params.width  # round the box, not through it
+    assert slowest > 0.3  # it never stopped in front of the box
+    assert abs(z[0] - 12.0) < 0.25 and abs(z[1]) < 0.05  # back on the path, at the goal
+
+
+def test_stops_in_front_when_no_detour_is_free() -> None:
+    # a corridor closed by a cross wall: the only right thing is to stop before the wall, without contact
+    params = MODEL_CAR
+    walls = [(x, side * 0.8, 0.15) for x in np.arange(2.5, 6.0, 0.25) for side in (1.0, -1.0)]
+    walls += [(4.0, y, 0.15) for y in np.arange(-0.55, 0.56, 0.275)]
+    z, clearance, deviation, _ = _drive(walls, ticks=120)
+    assert clearance > 0.5 * params.width
+    assert z[0] < 4.0 - 0.15 - 0.5 * params.width
+    assert deviation < 0.1  # it did not try to squeeze round
+
+
+def test_stop_plan_when_no_detour_is_free() -> None:
+    params = MODEL_CAR
+    dwa = Dwa(params)
+    walls = [(x, side * 0.8, 0.15) for x in np.arange(1.5, 5.0, 0.25) for side in (1.0, -1.0)]
+    walls += [(3.0, y, 0.15) for y in np.arange(-0.55, 0.56, 0.275)]
+    z = np.array([2.4, 0.0, 0.0])
+    u = np.zeros(2)
+    for _ in range(30):  # settle in front of the wall
+        r = dwa.plan(z, u, straight(8.0), walls)
+        u = np.array([r.speed, r.slip])
+        z = step(z, u, 0.1, params.cg_to_rear)
+    assert r.speed < 0.05 and not r.at_goal
+
+
+def test_box_obstacle_covers_the_box() -> None:
+    circles = box_obstacle((1.0, -2.0), 1.2, 0.4, heading=0.3)
+    c, s = math.cos(0.3), math.sin(0.3)
+    grid = np.stack(np.meshgrid(np.linspace(-0.6, 0.6, 25), np.linspace(-0.2, 0.2, 9)), axis=-1).reshape(-1, 2)
+    world = np.array([1.0, -2.0]) + grid @ np.array([[c, s], [-s, c]])
+    d = np.hypot(world[:, None, 0] - circles[:, 0], world[:, None, 1] - circles[:, 1]) - circles[:, 2]
+    assert np.all(d.min(axis=1) <= 1e-9)  # every point of the box is inside a circle
+    assert circles[:, 2].max() < 0.2 * 1.2  # and the cover is tight
+    with pytest.raises(ValueError):
+        box_obstacle((0.0, 0.0), 0.0, 1.0)
 
 
 def test_all_samples_colliding_brakes() -> None:

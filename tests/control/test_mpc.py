@@ -274,3 +274,28 @@ def test_converged_mode_matches_ipopt(params: VehicleParams) -> None:
         ratios.append(ratio)
         assert sol.cost == pytest.approx(pd.cost(sol.inputs), rel=1e-6, abs=1e-9)
     assert max(ratios) <= 1.001, ratios
+
+
+@pytest.mark.skipif(CASADI_MISSING is not None, reason=CASADI_MISSING or "")
+def test_converged_mode_with_a_cost_tolerance_stops_early_and_still_matches_ipopt() -> None:
+    # the bench's setting: stop after a full step that lands where the QP predicted (to 1e-3 of J)
+    params = PASSENGER_CAR
+    path = arc(80.0, 3.0)
+    ref = IpoptReference(30, 0.1, params.cg_to_rear)
+    qps = {}
+    for cost_tol in (0.0, 1e-3):
+        mpc = Mpc(params, MpcSettings(mode="converged", sqp_step_tol=1e-6, sqp_cost_tol=cost_tol))
+        mpc.reset((15.0, 0.0))
+        z = np.zeros(3)
+        n_qp = []
+        for _ in range(8):
+            r = mpc.step(z, path.desired_trajectory(z, 15.0, 30, 0.1, cg_to_rear=params.cg_to_rear), w=0.5)
+            assert not r.fallback
+            n_qp.append(r.stats.sqp_iterations)
+            pd = mpc.last_problem
+            assert pd is not None
+            sol = ref.solve(pd)
+            assert pd.cost(r.inputs) / pd.cost(sol.inputs) <= 1.001
+            z = step(z, [r.speed, r.slip], 0.1, params.cg_to_rear)
+        qps[cost_tol] = sum(n_qp[1:])  # after the first tick the guess is the shifted plan
+    assert qps[1e-3] < qps[0.0]

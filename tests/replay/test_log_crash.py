@@ -58,12 +58,18 @@ def recovered_stream(path: Path) -> tuple[list[tuple[str, int, Any]], Any]:
     return got, reader
 
 
+# Lower estimates of what one item adds to a chunk, uncompressed: its JSON or payload plus the
+# derived Foxglove records (pose + tf of an odometry, decoded signals of a CAN frame) and the MCAP
+# record headers. Kept on the low side so that "lost < one chunk" cannot pass by overestimating.
+_ITEM_OVERHEAD = {"camera": 300, "odometry": 350, "can": 150, "status": 450}
+
+
 def item_bytes(j: int) -> int:
-    """About what item j adds to a chunk, uncompressed (payloads plus MCAP record headers)."""
+    """About what item j adds to a chunk, uncompressed (a lower estimate)."""
     kind, message = samples.stream_item(j)
     if kind == "camera":
-        return len(message.data) + 600
-    return 600
+        return len(message.data) + _ITEM_OVERHEAD["camera"]
+    return _ITEM_OVERHEAD.get(kind, 150)
 
 
 class Child:

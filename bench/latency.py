@@ -1,0 +1,198 @@
+"""Benchmark: end-to-end latency of the daemon, camera publish -> the CAN frame that reflects it.
+
+The simulated vehicle (world, camera at 20 Hz, plant, ECUs) and the daemon run in this process and
+talk over real loopback Zenoh and a python-can virtual bus, with the MCAP log on, exactly as
+`lvd demo` does. Peers in the same run (each its own drive of `--minutes` / 2):
+  vision-triggered - the daemon's default: a new vision output pulls the next MPC step forward
+  fixed 50 Hz      - the MPC at a fixed 50 Hz only (the vision output waits for the next tick)
+Measured per drive: camera publish -> first CAN command frame carrying the control step that used
+that frame (p50/p99), the per-stage latencies (frame stamp -> vision out -> MPC out -> CAN), the
+100 Hz CAN tick jitter (p99 of |interval - 10 ms|) and missed ticks, the process CPU %, and RSS
+growth after a warm-up (a soak: the route is driven again from the start whenever it ends).
+Targets (DESIGN.md): e2e p99 <= 15 ms, tick jitter p99 <= 2 ms with no missed ticks, RSS growth
+< 20 MB over a 10-minute soak.
+
+Usage: .venv/bin/python bench/latency.py [--minutes 10] [--policy lvd-nmpc] [--route straight]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import resource
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+from bridge.can_bus import CanSettings
+from bridge.daemon import Daemon
+from bridge.daemon_config import perception_spec
+from bridge.demo import demo_settings
+from bridge.perception_process import PerceptionProcess
+from bridge.periodic import prefer_timely_threads
+from bridge.sim_record import params_for
+from bridge.sim_service import SimService
+from bridge.zenoh_session import ZenohSettings, free_loopback_port
+from control.policy_factory import build_policy
+from vehicle.world import Outcome
+
+WARMUP_S = 20.0  # s before the RSS baseline (allocator, torch and Zenoh pools settle)
+PERIOD = 0.01  # s, the CAN command period
+
+
+@dataclass
+class Row:
+    name: str
+    e2e: np.ndarray  # ms, publish -> CAN
+    stages: dict[str, tuple[float, float]]  # stage -> (p50, p99) ms
+    jitter_p99_ms: float
+    missed: int
+    cpu_pct: float
+    rss_growth_mb: float
+    frames: int
+    steps: int
+
+
+def _pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+async def _drive(name: str, policy: str, route: str, seconds: float, on_vision: bool, out: Path) -> Row:
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    channel = f"lvd-bench-latency-{os.getpid()}-{name}"
+    settings = demo_settings(
+        policy, route, endpoint, channel, out, (f"rates.control_on_vision={str(on_vision).lower()}",)
+    )
+    params = params_for(route)
+    built = build_policy(policy, params, mpc_settings=settings.mpc, dwa_settings=settings.dwa)
+    proc = psutil.Process()
+    rss_base: float | None = None
+    publish_to_can: list[float] = []
+    laps = 0
+    sim = SimService(
+        ZenohSettings(listen=[endpoint]),
+        CanSettings(interface="virtual", channel=channel),
+        route,
+        1_000_001,
+        vehicle=settings.vehicle,
+        params=params,
+        camera_hz=20.0,
+    )
+    spec = perception_spec(settings, params)
+    daemon = Daemon(
+        settings,
+        built.policy,
+        params,
+        weights_hash=built.weights_hash,
+        perception_process=None if spec is None else PerceptionProcess(spec),
+    )
+    # camera publish -> CAN: the daemon records frame stamp -> CAN; the simulator knows the publish time
+    original = daemon._on_can_tick
+
+    def on_tick(request: object, output: object) -> None:
+        pending = daemon._pending
+        original(request, output)  # type: ignore[arg-type]
+        if pending is not None and daemon._pending is None and request is pending.request:
+            published = sim.publish_times.get(pending.frame_stamp)
+            if published is not None:
+                publish_to_can.append(1e3 * (time.time() - published))
+
+    async with sim, daemon:
+        daemon.bridge.sender.on_tick = on_tick  # after start(), which installs the daemon's own
+        t0 = time.monotonic()
+        cpu0 = proc.cpu_times()
+        last_report = t0
+        while (now := time.monotonic()) - t0 < seconds:
+            await asyncio.sleep(0.5)
+            if rss_base is None and now - t0 >= min(WARMUP_S, 0.3 * seconds):
+                rss_base = proc.memory_info().rss
+                publish_to_can.clear()  # latencies after the warm-up only
+            if sim.outcome is not Outcome.RUNNING or sim.s >= sim.road.length - 2.0:
+                sim.plant.state = np.array(sim.road.pose_at(0.0)[:3], dtype=float)  # drive it again (soak)
+                sim.s = 0.0
+                sim.outcome = Outcome.RUNNING
+                laps += 1
+            if now - last_report >= 30.0:
+                last_report = now
+                lat = daemon.latency.summary()
+                print(
+                    f"  {name}: {now - t0:5.0f}/{seconds:.0f} s  e2e p99 {lat.get('e2e_p99', float('nan')):.1f} ms"
+                    f"  RSS {proc.memory_info().rss / 2**20:.0f} MB",
+                    flush=True,
+                )
+        wall = time.monotonic() - t0
+        cpu1 = proc.cpu_times()
+        rss_end = proc.memory_info().rss
+        times = np.array(daemon.bridge.sender.send_times)
+        missed = daemon.bridge.sender.stats.missed
+        frames = sim.counters.camera
+        steps = daemon.counters["control.steps"]
+        stages = {k: (p50, daemon.latency.percentiles(99)[k]) for k, p50 in daemon.latency.percentiles(50).items()}
+    intervals = np.diff(times)
+    jitter = np.abs(intervals - PERIOD) * 1e3 if intervals.size else np.zeros(0)
+    cpu = (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / wall * 100.0
+    return Row(
+        name=name,
+        e2e=np.array(publish_to_can),
+        stages=stages,
+        jitter_p99_ms=_pct(jitter, 99),
+        missed=int(missed),
+        cpu_pct=cpu,
+        rss_growth_mb=(rss_end - (rss_base or rss_end)) / 2**20,
+        frames=frames,
+        steps=steps,
+    )
+
+
+async def _main(args: argparse.Namespace) -> int:
+    prefer_timely_threads()
+    seconds = args.minutes * 60.0
+    with tempfile.TemporaryDirectory(prefix="lvd-latency-") as tmp:
+        rows = []
+        peers = (("vision-triggered", True, seconds), ("fixed 50 Hz", False, min(120.0, 0.5 * seconds)))
+        for name, on_vision, length in peers:
+            print(f"driving {name} for {length:.0f} s ...", flush=True)
+            rows.append(await _drive(name, args.policy, args.route, length, on_vision, Path(tmp)))
+    print()
+    print(f"policy {args.policy}, route {args.route}, camera 20 Hz, logging on, {os.cpu_count()} CPUs")
+    head = f"{'peer':18s} {'e2e p50':>8s} {'e2e p99':>8s} {'vision p99':>10s} {'MPC cpu p99':>11s} "
+    head += f"{'jitter p99':>10s} {'missed':>6s} {'CPU %':>6s} {'RSS +MB':>8s} {'frames':>6s}"
+    print(head)
+    for r in rows:
+        print(
+            f"{r.name:18s} {_pct(r.e2e, 50):8.2f} {_pct(r.e2e, 99):8.2f} "
+            f"{r.stages.get('vision', (0, float('nan')))[1]:10.2f} "
+            f"{r.stages.get('control_compute', (0, float('nan')))[1]:11.2f} "
+            f"{r.jitter_p99_ms:10.3f} {r.missed:6d} {r.cpu_pct:6.0f} {r.rss_growth_mb:8.1f} {r.frames:6d}"
+        )
+    print()
+    print(
+        "stages of the default (ms, p50 / p99): "
+        + ", ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}" for k, v in sorted(rows[0].stages.items()))
+    )
+    print(f"max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    best = rows[0]
+    print(
+        f"e2e_p99_ms={_pct(best.e2e, 99):.2f} tick_jitter_p99_ms={best.jitter_p99_ms:.3f} "
+        f"missed_ticks={best.missed} rss_growth_mb={best.rss_growth_mb:.1f}"
+    )
+    return 0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--minutes", type=float, default=10.0, help="soak of the default peer, min (default 10)")
+    parser.add_argument("--policy", default="lvd-nmpc")
+    parser.add_argument("--route", default="straight")
+    args = parser.parse_args()
+    return asyncio.run(_main(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

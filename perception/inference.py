@@ -1,0 +1,214 @@
+"""The live per-frame perception path used by the daemon, the simulator evaluation and replay.
+
+`LvdPerception.on_frame`: preprocess the frame, encode it once with the CNN, push the features
+and the vehicle state into the augmented memory, run the LSTMs and heads on the cached sequence
+under torch.inference_mode() and return (c, w) with the stage latency. `PilotNetPerception` is
+the end-to-end baseline (one frame -> steering angle).
+
+Threads: torch's intra-op pool is process-wide. The default `num_threads=1` leaves the second of
+the two cores to the MPC and the event loop. At batch 1 a second intra-op thread buys little even
+on an idle machine, and on the shared 2-core machine it made p99 latency explode (hundreds of ms in
+bench/inference.py: the worker thread waits for a core while the other spins). Pass None to leave
+torch's setting alone.
+
+Bad input (wrong image, non-finite state, stamps going backwards) and non-finite network output
+raise PerceptionError (a ValueError) with the reason; each is counted in `errors`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter, deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+
+from perception.frames import preprocess
+from perception.geometry import candidate_set
+from perception.lvd_net import LvdNet, LvdNetConfig
+from perception.memory import AugmentedMemory, check_route
+from perception.pilotnet import PilotNet, pilotnet_preprocess
+from vehicle.params import VehicleParams
+
+FloatArray = NDArray[np.float64]
+DEFAULT_THREADS = 1
+
+
+class PerceptionError(ValueError):
+    """A frame that could not be turned into a valid output (the reason is in the message)."""
+
+
+class NonFiniteOutputError(PerceptionError):
+    """The network produced NaN or inf."""
+
+
+@dataclass(frozen=True)
+class VisionOutput:
+    c: float  # road curvature, 1/m
+    w: float  # normalised traversable width / speed fraction, [0, 1]
+    stamp: float  # the frame's stamp, s
+    latency_s: float  # on_frame's own time, s
+    features_cached: bool  # the earlier frames' features came from the memory (not re-encoded)
+    ready: bool = True  # the memory held tau_i frames (False: padded by repeating the oldest)
+
+
+@dataclass(frozen=True)
+class CandidateScores:
+    candidates: FloatArray  # [M, 2] (c, w)
+    q: FloatArray  # [M] Q values
+    best: int  # index of the highest Q
+
+
+def set_threads(num_threads: int | None) -> None:
+    if num_threads is not None:
+        if num_threads < 1:
+            raise ValueError(f"num_threads must be >= 1, got {num_threads}")
+        torch.set_num_threads(num_threads)
+
+
+def _state(state: Sequence[float] | ArrayLike) -> FloatArray:
+    st = np.asarray(state, dtype=float).reshape(-1)
+    if st.shape[0] != 5 or not np.all(np.isfinite(st)):
+        raise PerceptionError(f"state must be 5 finite values (x, y, heading, speed, steer), got {st.tolist()}")
+    return st
+
+
+class LvdPerception:
+    """LVD network + augmented memory, one call per camera frame."""
+
+    def __init__(
+        self,
+        net: LvdNet,
+        config: LvdNetConfig | None,
+        params: VehicleParams,
+        device: str | torch.device = "cpu",
+        *,
+        num_threads: int | None = DEFAULT_THREADS,
+        reencode: bool = False,
+        max_gap_s: float | None = 1.0,
+    ) -> None:
+        """`reencode=True` is the benchmark peer: keep the preprocessed frames and run the CNN on all
+        tau_i of them every frame instead of caching features. `config` None: the network's own;
+        `params` (max_speed) set the reference window. `max_gap_s` (s, None = never): a
+        longer gap between frames empties the memory first (a camera dropout leaves a stale history)."""
+        self.config = config or net.config
+        if self.config != net.config:
+            raise ValueError("the config does not match the network's own config")
+        set_threads(num_threads)
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
+        self.params = params
+        self.reencode = reencode
+        self.memory = AugmentedMemory(self.config, params.max_speed, max_gap_s)
+        self._frames: deque[torch.Tensor] = deque(maxlen=self.config.tau_i)
+        self._last_inputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._last: VisionOutput | None = None
+        self.errors: Counter[str] = Counter()
+        self.frames = 0
+
+    def reset(self) -> None:
+        """Forget the history (new episode, route change)."""
+        self.memory.clear()
+        self._frames.clear()
+        self._last_inputs = None
+        self._last = None
+
+    def _fail(self, kind: str, message: str, cls: type[PerceptionError] = PerceptionError) -> PerceptionError:
+        self.errors[kind] += 1
+        return cls(message)
+
+    def on_frame(
+        self,
+        image_rgb: NDArray[np.uint8],
+        stamp: float,
+        state: Sequence[float] | ArrayLike,
+        route_xy_world: ArrayLike,
+    ) -> VisionOutput:
+        """(c, w) for this frame; `state` = (x, y, heading, speed, steer) world frame at `stamp`,
+        `route_xy_world` = the reference route [K, 2]."""
+        t0 = time.perf_counter()
+        try:
+            st = _state(state)
+            x = torch.from_numpy(preprocess(image_rgb, self.config.image_width, self.config.image_height))
+        except ValueError as exc:
+            raise self._fail("bad_input", str(exc)) from exc
+        last = self.memory.last_stamp
+        if not math.isfinite(stamp) or (last is not None and stamp <= last):
+            raise self._fail("bad_stamp", f"frame stamp {stamp} is not after the previous frame's {last}")
+        try:
+            check_route(route_xy_world)  # before the frame enters the memory (cached: no cost per frame)
+        except ValueError as exc:
+            raise self._fail("bad_route", str(exc)) from exc
+        x = x.to(self.device).unsqueeze(0)
+        with torch.inference_mode():
+            # Cached per frame: the CNN features' share of the first latent layer (LvdNet.frame_projection).
+            feat = self.net.frame_projection(self.net.encode_frames(x))[0]
+            self.memory.push(stamp, feat, st)
+            self._frames.append(x[0])
+            feats, states, ref = self.memory.inputs(route_xy_world, st[:3])
+            if self.reencode:
+                frames = list(self._frames)
+                frames = [frames[0]] * (self.config.tau_i - len(frames)) + frames
+                feats = self.net.frame_projection(self.net.encode_frames(torch.stack(frames))).unsqueeze(0)
+            states, ref = states.to(self.device), ref.to(self.device)
+            out = self.net.forward_projected(feats, states, ref)[0].cpu()
+        c, w = float(out[0]), float(out[1])
+        self.frames += 1
+        if not (math.isfinite(c) and math.isfinite(w)):
+            raise self._fail(
+                "non_finite", f"non-finite network output c={c}, w={w} at stamp {stamp}", NonFiniteOutputError
+            )
+        self._last_inputs = (feats, states, ref)
+        result = VisionOutput(c, w, float(stamp), time.perf_counter() - t0, not self.reencode, self.memory.ready)
+        self._last = result
+        return result
+
+    def candidates(self, c: float | None = None, w: float | None = None) -> CandidateScores:
+        """Q values of the candidate (c, w) set around (c, w) (default: the last output), on the last
+        frame's inputs: the candidate-path plot and the Q-learning policy's choice."""
+        if self._last_inputs is None or self._last is None:
+            raise PerceptionError("no frame processed yet")
+        cfg = self.config
+        c0 = self._last.c if c is None else c
+        w0 = self._last.w if w is None else w
+        cands = candidate_set(c0, w0, cfg.cand_n_c, cfg.cand_n_w, cfg.cand_dc, cfg.cand_dw, cfg.c_scale)
+        with torch.inference_mode():
+            latent = self.net.latent_projected(*self._last_inputs)
+            cand_t = torch.from_numpy(cands.astype(np.float32)).unsqueeze(0).to(self.device)
+            q = self.net.q_values(latent, cand_t)[0].cpu().numpy().astype(float)
+        return CandidateScores(cands, q, int(np.argmax(q)))
+
+
+class PilotNetPerception:
+    """PilotNet on one frame -> front-wheel steering angle (rad)."""
+
+    def __init__(
+        self, net: PilotNet, device: str | torch.device = "cpu", *, num_threads: int | None = DEFAULT_THREADS
+    ) -> None:
+        set_threads(num_threads)
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
+        self.errors: Counter[str] = Counter()
+        self.last_latency_s = 0.0
+
+    def on_frame(self, image_rgb: NDArray[np.uint8], stamp: float) -> float:
+        t0 = time.perf_counter()
+        if not math.isfinite(stamp):
+            self.errors["bad_stamp"] += 1
+            raise PerceptionError(f"non-finite stamp {stamp}")
+        try:
+            x = torch.from_numpy(pilotnet_preprocess(image_rgb, self.net.config.yuv))
+        except ValueError as exc:
+            self.errors["bad_input"] += 1
+            raise PerceptionError(str(exc)) from exc
+        with torch.inference_mode():
+            steer = float(self.net(x.unsqueeze(0).to(self.device))[0])
+        if not math.isfinite(steer):
+            self.errors["non_finite"] += 1
+            raise NonFiniteOutputError(f"non-finite PilotNet output at stamp {stamp}")
+        self.last_latency_s = time.perf_counter() - t0
+        return steer

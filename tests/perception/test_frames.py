@@ -1,0 +1,79 @@
+"""Frame decoding and preprocessing."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from perception.frames import CROP_TOP, INPUT_HEIGHT, INPUT_WIDTH, decode_jpeg, preprocess, preprocess_batch
+
+
+def _image(seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (360, 640, 3), dtype=np.uint8)
+
+
+def test_preprocess_shape_range_and_dtype() -> None:
+    out = preprocess(_image())
+    assert out.shape == (3, INPUT_HEIGHT, INPUT_WIDTH) and out.dtype == np.float32
+    assert out.min() >= -1.0 and out.max() <= 1.0
+
+
+def test_preprocess_is_a_crop_then_an_area_resize_of_rgb() -> None:
+    img = np.zeros((360, 640, 3), dtype=np.uint8)
+    img[..., 0] = 255  # red: the first channel stays first
+    top = round(CROP_TOP * 360)
+    img[:top] = (0, 0, 255)  # sky cut away entirely
+    out = preprocess(img)
+    assert np.allclose(out[0], 1.0) and np.allclose(out[1:], -1.0)
+
+
+def test_preprocess_matches_a_hand_computation() -> None:
+    img = _image(1)
+    top = round(CROP_TOP * 360)
+    ref = cv2.resize(img[top:], (INPUT_WIDTH, INPUT_HEIGHT), interpolation=cv2.INTER_AREA).astype(np.float32)
+    assert np.allclose(preprocess(img), ref.transpose(2, 0, 1) / 127.5 - 1.0, atol=1e-6)
+
+
+def test_preprocess_batch_equals_single() -> None:
+    imgs = [_image(2), _image(3)]
+    batch = preprocess_batch(imgs)
+    assert batch.shape == (2, 3, INPUT_HEIGHT, INPUT_WIDTH)
+    assert np.array_equal(batch[1], preprocess(imgs[1]))
+    assert np.array_equal(preprocess_batch(np.stack(imgs)), batch)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [np.zeros((360, 640), np.uint8), np.zeros((360, 640, 4), np.uint8), np.zeros((360, 640, 3), np.float32), [1, 2]],
+)
+def test_preprocess_rejects_bad_images(bad: object) -> None:
+    with pytest.raises(ValueError):
+        preprocess(bad)  # type: ignore[arg-type]
+
+
+def test_decode_jpeg_round_trip_and_colour_order() -> None:
+    img = np.zeros((90, 160, 3), dtype=np.uint8)
+    img[..., 0] = 200  # red in RGB
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    out = decode_jpeg(buf.tobytes())
+    assert out.shape == img.shape and out.dtype == np.uint8
+    assert np.abs(out.astype(int) - img.astype(int)).max() <= 4
+
+
+def test_decode_jpeg_reduced_size() -> None:
+    img = np.full((360, 640, 3), 128, dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    half = decode_jpeg(buf.tobytes(), reduce=2)
+    assert half.shape == (180, 320, 3)
+    assert preprocess(half).shape == (3, INPUT_HEIGHT, INPUT_WIDTH)
+    with pytest.raises(ValueError):
+        decode_jpeg(buf.tobytes(), reduce=3)
+
+
+@pytest.mark.parametrize("garbage", [b"", b"not a jpeg at all", b"\xff\xd8\xff" + b"\x00" * 20])
+def test_decode_jpeg_garbage_raises_value_error(garbage: bytes) -> None:
+    with pytest.raises(ValueError):
+        decode_jpeg(garbage)

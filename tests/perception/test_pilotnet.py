@@ -1,0 +1,47 @@
+"""PilotNet: preprocessing and shapes."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+
+from perception.pilotnet import PILOTNET_HEIGHT, PILOTNET_WIDTH, PilotNet, PilotNetConfig, pilotnet_preprocess
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    """One intra-op thread: on the shared 2-core machine a second one mostly waits for a core."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_preprocess_shape_and_yuv() -> None:
+    img = np.zeros((360, 640, 3), dtype=np.uint8)
+    img[..., 1] = 255  # green
+    x = pilotnet_preprocess(img)
+    assert x.shape == (3, PILOTNET_HEIGHT, PILOTNET_WIDTH) and x.dtype == np.float32
+    # YUV of pure green: Y = 0.587 * 255 ~ 150.
+    assert x[0].mean() == pytest.approx(150, abs=2)
+    rgb = pilotnet_preprocess(img, yuv=False)
+    assert np.all(rgb[1] == 255) and np.all(rgb[0] == 0)
+
+
+def test_forward_shape_and_steer_range() -> None:
+    torch.manual_seed(0)
+    net = PilotNet(PilotNetConfig(steer_scale=0.4)).eval()
+    x = torch.rand(3, 3, PILOTNET_HEIGHT, PILOTNET_WIDTH) * 255
+    with torch.no_grad():
+        out = net(x)
+    assert out.shape == (3,) and torch.all(out.abs() <= 0.4)
+    with pytest.raises(ValueError):
+        net(torch.rand(1, 3, 64, 64))
+
+
+def test_parameter_count_is_nvidias() -> None:
+    n = sum(p.numel() for p in PilotNet().parameters())
+    assert 250_000 < n < 260_000  # ~252k weights, as in Bojarski et al.
