@@ -5,24 +5,19 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 from bridge.can_bench import run_bench
 from bridge.can_bus import CanSettings, CanSetupError
 from bridge.ecu_service import EcuService
 from bridge.log_lines import configure_logging
 from bridge.periodic import prefer_timely_threads
-from bridge.run_cli import add_run_commands, run_run_command
-from bridge.sim_cli import add_sim_commands, run_sim_command
-from bridge.status_cli import add_status_command, run_status_command
 from bridge.stop_signal import stop_event
-from bridge.train_cli import add_train_commands, run_train_command
-from replay.eval_cli import add_eval_commands, run_eval_command
-from replay.import_cli import add_import_commands, run_import_command
-from replay.log_cli import add_log_commands, run_log_command
-from replay.replay_cli import add_replay_commands, run_replay_command
 from vehicle.params import PRESETS, preset
 
 BENCH_CHANNEL = "lvd-bench"  # python-can virtual channel of the in-process bench
@@ -52,7 +47,45 @@ def _can_settings(args: argparse.Namespace, default_channel: str | None = None) 
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
+@dataclass(frozen=True)
+class _Lazy:
+    """Commands whose module is imported only when one of them runs (or for `lvd --help`): torch,
+    matplotlib and the daemon cost seconds to import, which `lvd ecu-sim` and `lvd bench` on a
+    small ECU bench (or an emulated VM) must not pay."""
+
+    module: str
+    add: str
+    run: str
+    commands: tuple[str, ...]
+    help: str  # one text per command, separated by " | "
+    can: bool = False  # the add function takes the CAN-argument helper
+
+
+_LAZY = (
+    _Lazy("bridge.run_cli", "add_run_commands", "run_run_command", ("run", "engage", "demo"),
+          "the vehicle daemon | ask a running daemon to engage | the closed-loop demo", can=True),
+    _Lazy("bridge.status_cli", "add_status_command", "run_status_command", ("status",),
+          "live health of a running daemon"),
+    _Lazy("bridge.train_cli", "add_train_commands", "run_train_command", ("train",),
+          "train the LVD network and PilotNet"),
+    _Lazy("replay.log_cli", "add_log_commands", "run_log_command", ("log",), "inspect, repair and export MCAP logs"),
+    _Lazy("replay.replay_cli", "add_replay_commands", "run_replay_command", ("replay",),
+          "play logs on Zenoh, re-run them offline, compare logs"),
+    _Lazy("replay.eval_cli", "add_eval_commands", "run_eval_command", ("eval",),
+          "the paper's Table I in our simulator; offline evaluation"),
+    _Lazy("replay.import_cli", "add_import_commands", "run_import_command", ("import",), "import datasets (nuScenes)"),
+    _Lazy("bridge.sim_cli", "add_sim_commands", "run_sim_command", ("sim",), "the simulated vehicle", can=True),
+)  # fmt: skip
+
+
+def _requested(argv: Sequence[str]) -> str | None:
+    """The subcommand named on the command line (the first word that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The whole parser; with `argv`, only the command it names gets its full arguments (the other
+    commands are listed for --help without importing their modules)."""
     parser = argparse.ArgumentParser(prog="lvd", description="LVD-NMPC vehicle control service")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -70,15 +103,27 @@ def build_parser() -> argparse.ArgumentParser:
     ecu.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
     ecu.add_argument("--duration", type=float, default=None, help="s; default: until SIGINT/SIGTERM")
 
-    add_run_commands(sub, _add_can_arguments)
-    add_status_command(sub)
-    add_train_commands(sub)
-    add_log_commands(sub)
-    add_replay_commands(sub)
-    add_eval_commands(sub)
-    add_import_commands(sub)
-    add_sim_commands(sub, _add_can_arguments)
+    wanted = None if argv is None else _requested(argv)
+    for lazy in _LAZY:
+        if argv is None or wanted in lazy.commands:
+            add = getattr(importlib.import_module(lazy.module), lazy.add)
+            add(sub, _add_can_arguments) if lazy.can else add(sub)
+        else:
+            for name, text in zip(lazy.commands, lazy.help.split(" | "), strict=True):
+                stub = sub.add_parser(name, help=text, add_help=False)
+                stub.add_argument("rest", nargs=argparse.REMAINDER)
     return parser
+
+
+def _run_lazy(args: argparse.Namespace) -> int | None:
+    for lazy in _LAZY:
+        if args.command in lazy.commands:
+            run: Any = getattr(importlib.import_module(lazy.module), lazy.run)
+            if lazy.module == "bridge.sim_cli":
+                settings = _can_settings(args, SIM_CHANNEL) if args.sim_command == "run" else None
+                return int(run(args, settings))
+            return int(run(args))
+    return None
 
 
 async def _bench(args: argparse.Namespace) -> int:
@@ -116,29 +161,18 @@ async def _ecu_sim(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    args.argv = list(argv) if argv is not None else sys.argv[1:]  # the exact command, for reports
+    words = list(argv) if argv is not None else sys.argv[1:]
+    args = build_parser(words).parse_args(words)
+    args.argv = words  # the exact command, for reports
     configure_logging(args.verbose)
     if not args.verbose:
         logging.getLogger("can").setLevel(logging.WARNING)  # python-can's INFO chatter per socket
-    if args.command == "log":
-        return run_log_command(args)
-    if args.command == "train":
-        return run_train_command(args)
-    if args.command == "eval":
-        return run_eval_command(args)
-    if args.command == "import":
-        return run_import_command(args)
-    if args.command == "replay":
-        return run_replay_command(args)
-    if args.command == "status":
-        return run_status_command(args)
-    prefer_timely_threads()
+    if args.command in ("run", "engage", "demo", "sim", "bench", "ecu-sim"):
+        prefer_timely_threads()
     try:
-        if args.command in ("run", "engage", "demo"):
-            return run_run_command(args)
-        if args.command == "sim":
-            return run_sim_command(args, _can_settings(args, SIM_CHANNEL) if args.sim_command == "run" else None)
+        result = _run_lazy(args)
+        if result is not None:
+            return result
         runner = {"bench": _bench, "ecu-sim": _ecu_sim}[args.command]
         return asyncio.run(runner(args))
     except CanSetupError as exc:

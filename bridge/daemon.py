@@ -108,10 +108,6 @@ class LatencyStats:
         out.update({f"{k}_p99": v for k, v in self.percentiles(99).items()})
         return dict(sorted(out.items()))
 
-    def samples(self, stage: str) -> list[float]:
-        with self._lock:
-            return list(self._samples.get(stage, ()))
-
 
 @dataclass(frozen=True)
 class _Pending:
@@ -186,6 +182,7 @@ class Daemon(AsyncService):
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="lvd-perception")
         self._control_pool = ThreadPoolExecutor(1, thread_name_prefix="lvd-control")
         self._pending: _Pending | None = None
+        self._vision_done = 0.0  # time.time() when the newest fresh vision output was ready
         self._last_can_frame_stamp: float | None = None
         self._auto_engaged = False
         self._bus_lost_seen = 0  # CanLink "bus_lost" count already acted on
@@ -380,6 +377,7 @@ class Daemon(AsyncService):
             done = time.time()
             if out.fresh:  # a frame the network skipped (it runs at its trained rate) changes nothing
                 self.latency.add("vision", done - frame.stamp)
+                self._vision_done = done
                 self.latency.add("perception_compute", out.compute_s)
                 self.perception = out
                 self._vision_event.set()
@@ -474,8 +472,7 @@ class Daemon(AsyncService):
             self.bridge.request(request)
             if perception is not None and perception.frame_stamp != self._last_can_frame_stamp:
                 self.latency.add("mpc", mpc_done - perception.frame_stamp)
-                vision_done = perception.frame_stamp + (self.latency.samples("vision") or [0.0])[-1] / 1e3
-                self._pending = _Pending(request, perception.frame_stamp, vision_done, mpc_done)
+                self._pending = _Pending(request, perception.frame_stamp, self._vision_done, mpc_done)
         plan = self._plan_message(out, state, finite)
         if plan is not None:
             if self._plan_pub is not None:
