@@ -473,7 +473,7 @@ class Daemon(AsyncService):
             if perception is not None and perception.frame_stamp != self._last_can_frame_stamp:
                 self.latency.add("mpc", mpc_done - perception.frame_stamp)
                 self._pending = _Pending(request, perception.frame_stamp, self._vision_done, mpc_done)
-        plan = self._plan_message(out, state, finite)
+        plan = self._plan_message(out, state)
         if plan is not None:
             if self._plan_pub is not None:
                 self._plan_pub.publish(plan)
@@ -484,48 +484,18 @@ class Daemon(AsyncService):
         if self.on_control is not None:
             self.on_control(out)
 
-    def _plan_message(self, out: ControlOutput, state: VehicleState, finite: bool) -> Plan | None:
-        def points(arr: np.ndarray[Any, Any]) -> tuple[PathPoint, ...]:
-            return tuple(PathPoint(x=float(p[0]), y=float(p[1]), heading=float(p[2])) for p in arr)
-
-        stats = out.mpc
-        solver = SolverStats(
-            status="none" if stats is None else stats.status,
-            iterations=0 if stats is None else stats.qp_iterations,
-            solve_time_ms=1e3 * (out.compute_s if stats is None else stats.solve_time_s),
-            cost=0.0 if stats is None or not math.isfinite(stats.cost) else stats.cost,
-            max_violation=0.0
-            if stats is None or not math.isfinite(stats.max_violation)
-            else max(0.0, stats.max_violation),
-            fallback=False if stats is None else stats.fallback,
+    def _plan_message(self, out: ControlOutput, state: VehicleState) -> Plan | None:
+        sample = StateSample(
+            stamp=state.stamp,
+            x=state.x,
+            y=state.y,
+            heading=state.heading,
+            speed=state.speed,
+            yaw_rate=state.yaw_rate,
+            steer=state.steer,
         )
         try:
-            plan = Plan(
-                stamp=time.time(),
-                seq=self._plan_seq,
-                frame_stamp=0.0 if out.frame_stamp is None else out.frame_stamp,
-                curvature=out.c if math.isfinite(out.c) else 0.0,
-                width=min(1.0, max(0.0, out.w)) if math.isfinite(out.w) else 0.0,
-                desired_path=points(out.desired) if np.isfinite(out.desired).all() else (),
-                predicted_path=points(out.predicted) if np.isfinite(out.predicted).all() else (),
-                q_diag=out.q_diag,
-                r_diag=out.r_diag,
-                solver=solver,
-                policy=self.policy.name,
-                state=StateSample(
-                    stamp=state.stamp,
-                    x=state.x,
-                    y=state.y,
-                    heading=state.heading,
-                    speed=state.speed,
-                    yaw_rate=state.yaw_rate,
-                    steer=state.steer,
-                ),
-                steer_cmd=out.steer if finite else 0.0,
-                speed_cmd=out.speed if finite else 0.0,
-                stop_requested=out.stop_requested or not finite,
-                note=out.note if finite else f"non-finite command ({out.note or 'no reason given'})",
-            )
+            plan = plan_message(out, stamp=time.time(), seq=self._plan_seq, policy=self.policy.name, state=sample)
         except ValueError as exc:
             self.counters["plan.invalid"] += 1
             log.warning("plan message not built: %s", exc)
@@ -713,6 +683,46 @@ class Daemon(AsyncService):
             dropped = sub.dropped - monitor.dropped
             if dropped > 0:
                 monitor.on_dropped(dropped)
+
+
+def plan_message(out: ControlOutput, *, stamp: float, seq: int, policy: str, state: StateSample | None) -> Plan:
+    """The `Plan` of one control step (the daemon's and `lvd replay rerun`'s: one definition, so a
+    re-run compares like with like). A non-finite command is logged as a zero request that asked
+    for the stop; non-finite paths are left empty."""
+
+    def points(arr: np.ndarray[Any, Any]) -> tuple[PathPoint, ...]:
+        if not np.isfinite(arr).all():
+            return ()
+        return tuple(PathPoint(x=float(p[0]), y=float(p[1]), heading=float(p[2])) for p in arr)
+
+    stats = out.mpc
+    finite = math.isfinite(out.steer) and math.isfinite(out.speed)
+    solver = SolverStats(
+        status="none" if stats is None else stats.status,
+        iterations=0 if stats is None else stats.qp_iterations,
+        solve_time_ms=1e3 * (out.compute_s if stats is None else stats.solve_time_s),
+        cost=0.0 if stats is None or not math.isfinite(stats.cost) else stats.cost,
+        max_violation=0.0 if stats is None or not math.isfinite(stats.max_violation) else max(0.0, stats.max_violation),
+        fallback=False if stats is None else stats.fallback,
+    )
+    return Plan(
+        stamp=stamp,
+        seq=seq,
+        frame_stamp=0.0 if out.frame_stamp is None else out.frame_stamp,
+        curvature=out.c if math.isfinite(out.c) else 0.0,
+        width=min(1.0, max(0.0, out.w)) if math.isfinite(out.w) else 0.0,
+        desired_path=points(out.desired),
+        predicted_path=points(out.predicted),
+        q_diag=out.q_diag,
+        r_diag=out.r_diag,
+        solver=solver,
+        policy=policy,
+        state=state,
+        steer_cmd=out.steer if finite else 0.0,
+        speed_cmd=out.speed if finite else 0.0,
+        stop_requested=out.stop_requested or not finite,
+        note=out.note if finite else f"non-finite command ({out.note or 'no reason given'})",
+    )
 
 
 def status_line(status: Status) -> str:

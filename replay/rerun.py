@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from bridge.daemon import PERCEPTION_TOPIC, mpc_record, perception_record
+from bridge.daemon import PERCEPTION_TOPIC, mpc_record, perception_record, plan_message
 from bridge.daemon_config import DaemonSettings
-from bridge.messages import CameraFrame, ImageEncoding, PathPoint, Plan, Route, SolverStats
+from bridge.messages import CameraFrame, ImageEncoding, Plan, Route
 from bridge.perception_process import PerceptionProcess, PerceptionSpec
-from control.policies import ControlOutput, DrivingPolicy, PerceptionOutput, RouteView, VehicleState
+from control.policies import DrivingPolicy, PerceptionOutput, RouteView, VehicleState
 from control.policy_factory import build_policy
 from perception.frames import decode_jpeg
 from replay.log_format import SOLVER_TOPIC, lvd_topic
@@ -116,42 +116,6 @@ def build_for_log(
         torch_threads=settings.models.torch_threads,
     )
     return built.policy, built.weights_hash
-
-
-def _plan_of(out: ControlOutput, original: Plan, policy: str) -> Plan:
-    def points(arr: np.ndarray[Any, Any]) -> tuple[PathPoint, ...]:
-        if not np.isfinite(arr).all():
-            return ()
-        return tuple(PathPoint(x=float(p[0]), y=float(p[1]), heading=float(p[2])) for p in arr)
-
-    stats = out.mpc
-    finite = math.isfinite(out.steer) and math.isfinite(out.speed)
-    solver = SolverStats(
-        status="none" if stats is None else stats.status,
-        iterations=0 if stats is None else stats.qp_iterations,
-        solve_time_ms=1e3 * (out.compute_s if stats is None else stats.solve_time_s),
-        cost=0.0 if stats is None or not math.isfinite(stats.cost) else stats.cost,
-        max_violation=0.0 if stats is None or not math.isfinite(stats.max_violation) else max(0.0, stats.max_violation),
-        fallback=False if stats is None else stats.fallback,
-    )
-    return Plan(
-        stamp=original.stamp,
-        seq=original.seq,
-        frame_stamp=original.frame_stamp,
-        curvature=out.c if math.isfinite(out.c) else 0.0,
-        width=min(1.0, max(0.0, out.w)) if math.isfinite(out.w) else 0.0,
-        desired_path=points(out.desired),
-        predicted_path=points(out.predicted),
-        q_diag=out.q_diag,
-        r_diag=out.r_diag,
-        solver=solver,
-        policy=policy,
-        state=original.state,
-        steer_cmd=out.steer if finite else 0.0,
-        speed_cmd=out.speed if finite else 0.0,
-        stop_requested=out.stop_requested or not finite,
-        note=out.note if finite else f"non-finite command ({out.note or 'no reason given'})",
-    )
 
 
 class _Outputs:
@@ -293,7 +257,7 @@ def rerun_log(
                     plan.state.steer,
                 )
                 out = pol.control(state, route, perception)
-                new = _plan_of(out, plan, pol.name)
+                new = plan_message(out, stamp=plan.stamp, seq=plan.seq, policy=pol.name, state=plan.state)
                 report.plans.append(new)
                 report.steps += 1
                 first = plan.stamp if first is None else first
