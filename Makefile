@@ -24,8 +24,12 @@ venv: $(STAMP)
 demo: venv
 	$(BIN)/lvd demo
 
+# s: the suite takes 6-10 min on two cores; a hang ends here, not at CI's limit
+TEST_TIMEOUT ?= 1800
+
 test: venv
-	$(BIN)/python -m coverage run -m pytest
+	timeout --kill-after=30 $(TEST_TIMEOUT) $(BIN)/python -m coverage run -m pytest \
+		|| { rc=$$?; [ $$rc -ne 124 ] || echo "make test: the suite ran past $(TEST_TIMEOUT) s"; exit $$rc; }
 	# the safety envelope is held to 100% line coverage
 	$(BIN)/python -m coverage report --include=bridge/safety.py --fail-under=100 --show-missing
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import importlib
 import logging
 import sys
@@ -12,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from bridge.aio import wait_event
 from bridge.can_bench import run_bench
 from bridge.can_bus import CanSettings, CanSetupError
 from bridge.ecu_service import EcuService
@@ -147,8 +147,7 @@ async def _ecu_sim(args: argparse.Namespace) -> int:
     async with EcuService(settings, params) as service:
         print(f"lvd ecu-sim: {params.name} ECUs on {settings.describe()}", flush=True)
         while not stop.is_set():
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), ECU_REPORT_PERIOD)
+            await wait_event(stop, ECU_REPORT_PERIOD)
             eps, pt = service.steering, service.powertrain
             print(
                 f"EPS {eps.state.name}/{eps.fault.name} angle {eps.angle:+.3f} rad  "

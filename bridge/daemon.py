@@ -41,6 +41,7 @@ import can
 import numpy as np
 import zenoh
 
+from bridge.aio import TASK_CANCEL_TIMEOUT, cancel_and_wait, wait_event
 from bridge.can_bridge import CanBridge
 from bridge.can_bus import open_bus
 from bridge.can_link import BusOpener
@@ -252,10 +253,10 @@ class Daemon(AsyncService):
         """Commands to neutral, a final disengaged heartbeat, the log flushed and closed, Zenoh closed."""
         notify_stopping("shutting down")
         self._stop_watchdog.set()
-        for task in self._tasks:
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        stuck = await cancel_and_wait(self._tasks, TASK_CANCEL_TIMEOUT, "daemon tasks")
         self._tasks.clear()
+        if stuck:  # a bug; the shutdown goes on, the vehicle must still get its neutral commands
+            self.counters["task_stuck"] += len(stuck)
         self.event("info", "daemon", "shutting down: disengaging")
         await self.bridge.close()  # disengage + a last Enable=0 tick and heartbeat
         if self._engage_sub is not None:
@@ -431,8 +432,7 @@ class Daemon(AsyncService):
         deadline = loop.time() + period
         while True:
             if on_vision:
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._vision_event.wait(), max(0.0, deadline - loop.time()))
+                await wait_event(self._vision_event, deadline - loop.time())
             else:
                 await asyncio.sleep(max(0.0, deadline - loop.time()))
             early = on_vision and self._vision_event.is_set()
@@ -693,7 +693,7 @@ def plan_message(out: ControlOutput, *, stamp: float, seq: int, policy: str, sta
     def points(arr: np.ndarray[Any, Any]) -> tuple[PathPoint, ...]:
         if not np.isfinite(arr).all():
             return ()
-        return tuple(PathPoint(x=float(p[0]), y=float(p[1]), heading=float(p[2])) for p in arr)
+        return tuple(PathPoint(x=x, y=y, heading=h) for x, y, h in arr.tolist())  # tolist: Python floats
 
     stats = out.mpc
     finite = math.isfinite(out.steer) and math.isfinite(out.speed)

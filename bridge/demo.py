@@ -10,7 +10,6 @@ process is shared: every message crosses Zenoh, every command crosses CAN with i
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import os
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.aio import wait_event
 from bridge.can_bus import CanSettings
 from bridge.daemon import Daemon, status_line
 from bridge.daemon_config import DaemonSettings, load_settings, perception_spec
@@ -151,8 +151,7 @@ async def run_demo(
             t_start = sim.sim_time  # the daemon took this long to start (the perception process loads torch)
             next_report = time.monotonic() + REPORT_PERIOD
             while True:
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for((stop or asyncio.Event()).wait(), SAMPLE_PERIOD)
+                await wait_event(stop or asyncio.Event(), SAMPLE_PERIOD)
                 pose, v = sim.plant.pose, sim.plant.speed
                 samples.append((sim.sim_time, *pose, v))
                 if daemon.perception is not None:

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from control.policies import PerceptionOutput, RouteView, VehicleState
+from control.policies import DrivingPolicy, PerceptionOutput, RouteView, VehicleState
 from vehicle.params import VehicleParams
 
 log = logging.getLogger(__name__)
@@ -55,24 +55,31 @@ class PerceptionSpec:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
+    """The policy of `spec`, built in a perception child (OpenCV held to one thread: the child has
+    one core's worth of work and the daemon the other)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    from control.policy_factory import build_policy
+
+    return build_policy(
+        spec.policy,
+        spec.params,
+        lvd_weights=spec.lvd_weights,
+        pilotnet_weights=spec.pilotnet_weights,
+        lvd_sha256=spec.lvd_sha256,
+        pilotnet_sha256=spec.pilotnet_sha256,
+        torch_threads=spec.torch_threads,
+    ).policy
+
+
 def _child(conn: multiprocessing.connection.Connection, spec: PerceptionSpec) -> None:
     """The child's main loop: build the policy, then answer one request per frame."""
     try:
-        import cv2
-
-        cv2.setNumThreads(1)
-        from control.policy_factory import build_policy
         from perception.frames import decode_jpeg
 
-        policy = build_policy(
-            spec.policy,
-            spec.params,
-            lvd_weights=spec.lvd_weights,
-            pilotnet_weights=spec.pilotnet_weights,
-            lvd_sha256=spec.lvd_sha256,
-            pilotnet_sha256=spec.pilotnet_sha256,
-            torch_threads=spec.torch_threads,
-        ).policy
+        policy = build_in_child(spec)
     except Exception as exc:
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import sys
 from collections.abc import Callable
 from typing import Any
 
+from bridge.aio import wait_event
 from bridge.can_bus import CanSettings
 from bridge.sim_record import params_for, record
 from bridge.sim_service import DEFAULT_VEHICLE, SimService
@@ -104,8 +104,7 @@ async def _run(args: argparse.Namespace, can_settings: CanSettings) -> int:
             flush=True,
         )
         while not stop.is_set():
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), REPORT_PERIOD)
+            await wait_event(stop, REPORT_PERIOD)
             eps, pt = service.ecu_service.steering, service.ecu_service.powertrain
             c = service.counters
             print(

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import zenoh
 
+from bridge.aio import TASK_CANCEL_TIMEOUT, cancel_and_wait
 from bridge.can_bus import CanSettings, open_bus
 from bridge.can_link import BusOpener
 from bridge.ecu_service import EcuService
@@ -147,9 +148,7 @@ class SimService(AsyncService):
         ]
 
     async def close(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await cancel_and_wait(self._tasks, TASK_CANCEL_TIMEOUT, "simulator tasks")
         self._tasks.clear()
         if self._render is not None:
             await asyncio.gather(self._render, return_exceptions=True)  # the thread cannot be cancelled

@@ -14,12 +14,12 @@ never raises on a send error (it logs it): notification is best effort, as in li
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import os
 import socket
 from collections.abc import Callable, Mapping
 
+from bridge.aio import wait_event
 from bridge.log_lines import RateLimitedLog
 
 log = logging.getLogger(__name__)
@@ -127,6 +127,5 @@ async def run_watchdog(
     while not stop.is_set():
         if (healthy is None or healthy()) and notify_watchdog(environ=environ):
             sent += 1
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(stop.wait(), interval)
+        await wait_event(stop, interval)
     return sent

@@ -16,6 +16,7 @@ import json
 import logging
 import re
 import socket
+import threading
 from collections.abc import Iterator
 from typing import Any, Literal
 
@@ -140,14 +141,39 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     return config
 
 
+_open_sessions: dict[int, zenoh.Session] = {}  # id -> session, those open_session has not closed yet
+_exit_hook_installed = False
+
+
+def _close_leftover_sessions() -> None:
+    """At interpreter exit: close the sessions a crashed or abandoned task left open. A session with
+    a callback subscriber left open hangs the exit (ENVIRONMENT.md) before `atexit` handlers run, so
+    this runs from `threading`'s own exit hook, the one concurrent.futures uses."""
+    for session in list(_open_sessions.values()):
+        log.warning("closing a Zenoh session left open at exit")
+        with contextlib.suppress(Exception):
+            session.close()  # type: ignore[no-untyped-call]
+    _open_sessions.clear()
+
+
+def _track(session: zenoh.Session) -> None:
+    global _exit_hook_installed
+    if not _exit_hook_installed:
+        threading._register_atexit(_close_leftover_sessions)  # type: ignore[attr-defined]
+        _exit_hook_installed = True
+    _open_sessions[id(session)] = session
+
+
 @contextlib.contextmanager
 def open_session(settings: ZenohSettings) -> Iterator[zenoh.Session]:
-    """A Zenoh session of `settings`, closed on exit (also on exceptions): an unclosed session
-    hangs the interpreter at exit."""
+    """A Zenoh session of `settings`, closed on exit (also on exceptions, and at interpreter exit if
+    the body never ended): an unclosed session hangs the interpreter at exit."""
     session = zenoh.open(build_config(settings))
+    _track(session)
     try:
         yield session
     finally:
+        _open_sessions.pop(id(session), None)
         try:
             session.close()  # type: ignore[no-untyped-call]  # zenoh stub lacks "-> None"
         except zenoh.ZError as exc:  # closing must not mask the body's exception

@@ -114,6 +114,7 @@ def _rerun(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from control.policy_factory import PolicyError
+    from perception.weights import WeightsError
     from replay.rerun import PLAN_TOPIC, RerunError, rerun_log
 
     try:
@@ -124,12 +125,13 @@ def _rerun(args: argparse.Namespace) -> int:
             weights=Path(args.weights) if args.weights else None,
             progress=lambda line: print(line, flush=True),
         )
-    except (RerunError, PolicyError) as exc:
+    except (RerunError, PolicyError, WeightsError) as exc:
         print(f"lvd replay rerun: error: {exc}", file=sys.stderr)
         return 2
     print(
         f"lvd replay rerun: {report.steps} control steps and {report.frames} frames of {report.log_duration_s:.1f} s "
-        f"in {report.wall_s:.2f} s ({report.speed_x:.1f}x real time) -> {report.output}"
+        f"in {report.wall_s:.2f} s ({report.speed_x:.1f}x real time; {report.start_s:.1f} s to start) "
+        f"-> {report.output}"
     )
     if report.missing_frames:
         print(f"  {report.missing_frames} perception record(s) had no camera frame in the log (skipped)")

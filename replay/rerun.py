@@ -19,32 +19,35 @@ compared are the controller's requests (`Plan.steer_cmd`, `Plan.speed_cmd`).
 from __future__ import annotations
 
 import math
-import queue
+import multiprocessing
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-import numpy as np
-
-from bridge.daemon import PERCEPTION_TOPIC, mpc_record, perception_record, plan_message
+from bridge.daemon import PERCEPTION_TOPIC, mpc_record, plan_message
 from bridge.daemon_config import DaemonSettings
-from bridge.messages import CameraFrame, ImageEncoding, Plan, Route
-from bridge.perception_process import PerceptionProcess, PerceptionSpec
+from bridge.messages import Plan
+from bridge.perception_process import START_TIMEOUT, PerceptionSpec
 from control.policies import DrivingPolicy, PerceptionOutput, RouteView, VehicleState
 from control.policy_factory import build_policy
-from perception.frames import decode_jpeg
 from replay.log_format import SOLVER_TOPIC, lvd_topic
 from replay.log_reader import read_log
 from replay.log_writer import LogWriter
+from replay.rerun_perception import (
+    CAMERA_TOPIC,
+    INPUT_TOPICS,
+    ROUTE_TOPIC,
+    Emit,
+    PerceptionStage,
+    perceive_log,
+    route_view,
+)
 from vehicle.params import VehicleParams, preset
 
 PLAN_TOPIC = lvd_topic(Plan)
-CAMERA_TOPIC = lvd_topic(CameraFrame)
-ROUTE_TOPIC = lvd_topic(Route)
-_DONE = object()
 
 
 class RerunError(ValueError):
@@ -61,7 +64,8 @@ class RerunReport:
     missing_frames: int = 0  # /perception records whose camera frame is not in the log
     deadline_fallbacks: int = 0  # steps the live MPC gave up on its deadline (re-run solved them)
     log_duration_s: float = 0.0  # span of the re-run control steps in the log, s
-    wall_s: float = 0.0  # time the re-run took, s
+    wall_s: float = 0.0  # time the re-run took, s (without start_s)
+    start_s: float = 0.0  # building the policy and starting the perception child, s
     weights_hash_logged: str | None = None
     weights_hash_used: str | None = None
     plans: list[Plan] = field(default_factory=list, repr=False)
@@ -70,28 +74,6 @@ class RerunReport:
     def speed_x(self) -> float:
         """How many times faster than real time."""
         return self.log_duration_s / self.wall_s if self.wall_s > 0 else math.inf
-
-
-def _state(data: dict[str, Any]) -> VehicleState:
-    return VehicleState(
-        float(data["stamp"]),
-        float(data["x"]),
-        float(data["y"]),
-        float(data["heading"]),
-        float(data["speed"]),
-        float(data.get("yaw_rate", 0.0)),
-        float(data.get("steer", 0.0)),
-    )
-
-
-def _image(frame: CameraFrame) -> np.ndarray[Any, Any]:
-    if frame.encoding is ImageEncoding.RGB8:
-        return np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.height, frame.width, 3)
-    return decode_jpeg(frame.data)
-
-
-def _route_view(route: Route) -> RouteView:
-    return RouteView.from_points(route.route_id, np.array([(w.x, w.y) for w in route.waypoints]))
 
 
 def logged_settings(config: dict[str, Any]) -> DaemonSettings:
@@ -118,16 +100,26 @@ def build_for_log(
     return built.policy, built.weights_hash
 
 
-class _Outputs:
-    """Vision outputs by frame stamp, filled by the perception thread, awaited by control."""
+Mode = Literal["inline", "thread", "process"]
+MODES: tuple[Mode, ...] = ("process", "thread", "inline")
+READ_AHEAD = 200  # vision outputs the perception thread may hold ahead of the control steps
 
-    def __init__(self) -> None:
+
+class _Outputs:
+    """Vision outputs by frame stamp, filled in log order by the perception stage, awaited by the
+    control stage; those older than the last one asked for are dropped (a plan's frame stamp never
+    goes back), and the producer waits while it is `READ_AHEAD` outputs ahead."""
+
+    def __init__(self, limit: int | None = None) -> None:
         self._cond = threading.Condition()
         self._by_stamp: dict[float, PerceptionOutput | None] = {}
+        self._limit = limit
         self._done = False
 
     def put(self, stamp: float, out: PerceptionOutput | None) -> None:
         with self._cond:
+            while self._limit is not None and len(self._by_stamp) >= self._limit and not self._done:
+                self._cond.wait()
             self._by_stamp[stamp] = out
             self._cond.notify_all()
 
@@ -136,10 +128,19 @@ class _Outputs:
             self._done = True
             self._cond.notify_all()
 
+    @property
+    def finished(self) -> bool:
+        return self._done
+
     def get(self, stamp: float) -> PerceptionOutput | None:
         with self._cond:
             while stamp not in self._by_stamp and not self._done:
                 self._cond.wait()
+            old = [k for k in self._by_stamp if k < stamp]
+            for k in old:
+                del self._by_stamp[k]
+            if old:
+                self._cond.notify_all()
             return self._by_stamp.get(stamp)
 
 
@@ -150,138 +151,174 @@ def rerun_log(
     policy: str | None = None,
     weights: Path | None = None,
     progress: Callable[[str], None] | None = None,
-    pipelined: bool = False,
+    mode: Mode = "process",
 ) -> RerunReport:
     """Re-run `source`; write the outputs under `output` (a log directory) unless None.
 
-    `pipelined`: perception in a child process (`bridge.perception_process`, the daemon's) fed by
-    a thread, the benchmark's peer: the outputs are the same, but a control step needs the vision
-    output of the frame just before it, so the round trips outweigh the overlap (bench/rerun.py)."""
+    `mode`, where perception runs (the outputs are the same in each; bench/rerun.py compares them):
+    - "process" (default): a child process that reads the log's frames itself and streams the
+      vision outputs back, ahead of the control steps: perception and control on two cores, no
+      round trip per frame, no GIL shared (the child builds the policy as the daemon's perception
+      process does: the same code and arithmetic as a live drive);
+    - "thread": the same reader in a thread of this process (no child to start, but it shares the
+      GIL with the control steps: hardly faster than inline on two cores);
+    - "inline": perception and control in turn, in log order, one thread.
+    The time to build the policy and start the child (a torch import, 1-3 s) is `start_s`, not in
+    `wall_s`."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, not {mode!r}")
     src = Path(source)
-    reader = read_log(src, topics=[PERCEPTION_TOPIC, PLAN_TOPIC, CAMERA_TOPIC, ROUTE_TOPIC])
-    settings = logged_settings(reader.config)
-    params = reader.vehicle or preset(settings.vehicle_preset)
+    t_start = time.perf_counter()
+    head = read_log(src, topics=[])
+    settings = logged_settings(head.config)
+    params = head.vehicle or preset(settings.vehicle_preset)
     pol, used_hash = build_for_log(settings, params, policy, weights)
-    report = RerunReport(src, None, pol.name, weights_hash_logged=reader.weights_hash, weights_hash_used=used_hash)
+    report = RerunReport(src, None, pol.name, weights_hash_logged=head.weights_hash, weights_hash_used=used_hash)
     writer = (
-        LogWriter(
-            output,
-            f"rerun-{pol.name}",
-            config=reader.config,
-            vehicle=params,
-            weights_hash=used_hash,
-        )
+        LogWriter(output, f"rerun-{pol.name}", config=head.config, vehicle=params, weights_hash=used_hash)
         if output is not None
         else None
     )
-    child: PerceptionProcess | None = None
-    if pipelined:
-        m = settings.models
-        lvd_w = weights if weights is not None and pol.name == "lvd-nmpc" else m.lvd_weights
-        pilot_w = weights if weights is not None and pol.name == "pilotnet" else m.pilotnet_weights
-        child = PerceptionProcess(PerceptionSpec(pol.name, params, lvd_w, pilot_w, torch_threads=m.torch_threads))
-        child.start()
-    outputs = _Outputs()
-    work: queue.Queue[Any] = queue.Queue(maxsize=64)  # (frame, state, route, record) for perception
+    outputs = _Outputs(None if mode == "inline" else READ_AHEAD)  # inline: put and get on one thread
     errors: list[BaseException] = []
 
-    def perceive(item: tuple[CameraFrame, VehicleState, RouteView, dict[str, Any]]) -> None:
-        frame, state, route, record = item
-        try:
-            if child is not None:  # the same policy code in a child process: no GIL shared with control
-                f = frame
-                out = child.perceive(f.data, f.encoding.value, f.width, f.height, f.stamp, state, route)
-            else:
-                out = pol.skip(frame.stamp) or pol.perceive(_image(frame), frame.stamp, state, route)
-        except Exception:  # the daemon skipped such frames too: no output for this stamp
-            outputs.put(frame.stamp, None)
-            return
-        outputs.put(frame.stamp, out)
-        report.frames += 1
-        if writer is not None:
-            done = frame.stamp + float(record.get("latency_ms", 0.0)) / 1e3  # the live timing
-            writer.write_json(PERCEPTION_TOPIC, "lvd.Perception", perception_record(frame, state, out, done))
+    def emit(stamp: float, out: PerceptionOutput | None, record: dict[str, Any] | None) -> None:
+        if writer is not None and record is not None:
+            writer.write_json(PERCEPTION_TOPIC, "lvd.Perception", record)
+        outputs.put(stamp, out)
 
-    def perception_worker() -> None:
-        try:
-            while (item := work.get()) is not _DONE:
-                perceive(item)
-        except BaseException as exc:  # pragma: no cover - reported below
-            errors.append(exc)
-        finally:
-            outputs.finish()
-
-    thread = threading.Thread(target=perception_worker, name="rerun-perception", daemon=True)
-    t0 = time.perf_counter()
-    if pipelined:
-        thread.start()
-    frames: dict[float, CameraFrame] = {}
-    route: RouteView | None = None
-    first: float | None = None
-    last: float | None = None
+    stage = PerceptionStage(pol, emit, records=writer is not None)
+    child: _Child | None = None
+    thread: threading.Thread | None = None
     try:
-        for record in reader:
-            topic, value = record.topic, record.value
-            if topic == CAMERA_TOPIC:
-                frames[value.stamp] = value
-                if len(frames) > 256:  # frames are consumed in order; keep a bounded window
-                    frames.pop(next(iter(frames)))
-            elif topic == ROUTE_TOPIC:
-                route = _route_view(value)
-            elif topic == PERCEPTION_TOPIC:
-                stamp = float(value["frame_stamp"])
-                frame = frames.pop(stamp, None)
-                if frame is None or route is None:
-                    report.missing_frames += 1
-                    outputs.put(stamp, None)
-                    continue
-                item = (frame, _state(value["state"]), route, value)
-                if pipelined:
-                    work.put(item)
-                else:
-                    perceive(item)
-            elif topic == PLAN_TOPIC:
-                plan: Plan = value
-                if plan.state is None or route is None or plan.policy not in ("", pol.name):
-                    continue
-                if plan.solver.status.startswith("deadline"):
-                    report.deadline_fallbacks += 1
-                perception = outputs.get(plan.frame_stamp) if plan.frame_stamp > 0 else None
-                state = VehicleState(
-                    plan.state.stamp,
-                    plan.state.x,
-                    plan.state.y,
-                    plan.state.heading,
-                    plan.state.speed,
-                    plan.state.yaw_rate,
-                    plan.state.steer,
-                )
-                out = pol.control(state, route, perception)
-                new = plan_message(out, stamp=plan.stamp, seq=plan.seq, policy=pol.name, state=plan.state)
-                report.plans.append(new)
-                report.steps += 1
-                first = plan.stamp if first is None else first
-                last = plan.stamp
-                if writer is not None:
-                    writer.write(new)
-                    if out.mpc is not None:
-                        writer.write_json(SOLVER_TOPIC, "lvd.MpcStats", mpc_record(out))
-                if progress is not None and report.steps % 500 == 0:
-                    progress(f"rerun: {report.steps} control steps, {report.frames} frames")
+        if mode == "process":
+            child = _Child(src, _spec(settings, pol.name, params, weights), records=writer is not None)
+            thread = threading.Thread(target=child.receive, args=(emit, report, errors, outputs), daemon=True)
+        elif mode == "thread":
+            thread = threading.Thread(target=_read_inputs, args=(src, stage, report, errors, outputs), daemon=True)
+        topics = [PLAN_TOPIC, ROUTE_TOPIC] + ([] if thread is not None else [CAMERA_TOPIC, PERCEPTION_TOPIC])
+        t0 = time.perf_counter()
+        report.start_s = t0 - t_start
+        if thread is not None:
+            thread.start()
+        route: RouteView | None = None
+        first: float | None = None
+        last: float | None = None
+        for record in read_log(src, topics=topics):
+            if record.topic == ROUTE_TOPIC:
+                route = route_view(record.value)
+            if record.topic != PLAN_TOPIC:
+                if thread is None:
+                    stage.feed(record.topic, record.value)
+                continue
+            plan: Plan = record.value
+            if plan.state is None or route is None or plan.policy not in ("", pol.name):
+                continue
+            if plan.solver.status.startswith("deadline"):
+                report.deadline_fallbacks += 1
+            perception = outputs.get(plan.frame_stamp) if plan.frame_stamp > 0 else None
+            if errors:
+                break
+            st = plan.state
+            state = VehicleState(st.stamp, st.x, st.y, st.heading, st.speed, st.yaw_rate, st.steer)
+            out = pol.control(state, route, perception)
+            new = plan_message(out, stamp=plan.stamp, seq=plan.seq, policy=pol.name, state=plan.state)
+            report.plans.append(new)
+            report.steps += 1
+            first = plan.stamp if first is None else first
+            last = plan.stamp
+            if writer is not None:
+                writer.write(new)
+                if out.mpc is not None:
+                    writer.write_json(SOLVER_TOPIC, "lvd.MpcStats", mpc_record(out))
+            if progress is not None and report.steps % 500 == 0:
+                progress(f"rerun: {report.steps} control steps, {report.frames} frames")
+        report.wall_s = time.perf_counter() - t0  # the re-run's work; stopping the child is not
     finally:
-        if pipelined:
-            work.put(_DONE)
-            thread.join()
+        outputs.finish()  # a control stage that ended early releases a waiting producer
         if child is not None:
             child.close()
-        outputs.finish()
+        if thread is not None:
+            thread.join()
         if writer is not None:
             writer.close()
             report.output = writer.run_dir
+    if thread is None:
+        report.frames, report.missing_frames = stage.frames, stage.missing
     if errors:
-        raise RerunError(f"perception failed during the re-run: {errors[0]!r}") from errors[0]
-    report.wall_s = time.perf_counter() - t0
+        raise RerunError(f"perception failed during the re-run: {errors[0]}") from errors[0]
     report.log_duration_s = (last - first) if first is not None and last is not None else 0.0
     if report.steps == 0:
         raise RerunError(f"{src}: no control steps to re-run (no /lvd/plan with its input state)")
     return report
+
+
+def _read_inputs(
+    src: Path, stage: PerceptionStage, report: RerunReport, errors: list[BaseException], outputs: _Outputs
+) -> None:
+    """Thread mode: the log's frames read and perceived by a reader of their own."""
+    try:
+        for record in read_log(src, topics=list(INPUT_TOPICS)):
+            stage.feed(record.topic, record.value)
+    except BaseException as exc:  # reported by the caller
+        errors.append(exc)
+    finally:
+        report.frames, report.missing_frames = stage.frames, stage.missing
+        outputs.finish()
+
+
+def _spec(settings: DaemonSettings, name: str, params: VehicleParams, weights: Path | None) -> PerceptionSpec:
+    m = settings.models
+    lvd_w = weights if weights is not None and name == "lvd-nmpc" else m.lvd_weights
+    pilot_w = weights if weights is not None and name == "pilotnet" else m.pilotnet_weights
+    return PerceptionSpec(name, params, lvd_w, pilot_w, torch_threads=m.torch_threads)
+
+
+class _Child:
+    """Process mode: `rerun_perception.perceive_log` in a spawned child, its outputs received by a
+    thread of this process."""
+
+    def __init__(self, src: Path, spec: PerceptionSpec, *, records: bool) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(
+            target=perceive_log, args=(child_conn, str(src), spec, records), name="lvd-rerun-perception", daemon=True
+        )
+        self._proc.start()
+        child_conn.close()
+        if not self._conn.poll(START_TIMEOUT):
+            self.close()
+            raise RerunError(f"the perception process did not start within {START_TIMEOUT:.0f} s")
+        try:
+            reply = self._conn.recv()
+        except EOFError:
+            self.close()
+            raise RerunError(f"the perception process exited at start-up (code {self._proc.exitcode})") from None
+        if reply[0] != "ready":
+            self.close()
+            raise RerunError(f"the perception process failed to start: {reply[1]}")
+
+    def receive(self, emit: Emit, report: RerunReport, errors: list[BaseException], outputs: _Outputs) -> None:
+        try:
+            while True:
+                msg = self._conn.recv()
+                if msg[0] == "out":
+                    emit(msg[1], msg[2], msg[3])
+                elif msg[0] == "done":
+                    report.frames, report.missing_frames = msg[1], msg[2]
+                    return
+                else:
+                    errors.append(RerunError(f"the perception process failed: {msg[1]}"))
+                    return
+        except (EOFError, OSError) as exc:
+            if not outputs.finished:  # not a re-run that stopped early and closed the pipe
+                errors.append(RerunError(f"the perception process died (code {self._proc.exitcode}): {exc!r}"))
+        finally:
+            outputs.finish()
+
+    def close(self) -> None:
+        self._conn.close()
+        self._proc.join(5)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)

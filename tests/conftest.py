@@ -50,3 +50,16 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         default=False,
         help="regenerate the reference data (the golden demo log) instead of checking against it",
     )
+
+
+EXIT_GRACE_S = 60  # s the interpreter gets to exit after the last test
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """A test killed by its timeout leaves its threads (and maybe sessions) behind; if the process
+    has not exited this long after the run, print every thread's stack and exit with 1 instead of
+    hanging CI until its own limit."""
+    import faulthandler
+    import sys
+
+    faulthandler.dump_traceback_later(EXIT_GRACE_S, exit=True, file=sys.__stderr__)

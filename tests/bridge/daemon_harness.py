@@ -166,8 +166,11 @@ def check_envelope(tap: CanTap, params: VehicleParams, period: float = 0.01) -> 
         assert math.isfinite(cmd.steer)
         assert abs(cmd.steer) <= params.max_steer + 1e-3
         if prev is not None:
-            # the DBC's resolution rounds each value; the envelope limits the change per tick
-            assert abs(cmd.steer - prev.steer) <= params.max_steer_rate * period + 2e-3, (prev, cmd)
+            # the envelope limits the change per tick; frames sent into a dead bus (a CAN outage)
+            # never reach the tap, so the ticks between two seen frames count from their spacing.
+            # The DBC's resolution rounds each value.
+            ticks = max(1, round((cmd.time - prev.time) / period))
+            assert abs(cmd.steer - prev.steer) <= params.max_steer_rate * period * ticks + 2e-3, (prev, cmd)
         prev = cmd
     for cmd in tap.longitudinal:
         assert math.isfinite(cmd.speed)

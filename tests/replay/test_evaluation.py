@@ -106,12 +106,15 @@ def test_fast_and_transport_modes_drive_the_same() -> None:
     daemon engages after its start-up checks), the distance covered after 1.5 s within 40 % + 5 cm.
     The progress is the loose one: in real time the daemon adds 10-100 ms of latency per frame
     (measured: 112 ms vision p50 at a load of 6 on two cores) and a loaded machine runs fewer
-    control steps per second, and DWA-NMPC raises its speed per control step (measured: 0.66 m vs
-    0.93 m after 1.5 s, the paths 1.4 mm apart)."""
+    control steps per second (measured idle: the speeds 0.25 s apart after the start agree within
+    0.08 m/s). The CI failure this once had (1.50 m vs 0.73 m) was the transport drive ending
+    inside the window, not a different drive: its coverage is now asserted."""
     fast = run_trial("dwa-nmpc", MODE_ROUTE, SEED, max_time=2.5, reference=False)
     transport = None
     for _ in range(ATTEMPTS):
-        rec = run_trial("dwa-nmpc", MODE_ROUTE, SEED, fast=False, max_time=3.0, overrides=TRANSPORT_OVERRIDES)
+        # the limit counts from the daemon's start; it engages (and the car moves) after its start-up
+        # checks, later on a loaded machine: 6 s leave the 1.5 s window below inside the drive
+        rec = run_trial("dwa-nmpc", MODE_ROUTE, SEED, fast=False, max_time=6.0, overrides=TRANSPORT_OVERRIDES)
         if not rec.extra["counters"].get("degraded", 0):
             transport = rec
             break
@@ -121,8 +124,11 @@ def test_fast_and_transport_modes_drive_the_same() -> None:
     t_f0 = _motion_start(fast.t, fast.speed)
     t_t0 = _motion_start(traj[:, 0], traj[:, 4])
     assert math.isfinite(t_f0) and math.isfinite(t_t0), "a drive never moved"
-    assert transport.outcome is fast.outcome is Outcome.TIMEOUT
     window = 1.5  # s after each starts moving: both are still on the 3 m straight
+    # np.interp would hold the last pose past a drive's end and shorten its distance (a flaky failure)
+    assert traj[-1, 0] >= t_t0 + window, f"the transport drive ended {traj[-1, 0]:.2f} s, moving from {t_t0:.2f} s"
+    assert fast.t[-1] >= t_f0 + window
+    assert transport.outcome is fast.outcome is Outcome.TIMEOUT
     d_fast = float(np.interp(t_f0 + window, fast.t, fast.x) - fast.x[0])
     d_tr = float(np.interp(t_t0 + window, traj[:, 0], traj[:, 1]) - traj[0, 1])
     assert abs(d_fast - d_tr) <= 0.4 * d_fast + 0.05, (d_fast, d_tr)

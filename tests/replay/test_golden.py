@@ -50,3 +50,41 @@ async def test_rerun_of_the_golden_log_reproduces_its_plans(tmp_path: Path, requ
     assert report.missing_frames == 0
     diff = diff_logs(GOLDEN, report.output, TOLERANCES, topics=[PLAN_TOPIC])
     assert diff.same, "the controller's output changed against the golden log:\n" + diff.format()
+
+
+@pytest.mark.parametrize("mode", ["thread", "inline"])
+def test_every_perception_mode_gives_the_same_plans(mode: str) -> None:
+    # the default runs perception in a child process that reads ahead; the others must agree with it
+    child = rerun_log(GOLDEN, None, mode="process")
+    other = rerun_log(GOLDEN, None, mode=mode)  # type: ignore[arg-type]
+    assert (other.steps, other.frames, other.missing_frames) == (child.steps, child.frames, child.missing_frames)
+    timing = {"solver": {"solve_time_ms"}}  # the one field that is not a result
+    assert [p.model_dump(exclude=timing) for p in other.plans] == [p.model_dump(exclude=timing) for p in child.plans]
+
+
+def test_a_perception_child_that_cannot_start_is_a_clear_error() -> None:
+    from bridge.perception_process import PerceptionSpec
+    from control.policy_factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS
+    from replay.rerun import RerunError, _Child
+    from vehicle.params import PASSENGER_CAR
+
+    spec = PerceptionSpec("no-such-policy", PASSENGER_CAR, DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS)
+    with pytest.raises(RerunError, match="perception process failed to start: PolicyError: unknown policy"):
+        _Child(GOLDEN, spec, records=False)
+
+
+def test_rerun_with_a_bad_weight_file_says_so(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a weight file")
+    proc = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "replay", "rerun", str(GOLDEN), "--weights", str(broken)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "lvd replay rerun: error:" in proc.stderr and "checksum" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -44,9 +44,7 @@ def test_constant_steer_drives_the_kinematic_circle(params: VehicleParams) -> No
     omega=st.floats(-0.5, 0.5),
     dt=st.floats(0.005, 0.2),
 )
-def test_jacobians_match_finite_differences(
-    z: tuple[float, float, float], v: float, omega: float, dt: float
-) -> None:
+def test_jacobians_match_finite_differences(z: tuple[float, float, float], v: float, omega: float, dt: float) -> None:
     lr = PASSENGER_CAR.cg_to_rear
     z0, u0 = np.array(z), np.array([v, omega])
     a, b = jacobians(z0, u0, dt, lr)
