@@ -2,12 +2,17 @@
 
 The simulated vehicle (world, camera at 20 Hz, plant, ECUs) and the daemon run in this process and
 talk over real loopback Zenoh and a python-can virtual bus, with the MCAP log on, exactly as
-`lvd demo` does. Peers in the same run (each its own drive of `--minutes` / 2):
-  vision-triggered - the daemon's default: a new vision output pulls the next MPC step forward
-  fixed 50 Hz      - the MPC at a fixed 50 Hz only (the vision output waits for the next tick)
+`lvd demo` does. Peers in the same run (the default for `--minutes`, the others for half of it,
+at most 2 min):
+  default         - a new vision output pulls the next MPC step forward, and its command goes on
+                    CAN at once (`can.event_send`, the cycle restarting from it)
+  cyclic CAN only - the same, but the command waits for the next 10 ms tick
+  fixed 50 Hz MPC - neither: the vision output waits for the next MPC tick, its command for the
+                    next CAN tick
 Measured per drive: camera publish -> first CAN command frame carrying the control step that used
 that frame (p50/p99), the per-stage latencies (frame stamp -> vision out -> MPC out -> CAN), the
-100 Hz CAN tick jitter (p99 of |interval - 10 ms|) and missed ticks, the process CPU %, and RSS
+100 Hz CAN tick jitter (p99 of |interval - 10 ms| over the intervals that end in a cyclic tick)
+and missed ticks, the event-triggered sends, the process CPU %, and RSS
 growth after a warm-up (a soak: the route is driven again from the start whenever it ends).
 Targets (DESIGN.md): e2e p99 <= 15 ms, tick jitter p99 <= 2 ms with no missed ticks, RSS growth
 < 20 MB over a 10-minute soak.
@@ -57,22 +62,26 @@ class Row:
     rss_growth_mb: float
     frames: int
     steps: int
+    event_sends: int  # commands sent at once (can.event_send) rather than at the next tick
+    missed_total: int  # missed ticks including the warm-up
 
 
 def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
-async def _drive(name: str, policy: str, route: str, seconds: float, on_vision: bool, out: Path) -> Row:
+async def _drive(name: str, policy: str, route: str, seconds: float, overrides: tuple[str, ...], out: Path) -> Row:
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    channel = f"lvd-bench-latency-{os.getpid()}-{name}"
-    settings = demo_settings(
-        policy, route, endpoint, channel, out, (f"rates.control_on_vision={str(on_vision).lower()}",)
-    )
+    channel = f"lvd-bench-latency-{os.getpid()}-{name.replace(' ', '-')}"
+    settings = demo_settings(policy, route, endpoint, channel, out, overrides)
     params = params_for(route)
     built = build_policy(policy, params, mpc_settings=settings.mpc, dwa_settings=settings.dwa)
     proc = psutil.Process()
     rss_base: float | None = None
+    missed_warmup = 0
+    warm = [False]  # set after the warm-up: from then on every tick is recorded
+    tick_times: list[float] = []  # s, monotonic, every CAN tick after the warm-up
+    tick_kicked: list[bool] = []
     publish_to_can: list[float] = []
     laps = 0
     sim = SimService(
@@ -98,6 +107,10 @@ async def _drive(name: str, policy: str, route: str, seconds: float, on_vision: 
     def on_tick(request: object, output: object) -> None:
         pending = daemon._pending
         original(request, output)  # type: ignore[arg-type]
+        if warm[0]:
+            sender = daemon.bridge.sender
+            tick_times.append(sender.send_times[-1])
+            tick_kicked.append(sender.send_kicked[-1])
         if pending is not None and daemon._pending is None and request is pending.request:
             published = sim.publish_times.get(pending.frame_stamp)
             if published is not None:
@@ -113,6 +126,8 @@ async def _drive(name: str, policy: str, route: str, seconds: float, on_vision: 
             if rss_base is None and now - t0 >= min(WARMUP_S, 0.3 * seconds):
                 rss_base = proc.memory_info().rss
                 publish_to_can.clear()  # latencies after the warm-up only
+                missed_warmup = daemon.bridge.sender.stats.missed
+                warm[0] = True
             if sim.outcome is not Outcome.RUNNING or sim.s >= sim.road.length - 2.0:
                 sim.plant.state = np.array(sim.road.pose_at(0.0)[:3], dtype=float)  # drive it again (soak)
                 sim.s = 0.0
@@ -129,13 +144,19 @@ async def _drive(name: str, policy: str, route: str, seconds: float, on_vision: 
         wall = time.monotonic() - t0
         cpu1 = proc.cpu_times()
         rss_end = proc.memory_info().rss
-        times = np.array(daemon.bridge.sender.send_times)
-        missed = daemon.bridge.sender.stats.missed
+        # the cadence after the warm-up (start-up: the child's torch import, first inferences)
+        times = np.array(tick_times)
+        kicked = np.array(tick_kicked, dtype=bool)
+        missed_total = daemon.bridge.sender.stats.missed
+        missed = missed_total - missed_warmup
+        event_sends = daemon.bridge.sender.stats.kicks
         frames = sim.counters.camera
         steps = daemon.counters["control.steps"]
         stages = {k: (p50, daemon.latency.percentiles(99)[k]) for k, p50 in daemon.latency.percentiles(50).items()}
-    intervals = np.diff(times)
-    jitter = np.abs(intervals - PERIOD) * 1e3 if intervals.size else np.zeros(0)
+    # the cycle's jitter: intervals that end in a cyclic tick (an event-triggered send restarts the
+    # cycle, so the tick after it is a period after it; the send itself is not a late tick)
+    intervals = np.diff(times)[~kicked[1:]] if times.size > 1 else np.zeros(0)
+    jitter = np.abs(intervals - PERIOD) * 1e3
     cpu = (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / wall * 100.0
     return Row(
         name=name,
@@ -147,6 +168,8 @@ async def _drive(name: str, policy: str, route: str, seconds: float, on_vision: 
         rss_growth_mb=(rss_end - (rss_base or rss_end)) / 2**20,
         frames=frames,
         steps=steps,
+        event_sends=event_sends,
+        missed_total=int(missed_total),
     )
 
 
@@ -155,27 +178,34 @@ async def _main(args: argparse.Namespace) -> int:
     seconds = args.minutes * 60.0
     with tempfile.TemporaryDirectory(prefix="lvd-latency-") as tmp:
         rows = []
-        peers = (("vision-triggered", True, seconds), ("fixed 50 Hz", False, min(120.0, 0.5 * seconds)))
-        for name, on_vision, length in peers:
+        peer_s = min(120.0, 0.5 * seconds)
+        peers = (
+            ("default", (), seconds),
+            ("cyclic CAN only", ("can.event_send=false",), peer_s),
+            ("fixed 50 Hz MPC", ("rates.control_on_vision=false", "can.event_send=false"), peer_s),
+        )
+        for name, overrides, length in peers:
             print(f"driving {name} for {length:.0f} s ...", flush=True)
-            rows.append(await _drive(name, args.policy, args.route, length, on_vision, Path(tmp)))
+            rows.append(await _drive(name, args.policy, args.route, length, overrides, Path(tmp)))
     print()
     print(f"policy {args.policy}, route {args.route}, camera 20 Hz, logging on, {os.cpu_count()} CPUs")
     head = f"{'peer':18s} {'e2e p50':>8s} {'e2e p99':>8s} {'vision p99':>10s} {'MPC cpu p99':>11s} "
-    head += f"{'jitter p99':>10s} {'missed':>6s} {'CPU %':>6s} {'RSS +MB':>8s} {'frames':>6s}"
+    head += f"{'jitter p99':>10s} {'missed':>6s} {'events':>6s} {'CPU %':>6s} {'RSS +MB':>8s} {'frames':>6s}"
     print(head)
     for r in rows:
         print(
             f"{r.name:18s} {_pct(r.e2e, 50):8.2f} {_pct(r.e2e, 99):8.2f} "
             f"{r.stages.get('vision', (0, float('nan')))[1]:10.2f} "
             f"{r.stages.get('control_compute', (0, float('nan')))[1]:11.2f} "
-            f"{r.jitter_p99_ms:10.3f} {r.missed:6d} {r.cpu_pct:6.0f} {r.rss_growth_mb:8.1f} {r.frames:6d}"
+            f"{r.jitter_p99_ms:10.3f} {r.missed:6d} {r.event_sends:6d} {r.cpu_pct:6.0f} {r.rss_growth_mb:8.1f} "
+            f"{r.frames:6d}"
         )
     print()
     print(
         "stages of the default (ms, p50 / p99): "
         + ", ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}" for k, v in sorted(rows[0].stages.items()))
     )
+    print("missed ticks including the warm-up: " + ", ".join(f"{r.name} {r.missed_total}" for r in rows))
     print(f"max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     best = rows[0]
     print(

@@ -25,7 +25,7 @@ class CanBridge(AsyncService):
         self.link = CanLink(settings, self._on_frame, opener=opener)
         self.status = EcuStatusMonitor()
         self.envelope = SafetyEnvelope(params, frame_spec(STEERING_COMMAND).period)
-        self.sender = CommandSender(self.link, self.envelope)
+        self.sender = CommandSender(self.link, self.envelope, priority=settings.sender_priority)
         self.on_frame: Callable[[can.Message], None] | None = None  # observer of every frame received (loop)
 
     async def start(self) -> None:

@@ -28,6 +28,18 @@ class CanSettings(BaseModel):
     fd: bool | None = Field(default=None, description="CAN FD")
     config_context: str | None = Field(default=None, description="section of the python-can config file")
     options: dict[str, Any] = Field(default_factory=dict, description="extra keyword arguments for can.Bus")
+    event_send: bool = Field(
+        default=True,
+        description="a command that carries a new vision output goes out at once (>= 2 ms after the last "
+        "frame) and the 10 ms cycle restarts from it (AUTOSAR's mixed transmission mode); false: cyclic only",
+    )
+    sender_priority: int | None = Field(
+        default=10,
+        ge=1,
+        le=99,
+        description="SCHED_FIFO priority of the 100 Hz command thread where the process may set it (root or "
+        "CAP_SYS_NICE, e.g. the systemd unit's AmbientCapabilities); None: normal scheduling",
+    )
 
     def describe(self) -> str:
         return f"{self.interface or '<python-can config>'}:{self.channel or '<python-can config>'}"

@@ -56,6 +56,9 @@ class CommandSender:
     lock: threading.Lock = field(default_factory=threading.Lock)
     # observer called in the sender thread after each tick's frames: (request used, envelope output)
     on_tick: Callable[[ActuatorRequest | None, EnvelopeOutput], None] | None = None
+    priority: int | None = None  # SCHED_FIFO priority of the sender thread where permitted
+    # per entry of send_times: whether that send was event-triggered (`kick`), for cadence statistics
+    send_kicked: deque[bool] = field(default_factory=lambda: deque(maxlen=SEND_TIME_HISTORY))
 
     def __post_init__(self) -> None:
         self._steering = FrameEncoder(frame_spec(STEERING_COMMAND))
@@ -64,6 +67,7 @@ class CommandSender:
         self.period = self._steering.spec.period  # s, from the DBC
         self._heartbeat_every = max(1, round(self._heartbeat.spec.period / self.period))
         self._count = 0
+        self._last_tick: float | None = None
         self._thread: PeriodicThread | None = None
 
     @property
@@ -71,10 +75,13 @@ class CommandSender:
         return self._thread.stats if self._thread is not None else TickStats()
 
     def tick(self, now: float) -> EnvelopeOutput:
-        """One command period: run the envelope and send its output."""
+        """One command period (or an event-triggered send): run the envelope over the time since
+        the last tick and send its output."""
         request = self.request
+        elapsed = None if self._last_tick is None else now - self._last_tick
+        self._last_tick = now
         with self.lock:
-            out = self.envelope.step(request)
+            out = self.envelope.step(request, elapsed)
         enable = int(out.enable)
         self.link.send(_frame(self._steering, {"Enable": enable, "SteeringAngleCmd": out.steer_angle}))
         self.link.send(_frame(self._longitudinal, {"Enable": enable, "TargetSpeed": out.speed}))
@@ -82,15 +89,22 @@ class CommandSender:
             self.link.send(_frame(self._heartbeat, {"State": int(out.state)}))
         self._count += 1
         self.send_times.append(now)
+        self.send_kicked.append(self._thread is not None and self._thread.kicked)
         self.last_output = out
         if self.on_tick is not None:
             self.on_tick(request, out)
         return out
 
+    def kick(self) -> None:
+        """Send the current request now rather than at the next tick (a command that carries a new
+        vision output); the cycle continues a period after it. No-op before start()."""
+        if self._thread is not None:
+            self._thread.kick()
+
     def start(self) -> None:
         """Start ticking in the sender thread."""
         if self._thread is None:
-            self._thread = PeriodicThread(self.period, self.tick, name="can-commands")
+            self._thread = PeriodicThread(self.period, self.tick, name="can-commands", priority=self.priority)
             self._thread.start()
 
     def stop(self) -> None:

@@ -473,6 +473,8 @@ class Daemon(AsyncService):
             if perception is not None and perception.frame_stamp != self._last_can_frame_stamp:
                 self.latency.add("mpc", mpc_done - perception.frame_stamp)
                 self._pending = _Pending(request, perception.frame_stamp, self._vision_done, mpc_done)
+                if self.settings.can.event_send:  # at once, not up to 10 ms later at the next tick
+                    self.bridge.sender.kick()
         plan = self._plan_message(out, state)
         if plan is not None:
             if self._plan_pub is not None:

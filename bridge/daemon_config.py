@@ -90,6 +90,13 @@ class PolicyConfig(BaseModel):
     lvd_weights_sha256: str | None = Field(default=None, description="expected sha256 of the LVD weights")
     pilotnet_weights_sha256: str | None = Field(default=None, description="expected sha256 of the PilotNet weights")
     torch_threads: int = Field(default=1, ge=1, le=64, description="intra-op threads of the network")
+    perception_nice: int | None = Field(
+        default=-10,
+        ge=-20,
+        le=19,
+        description="niceness of the perception child where the process may lower it (root or CAP_SYS_NICE): "
+        "on the latency's critical path, it then wins a core from the logger and other work; None: inherit",
+    )
     perception_process: bool = Field(
         default=True, description="run perception in a child process (no GIL contention with the loop and CAN)"
     )
@@ -257,6 +264,7 @@ def perception_spec(settings: DaemonSettings, params: VehicleParams) -> Percepti
         m.lvd_weights_sha256,
         m.pilotnet_weights_sha256,
         m.torch_threads,
+        nice=m.perception_nice,
     )
 
 

@@ -53,6 +53,7 @@ class PerceptionSpec:
     pilotnet_sha256: str | None = None
     torch_threads: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
+    nice: int | None = None  # the child's niceness where permitted (lower: favoured for a core)
 
 
 def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
@@ -61,6 +62,11 @@ def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
     import cv2
 
     cv2.setNumThreads(1)
+    if spec.nice is not None:
+        try:
+            os.nice(spec.nice - os.nice(0))
+        except OSError:  # lowering it needs root or CAP_SYS_NICE: run at the inherited niceness
+            log.info("perception process: niceness %d not permitted; running at %d", spec.nice, os.nice(0))
     from control.policy_factory import build_policy
 
     return build_policy(

@@ -6,8 +6,11 @@ owns the engagement state machine and guarantees, for every :class:`EnvelopeOutp
 - every value is a finite ``float``;
 - ``|steer_angle| <= max_steer`` and ``0 <= speed <= max_speed`` (no reverse);
 - the change from the reference output is within the rate limits:
-  ``|d steer_angle| <= max_steer_rate * period`` and
-  ``-max_decel * period <= d speed <= max_accel * period``.
+  ``|d steer_angle| <= max_steer_rate * dt`` and
+  ``-max_decel * dt <= d speed <= max_accel * dt``, with ``dt`` the tick's ``elapsed`` time
+  clamped to ``[0, period]`` (one ``period`` when not given): an event-triggered send between two
+  cyclic ticks moves the actuators only as far as the time since the last output allows, and a
+  late tick never catches up.
 
 The reference is the previously emitted output, except at an engage edge: after a successful
 :meth:`SafetyEnvelope.engage` the reference is the measured state (clamped) handed to ``engage``,
@@ -24,11 +27,11 @@ States (the integer values go on CAN):
   (None) holds the last output. A request with a non-finite field means the controller is broken:
   it is rejected and the envelope degrades on the same tick.
 - DEGRADED: the minimum-risk stop. Requests are ignored, steering is held, speed ramps down by
-  ``stop_decel * period`` per tick; the tick that reaches 0 emits SAFE_STOP.
+  ``stop_decel * dt`` per tick; the tick that reaches 0 emits SAFE_STOP.
 - SAFE_STOP: standstill after a degrade; speed 0, steering held, until an explicit engage or
   disengage.
 
-Pure code: no I/O, no clocks, no logging. Time is the fixed tick ``period``.
+Pure code: no I/O, no clocks, no logging. Time is the caller's ``elapsed`` (at most ``period``).
 """
 
 from __future__ import annotations
@@ -179,22 +182,26 @@ class SafetyEnvelope:
         else:
             self._counters["degrade_ignored"] += 1
 
-    def step(self, request: ActuatorRequest | None) -> EnvelopeOutput:
-        """One tick: apply ``request`` (or hold, when None) according to the state; the CAN output."""
+    def step(self, request: ActuatorRequest | None, elapsed: float | None = None) -> EnvelopeOutput:
+        """One tick: apply ``request`` (or hold, when None) according to the state; the CAN output.
+
+        ``elapsed``: s since the previous output, clamped to ``[0, period]`` (non-finite: 0, no
+        change); None: one period. The rate limits and the ramps scale with it."""
         self._counters["ticks"] += 1
+        frac = self._fraction(elapsed)
         if self._state is EngagementState.ENGAGED:
-            self._step_engaged(request)
+            self._step_engaged(request, frac)
         elif request is not None:
             self._counters["ignored_requests"] += 1
         # ENGAGED has been handled (and may have degraded on this very tick); the others follow.
         if self._state is EngagementState.DEGRADED:
-            self._speed = max(0.0, self._speed - self._stop_step)
+            self._speed = max(0.0, self._speed - self._stop_step * frac)
             if self._speed == 0.0:
                 self._transition(EngagementState.SAFE_STOP, f"standstill ({self._reason})", "safe_stops")
         elif self._state is EngagementState.SAFE_STOP:
             self._speed = 0.0
         elif self._state is EngagementState.DISENGAGED:
-            self._speed = max(0.0, self._speed - self._decel_step)
+            self._speed = max(0.0, self._speed - self._decel_step * frac)
         self._engage_edge = False
         return EnvelopeOutput(
             enable=self._state is not EngagementState.DISENGAGED,
@@ -204,7 +211,16 @@ class SafetyEnvelope:
             reason=self._reason,
         )
 
-    def _step_engaged(self, request: ActuatorRequest | None) -> None:
+    def _fraction(self, elapsed: float | None) -> float:
+        """The share of a full tick's rate limits that ``elapsed`` allows, in [0, 1]."""
+        if elapsed is None:
+            return 1.0
+        dt = _as_finite(elapsed)
+        if dt is None:
+            return 0.0
+        return min(1.0, max(0.0, dt / self._period))
+
+    def _step_engaged(self, request: ActuatorRequest | None, frac: float) -> None:
         if request is None:
             self._counters["held_no_request"] += 1
             return
@@ -218,11 +234,10 @@ class SafetyEnvelope:
             return  # the first output after an engage is the measured state itself
         target_steer = self._clamp_steer(steer)
         target_speed = self._clamp_speed(speed)
-        self._steer = self._rate_limit(
-            target_steer, self._steer, -self._steer_step, self._steer_step, "rate_limited_steer"
-        )
+        steer_step = self._steer_step * frac
+        self._steer = self._rate_limit(target_steer, self._steer, -steer_step, steer_step, "rate_limited_steer")
         self._speed = self._rate_limit(
-            target_speed, self._speed, -self._decel_step, self._accel_step, "rate_limited_speed"
+            target_speed, self._speed, -self._decel_step * frac, self._accel_step * frac, "rate_limited_speed"
         )
 
     def _rate_limit(self, target: float, last: float, down: float, up: float, counter: str) -> float:

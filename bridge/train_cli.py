@@ -306,7 +306,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         last = summary.imitation.history[-1]
         meta.update(val_mae_c=last.val_mae_c, val_mae_w=last.val_mae_w, mean_mae_c=last.mean_mae_c)
     summary.weights["models/lvd.pt"] = save_model(
-        net, out / "lvd.pt", config=config, metadata={**meta, "stage": "imitation+qlearn"}
+        net, out / "lvd.pt", config=config, metadata={**meta, "stage": "imitation+qlearn"}, int8=True
     )
     summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)
     summary.notes.append(f"total wall time {time.perf_counter() - t_all:.0f} s on this machine's 2 CPU cores")

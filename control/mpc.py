@@ -84,6 +84,8 @@ _OSQP_SOLVED_INACCURATE = 2
 # OSQP_SIGINT: OSQP installs its own SIGINT handler for the length of a solve and swallows a Ctrl-C
 # (or `kill -INT`) that lands there; the tick is given up and the signal handed back to the process
 _OSQP_SIGINT = 10
+# OSQP_MAX_ITER_REACHED: accepted in RTI with `rti_max_iter` when the residual is small (see there)
+_OSQP_MAX_ITER_REACHED = 7
 
 
 class MpcSettings(BaseModel):
@@ -117,6 +119,20 @@ class MpcSettings(BaseModel):
     deadline_s: float | None = Field(default=None, ge=0, description="a tick slower than this falls back")
     failure_limit: int = Field(default=5, ge=1, description="consecutive failures before stop_requested")
     osqp_max_iter: int = Field(default=10000, ge=1)
+    # 40: on the bench's closed loops 99 % of ticks converge within 40 iterations and the rest are
+    # within rti_max_residual of feasible there (p99 0.59 -> 0.42 ms, the same tracking)
+    rti_max_iter: int | None = Field(
+        default=40,
+        ge=1,
+        description="RTI: OSQP iterations per tick when the iterate is then within rti_max_residual of "
+        "feasible (real-time iteration: the next tick starts from it); a solve further off goes on to "
+        "osqp_max_iter. None: every tick solved to tolerance",
+    )
+    # 0.003: the predicted plan then meets its bounds to 0.003 (the applied input is projected onto
+    # them exactly); 0.001 made the bench's stalled ticks go on (p99 0.67 ms)
+    rti_max_residual: float = Field(
+        default=0.003, gt=0, description="RTI: the largest primal residual (m, rad, m/s) of an iterate cut short"
+    )
     # the QP's variables are steps from the guess: small, so the absolute tolerance governs (scaled units)
     osqp_eps_abs: float = Field(default=1e-4, gt=0)
     osqp_eps_rel: float = Field(default=1e-5, gt=0)
@@ -456,7 +472,7 @@ class Mpc:
             polishing=s.osqp_polishing,
             eps_abs=s.osqp_eps_abs,
             eps_rel=s.osqp_eps_rel,
-            max_iter=s.osqp_max_iter,
+            max_iter=self._iteration_cap(),
             check_termination=s.osqp_check_termination,
             check_dualgap=s.osqp_check_dualgap,
             scaling=10 if s.qp_scaling == "osqp" else 0,
@@ -465,6 +481,13 @@ class Mpc:
             **extra,
         )
         return solver
+
+    def _iteration_cap(self) -> int:
+        """OSQP's max_iter per solve: RTI's cap when set (never above osqp_max_iter), else osqp_max_iter."""
+        s = self.settings
+        if s.mode == "rti" and s.rti_max_iter is not None:
+            return min(s.rti_max_iter, s.osqp_max_iter)
+        return s.osqp_max_iter
 
     def _scale(self, weights: bool) -> None:
         """Fill the scaled copies OSQP sees from the physical QP data (P's diagonal only when asked)."""
@@ -702,13 +725,32 @@ class Mpc:
             ext.warm_start(x / sc.d, None)
         ext.solve()
         info = ext.info
+        iters = int(info.iter)
+        cap = self._iteration_cap()
+        if (
+            info.status_val == _OSQP_MAX_ITER_REACHED
+            and cap < s.osqp_max_iter
+            and float(info.prim_res) * self._e_min_inv > s.rti_max_residual
+        ):
+            # RTI's cap cut a solve that is still far from feasible (a jump of the reference, a start
+            # far off the path): go on from its iterate (OSQP warm-starts from it) to osqp_max_iter
+            self._solver.update_settings(max_iter=s.osqp_max_iter - cap)
+            ext.solve()
+            self._solver.update_settings(max_iter=cap)
+            info = ext.info
+            iters += int(info.iter)
         self._info = info
-        self._qp_iters = int(info.iter)
+        self._qp_iters = iters
         sol = ext.solution
         x_new: FloatArray = sol.x * sc.d
         if info.status_val == _OSQP_SIGINT:
             signal.raise_signal(signal.SIGINT)
-        if info.status_val not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE):
+        cut_short = (
+            info.status_val == _OSQP_MAX_ITER_REACHED
+            and cap < s.osqp_max_iter
+            and float(info.prim_res) * self._e_min_inv <= s.rti_max_residual
+        )
+        if info.status_val not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE) and not cut_short:
             self._qp_failure = f"osqp status {info.status}"
             return None
         if not math.isfinite(float(x_new.sum())):

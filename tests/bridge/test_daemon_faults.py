@@ -148,6 +148,8 @@ async def test_mpc_failure_falls_back_then_stops(tmp_path: Path) -> None:
 async def test_nothing_listens_beyond_loopback(tmp_path: Path) -> None:
     async with drive(tmp_path) as d:
         await d.wait_for(lambda: d.daemon.counters["control.steps"] > 0, 30, "control steps")
+        # a command carrying a new vision output went on CAN at once (can.event_send)
+        await d.wait_for(lambda: d.daemon.bridge.sender.stats.kicks > 0, 30, "an event-triggered send")
         conns = psutil.Process().net_connections(kind="inet")
         assert conns
         for conn in conns:

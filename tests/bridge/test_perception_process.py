@@ -74,3 +74,19 @@ def test_a_child_that_cannot_load_its_weights_fails_at_start(tmp_path: object) -
     spec = PerceptionSpec("lvd-nmpc", params, DEFAULT_LVD_WEIGHTS.with_name("missing.pt"), DEFAULT_PILOTNET_WEIGHTS)
     with pytest.raises(PerceptionProcessError, match=r"missing\.pt"):
         PerceptionProcess(spec).start()
+
+
+def test_the_child_takes_its_niceness() -> None:
+    import psutil
+
+    # raising it is always permitted; lowering it (the default, -10) needs root or CAP_SYS_NICE
+    params = params_for("straight")
+    want = min(19, os.nice(0) + 3)
+    spec = PerceptionSpec("dwa-nmpc", params, DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS, nice=want)
+    pp = PerceptionProcess(spec)
+    pp.start()
+    try:
+        assert pp.pid is not None and psutil.Process(pp.pid).nice() == want
+    finally:
+        pp.close()
+    assert os.nice(0) != want  # this process is untouched

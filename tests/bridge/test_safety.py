@@ -498,9 +498,15 @@ _any_float = st.one_of(
     st.sampled_from([0.0, 1e308, -1e308, 5e-324, 0.42, 0.55, 3.0, 30.0]),
 )
 _request = st.one_of(st.none(), st.builds(ActuatorRequest, steer_angle=_any_float, speed=_any_float))
+# a tick's elapsed time as a multiple of the period: None (one period), early, late, or garbage
+_elapsed = st.one_of(
+    st.none(),
+    st.floats(min_value=-1.0, max_value=3.0),
+    st.sampled_from([0.0, 0.3, 1.0, math.nan, math.inf, -math.inf]),
+)
 _operation = st.one_of(
-    st.tuples(st.just("step"), _request, st.integers(min_value=1, max_value=4)),
-    st.tuples(st.just("step"), _request, st.integers(min_value=1, max_value=800)),  # to reach SAFE_STOP
+    st.tuples(st.just("step"), _request, st.integers(min_value=1, max_value=4), _elapsed),
+    st.tuples(st.just("step"), _request, st.integers(min_value=1, max_value=800), st.none()),  # to SAFE_STOP
     st.tuples(st.just("engage"), _any_float, _any_float),
     st.tuples(st.just("disengage"), st.sampled_from(["", "driver override"])),
     st.tuples(st.just("degrade"), st.sampled_from(["", "stale camera"])),
@@ -525,9 +531,6 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
     params: VehicleParams, period: float, operations: list[tuple[Any, ...]]
 ) -> None:
     env = SafetyEnvelope(params, period)
-    steer_step = params.max_steer_rate * period
-    accel_step = params.max_accel * period
-    decel_step = params.max_decel * period
     ref_steer, ref_speed = 0.0, 0.0  # the previous output, or the measured state at an engage edge
     edge = False
     model = S.DISENGAGED  # the state the rules predict
@@ -550,9 +553,14 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
             if model is S.ENGAGED:
                 model = S.DEGRADED
         else:
-            request, repeats = op[1], op[2]
+            request, repeats, share = op[1], op[2], op[3]
+            elapsed = None if share is None else share * period
+            frac = 1.0 if share is None else 0.0 if not math.isfinite(share) else _clamp(share, 0.0, 1.0)
+            steer_step = params.max_steer_rate * period * frac
+            accel_step = params.max_accel * period * frac
+            decel_step = params.max_decel * period * frac
             for _ in range(repeats):
-                out = env.step(request)
+                out = env.step(request, elapsed)
                 # finite, within limits, within rate limits of the reference
                 assert math.isfinite(out.steer_angle) and math.isfinite(out.speed)
                 assert abs(out.steer_angle) <= params.max_steer
@@ -602,3 +610,33 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
                 ref_steer, ref_speed = out.steer_angle, out.speed
                 edge = False
         assert state_of(env) is model
+
+
+# --- elapsed time: event-triggered sends between cyclic ticks ------------------------------
+
+
+def test_an_early_tick_moves_only_as_far_as_its_elapsed_time() -> None:
+    env = engaged()
+    p = MODEL_CAR
+    out = env.step(req(0.4, 3.0), elapsed=0.3 * DT)  # 3 ms after the last output
+    assert out.steer_angle == pytest.approx(p.max_steer_rate * 0.3 * DT)
+    assert out.speed == pytest.approx(p.max_accel * 0.3 * DT)
+    full = env.step(req(0.4, 3.0))  # a cyclic tick: a full period's step from there
+    assert full.steer_angle == pytest.approx(p.max_steer_rate * 1.3 * DT)
+
+
+@pytest.mark.parametrize("elapsed", [5 * DT, 1e9])
+def test_a_late_tick_never_catches_up(elapsed: float) -> None:
+    env = engaged()
+    out = env.step(req(0.4, 3.0), elapsed=elapsed)
+    assert out.steer_angle == pytest.approx(MODEL_CAR.max_steer_rate * DT)
+
+
+@pytest.mark.parametrize("elapsed", [0.0, -DT, math.nan, math.inf, -math.inf])
+def test_no_or_bad_elapsed_time_changes_nothing(elapsed: float) -> None:
+    env = engaged(0.1, 1.0)
+    out = env.step(req(0.4, 3.0), elapsed=elapsed)
+    assert (out.steer_angle, out.speed, out.state) == (0.1, 1.0, S.ENGAGED)
+    env.degrade("test")
+    assert env.step(None, elapsed=elapsed).speed == 1.0  # the stop ramp waits for time to pass too
+    assert env.step(None, elapsed=DT).speed == pytest.approx(1.0 - MODEL_CAR.stop_decel * DT)

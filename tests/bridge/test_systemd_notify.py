@@ -166,7 +166,9 @@ def test_unit_is_a_notify_service_with_a_watchdog() -> None:
     assert float(s["WatchdogSec"][0]) == 2.0
     assert s["Restart"] == ["on-failure"] and s["KillSignal"] == ["SIGTERM"]
     assert "TimeoutStopSec" in s
-    assert s["User"] == ["lvd"] and s["AmbientCapabilities"] == [""]
+    # an unprivileged user whose one capability is real-time scheduling for the CAN sender thread
+    assert s["User"] == ["lvd"] and s["AmbientCapabilities"] == ["CAP_SYS_NICE"]
+    assert s["CapabilityBoundingSet"] == ["CAP_SYS_NICE"] and "LimitRTPRIO" in s
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")

@@ -107,11 +107,13 @@ def test_rate_limits_hold_between_ticks(params: VehicleParams) -> None:
         assert -params.max_decel * dt - 1e-9 <= r.speed - prev_speed <= params.max_accel * dt + 1e-9
         assert abs(r.steer - prev_steer) <= params.max_steer_rate * dt + 1e-9
         assert 0.0 <= r.speed <= params.max_speed
-        # the plan respects them too, to the solver's tolerance
+        # the plan respects them too, to the solver's tolerance (or the residual RTI accepts when it
+        # cuts a solve short at rti_max_iter)
+        tol = max(1e-3, settings.rti_max_residual)
         du = np.diff(r.inputs, axis=0)
-        assert np.all(np.abs(du[:, 1]) <= params.max_steer_rate * params.cg_to_rear / params.wheelbase * dt + 1e-3)
-        assert np.all(du[:, 0] <= params.max_accel * dt + 1e-3)
-        assert np.all(du[:, 0] >= -params.max_decel * dt - 1e-3)
+        assert np.all(np.abs(du[:, 1]) <= params.max_steer_rate * params.cg_to_rear / params.wheelbase * dt + tol)
+        assert np.all(du[:, 0] <= params.max_accel * dt + tol)
+        assert np.all(du[:, 0] >= -params.max_decel * dt - tol)
         prev_speed, prev_steer = r.speed, r.steer
         z = step(z, [r.speed, r.slip], dt, params.cg_to_rear)
     assert fallbacks <= 2, fallbacks
@@ -299,3 +301,28 @@ def test_converged_mode_with_a_cost_tolerance_stops_early_and_still_matches_ipop
             z = step(z, [r.speed, r.slip], 0.1, params.cg_to_rear)
         qps[cost_tol] = sum(n_qp[1:])  # after the first tick the guess is the shifted plan
     assert qps[1e-3] < qps[0.0]
+
+
+def test_rti_iteration_cap_cuts_short_only_near_feasible() -> None:
+    # start off the path so the first QP needs many iterations
+    params = MODEL_CAR
+    path = straight(100.0)
+    z = np.array([0.0, 0.6, 0.2])
+    zd = path.desired_trajectory(z, 1.0, 30, 0.1)
+
+    def first_tick(**settings: float) -> MpcResult:
+        mpc = Mpc(params, MpcSettings(**settings))  # type: ignore[arg-type]
+        mpc.reset((1.0, 0.0))
+        return mpc.step(z, zd)
+
+    full = first_tick(rti_max_iter=None)
+    assert full.stats.qp_iterations > 5 and full.stats.status == "solved"
+    # accepted after 5 iterations when any residual will do: the iterate is used, not a fallback
+    cut = first_tick(rti_max_iter=5, rti_max_residual=1e6)
+    assert cut.stats.qp_iterations == 5 and not cut.fallback
+    assert cut.stats.status == "maximum iterations reached"
+    assert abs(cut.steer) <= params.max_steer  # the applied input is projected onto its bounds
+    # an iterate further off than the residual allows goes on to a full solve from where it stopped
+    cont = first_tick(rti_max_iter=5, rti_max_residual=1e-12)
+    assert cont.stats.qp_iterations > 5 and not cont.fallback and cont.stats.status == "solved"
+    assert abs(cont.steer - full.steer) < 1e-3

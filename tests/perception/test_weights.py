@@ -10,7 +10,7 @@ import torch
 
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.pilotnet import PilotNet, PilotNetConfig
-from perception.weights import WeightsError, load_lvd, load_pilotnet, save_model, sidecar
+from perception.weights import WeightsError, file_sha256, load_lvd, load_pilotnet, save_model, sidecar
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -103,3 +103,55 @@ def test_save_rejects_bad_arguments(tmp_path: Path) -> None:
         save_model(LvdNet(SMALL), tmp_path / "x.pt", config=PilotNetConfig(), metadata={})
     with pytest.raises(ValueError, match="JSON"):
         save_model(LvdNet(SMALL), tmp_path / "x.pt", config=SMALL, metadata={"bad": object()})
+
+
+def test_int8_rows_quarter_the_big_matrices_and_stay_close(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    net = LvdNet(SMALL).eval()
+    half_path, int8_path = tmp_path / "half.pt", tmp_path / "int8.pt"
+    save_model(net, half_path, config=SMALL, metadata={})
+    save_model(net, int8_path, config=SMALL, metadata={}, int8=True)
+    payload = torch.load(int8_path, weights_only=True)
+    quantized = payload["int8_scales"]
+    assert quantized, "no matrix was stored as int8"
+    for name in quantized:
+        values = payload["state_dict"][name]
+        assert values.dtype is torch.int8 and int(values.abs().max()) == 127  # each row uses the full range
+    big = sum(net.state_dict()[k].numel() for k in quantized)
+    saved = half_path.stat().st_size - int8_path.stat().st_size
+    assert saved > 0.9 * big  # one byte saved per element (float16 -> int8), less the scales
+    loaded, _ = load_lvd(int8_path)
+    for name, tensor in loaded.state_dict().items():  # dequantized rows: within half a step of the original
+        original = net.state_dict()[name]
+        if name in quantized:
+            step = original.abs().amax(dim=1, keepdim=True) / 127
+            assert torch.all((tensor - original).abs() <= 0.5 * step + 1e-7), name
+    with torch.no_grad():
+        assert torch.allclose(loaded(*_inputs()), net(*_inputs()), atol=5e-3)
+
+
+def test_an_unknown_format_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "future.pt"
+    save_model(LvdNet(SMALL), path, config=SMALL, metadata={})
+    payload = torch.load(path, weights_only=True)
+    payload["format"] = 99
+    torch.save(payload, path)
+    sidecar(path).unlink()
+    with pytest.raises(WeightsError, match=r"format 1 or 2 \(format 99\)"):
+        load_lvd(path, expected_sha256=file_sha256(path))
+
+
+def test_a_format_1_file_still_loads(tmp_path: Path) -> None:
+    # format 1 (float16 only, no int8 scales): the weights shipped before int8 storage
+    torch.manual_seed(0)
+    net = LvdNet(SMALL).eval()
+    path = tmp_path / "old.pt"
+    save_model(net, path, config=SMALL, metadata={})
+    payload = torch.load(path, weights_only=True)
+    payload["format"] = 1
+    del payload["int8_scales"]
+    torch.save(payload, path)
+    sidecar(path).unlink()
+    loaded, _ = load_lvd(path, expected_sha256=file_sha256(path))
+    with torch.no_grad():
+        assert torch.allclose(loaded(*_inputs()), net(*_inputs()), atol=2e-3)
