@@ -64,6 +64,7 @@ class Row:
     steps: int
     event_sends: int  # commands sent at once (can.event_send) rather than at the next tick
     missed_total: int  # missed ticks including the warm-up
+    stops: int  # minimum-risk stops the daemon made (a stop during the soak is a finding, not noise)
 
 
 def _pct(a: np.ndarray, q: float) -> float:
@@ -80,8 +81,7 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
     rss_base: float | None = None
     missed_warmup = 0
     warm = [False]  # set after the warm-up: from then on every tick is recorded
-    tick_times: list[float] = []  # s, monotonic, every CAN tick after the warm-up
-    tick_kicked: list[bool] = []
+    ticks_seen: list[tuple[float, bool]] = []  # (s monotonic, event-triggered) of each tick after the warm-up
     publish_to_can: list[float] = []
     laps = 0
     sim = SimService(
@@ -109,8 +109,7 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
         original(request, output)  # type: ignore[arg-type]
         if warm[0]:
             sender = daemon.bridge.sender
-            tick_times.append(sender.send_times[-1])
-            tick_kicked.append(sender.send_kicked[-1])
+            ticks_seen.append((sender.send_times[-1], sender.send_kicked[-1]))  # one append: no torn pair
         if pending is not None and daemon._pending is None and request is pending.request:
             published = sim.publish_times.get(pending.frame_stamp)
             if published is not None:
@@ -145,13 +144,15 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
         cpu1 = proc.cpu_times()
         rss_end = proc.memory_info().rss
         # the cadence after the warm-up (start-up: the child's torch import, first inferences)
-        times = np.array(tick_times)
-        kicked = np.array(tick_kicked, dtype=bool)
+        seen = list(ticks_seen)
+        times = np.array([t for t, _ in seen])
+        kicked = np.array([k for _, k in seen], dtype=bool)
         missed_total = daemon.bridge.sender.stats.missed
         missed = missed_total - missed_warmup
         event_sends = daemon.bridge.sender.stats.kicks
         frames = sim.counters.camera
         steps = daemon.counters["control.steps"]
+        stops = int(daemon.bridge.envelope.counters["degrades"])  # minimum-risk stops during the drive
         stages = {k: (p50, daemon.latency.percentiles(99)[k]) for k, p50 in daemon.latency.percentiles(50).items()}
     # the cycle's jitter: intervals that end in a cyclic tick (an event-triggered send restarts the
     # cycle, so the tick after it is a period after it; the send itself is not a late tick)
@@ -170,6 +171,7 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
         steps=steps,
         event_sends=event_sends,
         missed_total=int(missed_total),
+        stops=stops,
     )
 
 
@@ -186,7 +188,14 @@ async def _main(args: argparse.Namespace) -> int:
         )
         for name, overrides, length in peers:
             print(f"driving {name} for {length:.0f} s ...", flush=True)
-            rows.append(await _drive(name, args.policy, args.route, length, overrides, Path(tmp)))
+            r = await _drive(name, args.policy, args.route, length, overrides, Path(tmp))
+            rows.append(r)
+            print(
+                f"  {name}: e2e p50/p99 {_pct(r.e2e, 50):.2f}/{_pct(r.e2e, 99):.2f} ms, jitter p99 "
+                f"{r.jitter_p99_ms:.3f} ms, missed {r.missed} ({r.missed_total} with the warm-up), "
+                f"minimum-risk stops {r.stops}",
+                flush=True,
+            )
     print()
     print(f"policy {args.policy}, route {args.route}, camera 20 Hz, logging on, {os.cpu_count()} CPUs")
     head = f"{'peer':18s} {'e2e p50':>8s} {'e2e p99':>8s} {'vision p99':>10s} {'MPC cpu p99':>11s} "

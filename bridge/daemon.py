@@ -230,7 +230,8 @@ class Daemon(AsyncService):
             self.bridge.sender.on_tick = self._on_can_tick
             if self.perception_process is not None:
                 await asyncio.to_thread(self.perception_process.start)
-                self._stack.callback(self.perception_process.close)
+                # closing joins the child (up to seconds): off the loop, which still serves the shutdown
+                self._stack.push_async_callback(asyncio.to_thread, self.perception_process.close)
             await self.bridge.start()
         except BaseException:
             await self._stack.aclose()

@@ -62,11 +62,6 @@ def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
     import cv2
 
     cv2.setNumThreads(1)
-    if spec.nice is not None:
-        try:
-            os.nice(spec.nice - os.nice(0))
-        except OSError:  # lowering it needs root or CAP_SYS_NICE: run at the inherited niceness
-            log.info("perception process: niceness %d not permitted; running at %d", spec.nice, os.nice(0))
     from control.policy_factory import build_policy
 
     return build_policy(
@@ -80,12 +75,24 @@ def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
     ).policy
 
 
+def _take_niceness(nice: int | None) -> None:
+    if nice is None:
+        return
+    try:
+        os.nice(nice - os.nice(0))
+    except OSError:  # lowering it needs root or CAP_SYS_NICE: run at the inherited niceness
+        log.info("perception process: niceness %d not permitted; running at %d", nice, os.nice(0))
+
+
 def _child(conn: multiprocessing.connection.Connection, spec: PerceptionSpec) -> None:
     """The child's main loop: build the policy, then answer one request per frame."""
     try:
         from perception.frames import decode_jpeg
 
         policy = build_in_child(spec)
+        # after the start-up (torch's import and first allocations use every core): favoured then,
+        # the child would starve the daemon's loop on a two-core computer
+        _take_niceness(spec.nice)
     except Exception as exc:
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
