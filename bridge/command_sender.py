@@ -75,10 +75,13 @@ class CommandSender:
         return self._thread.stats if self._thread is not None else TickStats()
 
     def tick(self, now: float) -> EnvelopeOutput:
-        """One command period (or an event-triggered send): run the envelope over the time since
-        the last tick and send its output."""
+        """One command period, or an event-triggered send: run the envelope and send its output."""
         request = self.request
-        elapsed = None if self._last_tick is None else now - self._last_tick
+        # an event-triggered send moves the actuators only as far as the time since the last frame
+        # allows; a cyclic tick is one period (the schedule's, so a late tick's successor does not
+        # lose the time the late one could not make up)
+        kicked = self._thread is not None and self._thread.kicked
+        elapsed = now - self._last_tick if kicked and self._last_tick is not None else None
         self._last_tick = now
         with self.lock:
             out = self.envelope.step(request, elapsed)
@@ -89,7 +92,7 @@ class CommandSender:
             self.link.send(_frame(self._heartbeat, {"State": int(out.state)}))
         self._count += 1
         self.send_times.append(now)
-        self.send_kicked.append(self._thread is not None and self._thread.kicked)
+        self.send_kicked.append(kicked)
         self.last_output = out
         if self.on_tick is not None:
             self.on_tick(request, out)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import itertools
 import uuid
 
 import can
@@ -148,6 +149,40 @@ async def test_bus_off_error_frame_reopens_the_bus() -> None:
             injector.shutdown()
         assert bridge.link.counters["bus_off"] == 1 and bridge.link.counters["bus_lost"] == 1
         assert len(opener.opened) == 2  # a fresh bus object after the bus-off
+    finally:
+        await bridge.close()
+        await service.close()
+
+
+async def test_an_event_triggered_send_is_rate_limited_by_its_elapsed_time() -> None:
+    # engaged with the ECUs, a steering request far away: each cyclic tick moves a full step, an
+    # event-triggered send (kick) right after a tick only as far as the time since that tick allows
+    bridge, service = await _engaged_pair(VanishingOpener())
+    outputs: list[tuple[float, bool, float]] = []  # (tick time, kicked, steer)
+
+    def on_tick(request: object, out: object) -> None:
+        sender = bridge.sender
+        outputs.append((sender.send_times[-1], sender.send_kicked[-1], out.steer_angle))  # type: ignore[attr-defined]
+
+    bridge.sender.on_tick = on_tick  # type: ignore[assignment]
+    try:
+        bridge.request(ActuatorRequest(steer_angle=PASSENGER_CAR.max_steer, speed=2.0))
+        await asyncio.sleep(0.05)
+        for _ in range(10):  # a kick that a loaded machine delays to the deadline merges into that tick
+            seen = len(outputs)
+            await _wait_for(lambda: len(outputs) > seen)  # just after a cyclic tick  # noqa: B023
+            await asyncio.sleep(0.003)
+            bridge.sender.kick()
+            await asyncio.sleep(0.03)
+            if any(k for _, k, _ in outputs[seen:]):
+                break
+        step = PASSENGER_CAR.max_steer_rate * PERIOD
+        for (t0, _, s0), (t1, kicked, s1) in itertools.pairwise(outputs):
+            allowed = PASSENGER_CAR.max_steer_rate * (t1 - t0) if kicked else step
+            assert s1 - s0 <= allowed + 1e-9, (t1 - t0, kicked, s1 - s0)
+        kicked_steps = [(t1 - t0, s1 - s0) for (t0, _, s0), (t1, k, s1) in itertools.pairwise(outputs) if k]
+        assert kicked_steps and all(dt < PERIOD and ds < step for dt, ds in kicked_steps)
+        assert bridge.sender.stats.kicks >= 1
     finally:
         await bridge.close()
         await service.close()
