@@ -67,7 +67,6 @@ class CommandSender:
         self.period = self._steering.spec.period  # s, from the DBC
         self._heartbeat_every = max(1, round(self._heartbeat.spec.period / self.period))
         self._count = 0
-        self._last_tick: float | None = None
         self._thread: PeriodicThread | None = None
 
     @property
@@ -81,8 +80,7 @@ class CommandSender:
         # allows; a cyclic tick is one period (the schedule's, so a late tick's successor does not
         # lose the time the late one could not make up)
         kicked = self._thread is not None and self._thread.kicked
-        elapsed = now - self._last_tick if kicked and self._last_tick is not None else None
-        self._last_tick = now
+        elapsed = now - self.send_times[-1] if kicked and self.send_times else None
         with self.lock:
             out = self.envelope.step(request, elapsed)
         enable = int(out.enable)

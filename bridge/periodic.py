@@ -109,7 +109,7 @@ class PeriodicThread:
         self._stop = threading.Event()
         self._wake = threading.Event()  # set by stop() and kick()
         self.kicked = False  # whether the tick in progress (or the last) was a kick's
-        self._kicked = False
+        self._kick_pending = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> None:
@@ -119,7 +119,7 @@ class PeriodicThread:
         """Run the next tick now instead of at its deadline (at least `min_gap` s after the last
         one), and count the following deadlines from it: an event-triggered send in a cyclic
         stream (AUTOSAR COM's mixed transmission mode). Thread-safe."""
-        self._kicked = True
+        self._kick_pending = True
         self._wake.set()
 
     def stop(self, timeout: float = 1.0) -> None:
@@ -145,20 +145,20 @@ class PeriodicThread:
         while not self._stop.is_set():
             now = time.monotonic()
             delay = start + k * self.period - now
-            if self._kicked and now - last >= self.min_gap:
-                self._kicked = False
+            if self._kick_pending and now - last >= self.min_gap:
+                self._kick_pending = False
                 start, k = now, 0  # this tick, then a period from it
                 self.stats.kicks += 1
                 self.kicked = True
             elif delay > 0:
                 # woken early by kick() or stop(): look again; a kick within min_gap of the last tick
                 # waits out the gap (or the deadline, if sooner)
-                wait = delay if not self._kicked else min(delay, last + self.min_gap - now)
+                wait = delay if not self._kick_pending else min(delay, last + self.min_gap - now)
                 if self._wake.wait(max(wait, 0.0)):
                     self._wake.clear()
                 continue
             else:
-                self._kicked = False  # a deadline tick: it sends whatever the kick was for
+                self._kick_pending = False  # a deadline tick: it sends whatever the kick was for
                 self.kicked = False
             self.stats.ticks += 1
             last = time.monotonic()

@@ -482,6 +482,10 @@ class Mpc:
         )
         return solver
 
+    def _cut_short(self, info: Any) -> bool:
+        """The solve stopped at RTI's iteration cap (not at osqp_max_iter itself)."""
+        return bool(info.status_val == _OSQP_MAX_ITER_REACHED and self._iteration_cap() < self.settings.osqp_max_iter)
+
     def _iteration_cap(self) -> int:
         """OSQP's max_iter per solve: RTI's cap when set (never above osqp_max_iter), else osqp_max_iter."""
         s = self.settings
@@ -727,11 +731,7 @@ class Mpc:
         info = ext.info
         iters = int(info.iter)
         cap = self._iteration_cap()
-        if (
-            info.status_val == _OSQP_MAX_ITER_REACHED
-            and cap < s.osqp_max_iter
-            and float(info.prim_res) * self._e_min_inv > s.rti_max_residual
-        ):
+        if self._cut_short(info) and float(info.prim_res) * self._e_min_inv > s.rti_max_residual:
             # RTI's cap cut a solve that is still far from feasible (a jump of the reference, a start
             # far off the path): go on from its iterate (OSQP warm-starts from it) to osqp_max_iter
             self._solver.update_settings(max_iter=s.osqp_max_iter - cap)
@@ -745,12 +745,8 @@ class Mpc:
         x_new: FloatArray = sol.x * sc.d
         if info.status_val == _OSQP_SIGINT:
             signal.raise_signal(signal.SIGINT)
-        cut_short = (
-            info.status_val == _OSQP_MAX_ITER_REACHED
-            and cap < s.osqp_max_iter
-            and float(info.prim_res) * self._e_min_inv <= s.rti_max_residual
-        )
-        if info.status_val not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE) and not cut_short:
+        accepted = self._cut_short(info) and float(info.prim_res) * self._e_min_inv <= s.rti_max_residual
+        if info.status_val not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE) and not accepted:
             self._qp_failure = f"osqp status {info.status}"
             return None
         if not math.isfinite(float(x_new.sum())):

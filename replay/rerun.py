@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from bridge.daemon import PERCEPTION_TOPIC, mpc_record, plan_message
-from bridge.daemon_config import DaemonSettings
+from bridge.daemon_config import DaemonSettings, perception_spec
 from bridge.messages import Plan
 from bridge.perception_process import START_TIMEOUT, PerceptionSpec
 from control.policies import DrivingPolicy, PerceptionOutput, RouteView, VehicleState
@@ -83,19 +83,39 @@ def logged_settings(config: dict[str, Any]) -> DaemonSettings:
     return DaemonSettings.model_validate(config)
 
 
-def build_for_log(
-    settings: DaemonSettings, params: VehicleParams, policy: str | None, weights: Path | None
-) -> tuple[DrivingPolicy, str | None]:
+def rerun_settings(settings: DaemonSettings, policy: str | None, weights: Path | None) -> DaemonSettings:
+    """The logged configuration as the re-run uses it: `policy` and `weights` (for that policy's
+    network) instead of the logged ones, no MPC deadline (timing must not change the result), and
+    perception in a child process available (the default mode's), at the parent's niceness."""
     name = policy or settings.policy
-    mpc = settings.mpc.model_copy(update={"deadline_s": None})  # timing must not change the result
+    # the weight files are checked against their sidecars; the child runs at the niceness of this process
+    update: dict[str, Any] = {
+        "perception_process": True,
+        "perception_nice": None,
+        "lvd_weights_sha256": None,
+        "pilotnet_weights_sha256": None,
+    }
+    if weights is not None and name == "lvd-nmpc":
+        update["lvd_weights"] = weights
+    elif weights is not None and name == "pilotnet":
+        update["pilotnet_weights"] = weights
+    models = settings.models.model_copy(update=update)
+    return settings.model_copy(
+        update={"policy": name, "models": models, "mpc": settings.mpc.model_copy(update={"deadline_s": None})}
+    )
+
+
+def build_for_log(settings: DaemonSettings, params: VehicleParams) -> tuple[DrivingPolicy, str | None]:
+    """The policy of `rerun_settings`' output, and the hash of the weights it loaded."""
+    m = settings.models
     built = build_policy(
-        name,
+        settings.policy,
         params,
-        mpc_settings=mpc,
+        mpc_settings=settings.mpc,
         dwa_settings=settings.dwa,
-        lvd_weights=weights if weights is not None and name == "lvd-nmpc" else settings.models.lvd_weights,
-        pilotnet_weights=weights if weights is not None and name == "pilotnet" else settings.models.pilotnet_weights,
-        torch_threads=settings.models.torch_threads,
+        lvd_weights=m.lvd_weights,
+        pilotnet_weights=m.pilotnet_weights,
+        torch_threads=m.torch_threads,
     )
     return built.policy, built.weights_hash
 
@@ -170,9 +190,9 @@ def rerun_log(
     src = Path(source)
     t_start = time.perf_counter()
     head = read_log(src, topics=[])
-    settings = logged_settings(head.config)
+    settings = rerun_settings(logged_settings(head.config), policy, weights)
     params = head.vehicle or preset(settings.vehicle_preset)
-    pol, used_hash = build_for_log(settings, params, policy, weights)
+    pol, used_hash = build_for_log(settings, params)
     report = RerunReport(src, None, pol.name, weights_hash_logged=head.weights_hash, weights_hash_used=used_hash)
     writer = (
         LogWriter(output, f"rerun-{pol.name}", config=head.config, vehicle=params, weights_hash=used_hash)
@@ -192,7 +212,9 @@ def rerun_log(
     thread: threading.Thread | None = None
     try:
         if mode == "process":
-            child = _Child(src, _spec(settings, pol.name, params, weights), records=writer is not None)
+            spec = perception_spec(settings, params)
+            assert spec is not None  # rerun_settings turns the child process on
+            child = _Child(src, spec, records=writer is not None)
             thread = threading.Thread(target=child.receive, args=(emit, report, errors, outputs), daemon=True)
         elif mode == "thread":
             thread = threading.Thread(target=_read_inputs, args=(src, stage, report, errors, outputs), daemon=True)
@@ -265,13 +287,6 @@ def _read_inputs(
     finally:
         report.frames, report.missing_frames = stage.frames, stage.missing
         outputs.finish()
-
-
-def _spec(settings: DaemonSettings, name: str, params: VehicleParams, weights: Path | None) -> PerceptionSpec:
-    m = settings.models
-    lvd_w = weights if weights is not None and name == "lvd-nmpc" else m.lvd_weights
-    pilot_w = weights if weights is not None and name == "pilotnet" else m.pilotnet_weights
-    return PerceptionSpec(name, params, lvd_w, pilot_w, torch_threads=m.torch_threads)
 
 
 class _Child:

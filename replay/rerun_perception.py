@@ -62,11 +62,15 @@ class PerceptionStage:
     def __init__(self, policy: DrivingPolicy, emit: Emit, *, records: bool = False) -> None:
         self.policy = policy
         self.emit = emit
-        self.records = records
         self.frames = 0  # perception steps run
         self.missing = 0  # perception records whose camera frame (or route) is not in the log
         self._frames: dict[float, CameraFrame] = {}
         self._route: RouteView | None = None
+        self._record: Callable[..., dict[str, Any]] | None = None
+        if records:  # imported here, not per frame: the child reads logs without the daemon otherwise
+            from bridge.daemon import perception_record
+
+            self._record = perception_record
 
     def feed(self, topic: str, value: Any) -> None:
         if topic == ROUTE_TOPIC:
@@ -95,11 +99,9 @@ class PerceptionStage:
             return
         self.frames += 1
         logged = None
-        if self.records:
-            from bridge.daemon import perception_record
-
+        if self._record is not None:
             done = frame.stamp + float(record.get("latency_ms", 0.0)) / 1e3  # the live timing
-            logged = perception_record(frame, state, out, done)
+            logged = self._record(frame, state, out, done)
         self.emit(stamp, out, logged)
 
 
