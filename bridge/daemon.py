@@ -28,6 +28,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
+import gc
 import logging
 import math
 import threading
@@ -46,6 +48,7 @@ from bridge.can_bridge import CanBridge
 from bridge.can_bus import open_bus
 from bridge.can_link import BusOpener
 from bridge.daemon_config import DaemonSettings, settings_json
+from bridge.gc_pauses import GcPauseMonitor, freeze_startup_heap
 from bridge.health import CAN_LOST, ECU_FAULT, MPC_FAILING, HealthMonitor, InputMonitor
 from bridge.messages import (
     CameraFrame,
@@ -82,6 +85,8 @@ ODOMETRY_HISTORY = 64  # odometry messages kept to pair a frame with the state a
 PERCEPTION_FAILURES = 5  # consecutive perception errors before it counts as a fault
 PERCEPTION_FAILING = "perception_failing"
 PROCESS_RESTART_S = 2.0  # s between restarts of a dead perception process
+ECU_REARM_TICKS = 5  # Enable=0 command ticks sent before the enable edge that clears an ECU safe state
+ECU_ENGAGE_GRACE_S = 0.25  # s after an engage for the ECUs to report ACTIVE (status every 10-20 ms)
 
 
 class LatencyStats:
@@ -192,6 +197,10 @@ class Daemon(AsyncService):
         self._status_seq = 0
         self._started_mono = 0.0
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.gc_monitor = GcPauseMonitor()
+        self._disabled_ticks = 0  # consecutive CAN ticks sent with Enable=0 (they re-arm the ECUs)
+        self._engaged_at: float | None = None  # loop time of the last engage
+        self._rearm: asyncio.TimerHandle | None = None  # the engage that follows a re-arm
         self.closed = asyncio.Event()
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -232,6 +241,13 @@ class Daemon(AsyncService):
                 await asyncio.to_thread(self.perception_process.start)
                 # closing joins the child (up to seconds): off the loop, which still serves the shutdown
                 self._stack.push_async_callback(asyncio.to_thread, self.perception_process.close)
+            # start-up is over and nothing is engaged yet: one full collection now, and none that
+            # walks the start-up heap later (a 50-100 ms GIL pause starves the CAN sender)
+            frozen = freeze_startup_heap()
+            self._stack.callback(gc.unfreeze)
+            self.gc_monitor.install()
+            self._stack.callback(self.gc_monitor.remove)
+            log.info("start-up heap frozen: %d objects (%.0f ms)", frozen.frozen, 1e3 * frozen.seconds)
             await self.bridge.start()
         except BaseException:
             await self._stack.aclose()
@@ -254,6 +270,9 @@ class Daemon(AsyncService):
         """Commands to neutral, a final disengaged heartbeat, the log flushed and closed, Zenoh closed."""
         notify_stopping("shutting down")
         self._stop_watchdog.set()
+        if self._rearm is not None:
+            self._rearm.cancel()
+            self._rearm = None
         stuck = await cancel_and_wait(self._tasks, TASK_CANCEL_TIMEOUT, "daemon tasks")
         self._tasks.clear()
         if stuck:  # a bug; the shutdown goes on, the vehicle must still get its neutral commands
@@ -508,6 +527,7 @@ class Daemon(AsyncService):
 
     def _on_can_tick(self, request: ActuatorRequest | None, output: EnvelopeOutput) -> None:
         """Runs in the CAN sender thread after each tick's frames went out."""
+        self._disabled_ticks = 0 if output.enable else self._disabled_ticks + 1
         pending = self._pending
         if pending is None or request is not pending.request:
             return
@@ -538,23 +558,37 @@ class Daemon(AsyncService):
 
     # -- supervision ------------------------------------------------------------------------
 
-    def _ecu_problems(self, now_loop: float) -> list[str]:
+    def _ecu_problems(self, now_loop: float, *, engaged: bool) -> list[str]:
+        """ECU status problems: not reporting; while engaged (after the engage grace), not ACTIVE."""
         status = self.bridge.status
+        settled = self._engaged_at is not None and now_loop - self._engaged_at >= ECU_ENGAGE_GRACE_S
         problems = []
         for name in (STEERING_STATUS, POWERTRAIN_STATUS):
             latest = status.latest.get(name)
             if not status.alive(name, now_loop):
                 problems.append(f"{name} not received")
-            elif latest is not None and latest.state is EcuState.SAFE_STATE:
+            elif latest is None or not engaged or not settled:
+                continue
+            elif latest.state is EcuState.SAFE_STATE:
                 problems.append(f"{name}: ECU in its safe state ({latest.fault.name})")
+            elif latest.state is not EcuState.ACTIVE:
+                problems.append(f"{name}: ECU not active ({latest.state.name})")
         return problems
+
+    def _ecus_in_safe_state(self) -> list[str]:
+        """`<status frame> (<fault>)` of each ECU whose latest status is its safe state."""
+        return [
+            f"{name} ({latest.fault.name})"
+            for name, latest in self.bridge.status.latest.items()
+            if latest.state is EcuState.SAFE_STATE
+        ]
 
     def _supervise(self) -> None:
         assert self._loop is not None
         mono = time.monotonic()
         state = self.bridge.state
         if state is EngagementState.ENGAGED:
-            ecu = self._ecu_problems(self._loop.time())
+            ecu = self._ecu_problems(self._loop.time(), engaged=True)
             if ecu:
                 self.health.raise_fault(ECU_FAULT, mono, "; ".join(ecu))
             lost = self.bridge.link.counters["bus_lost"]
@@ -574,23 +608,50 @@ class Daemon(AsyncService):
             and self.settings.engage.mode == "auto"
             and not self._auto_engaged
             and not reasons
-            and not self._ecu_problems(self._loop.time())
+            and not self._ecu_problems(self._loop.time(), engaged=False)
+            and self._rearm is None
         ):
             self._engage("auto-engage at start-up")
-            self._auto_engaged = self.bridge.state is EngagementState.ENGAGED
 
-    def _engage(self, why: str) -> bool:
+    def _engage(self, why: str, *, rearm: bool = True) -> bool:
+        """Engage if healthy. An ECU in its safe state leaves it only on an enable edge (Enable=0
+        frames, then Enable=1): from a standstill the daemon sends Enable=0 for ECU_REARM_TICKS
+        first and engages after them by itself (`rearm`; one try)."""
         assert self._loop is not None
+        self._rearm = None
+        if self.bridge.state is EngagementState.ENGAGED:
+            return True  # already: the envelope must not be re-seeded while engaged
         self.health.clear_faults()
-        reasons = self.health.degraded_reasons(time.monotonic()) + self._ecu_problems(self._loop.time())
+        reasons = self.health.degraded_reasons(time.monotonic())
+        reasons += self._ecu_problems(self._loop.time(), engaged=False)
         if self.perception is None:
             reasons.append("vision: no output yet")
+        safe = self._ecus_in_safe_state()
+        if safe and self._disabled_ticks < ECU_REARM_TICKS:
+            if self.bridge.state is EngagementState.DEGRADED:
+                reasons.append(f"ECU in its safe state: {', '.join(safe)}; engage after the minimum-risk stop")
+            elif not rearm:
+                reasons.append(f"ECU still in its safe state after re-arming: {', '.join(safe)}")
         if reasons:
             self.event("warning", "safety", "engage refused: " + "; ".join(reasons))
+            return False
+        if safe and self._disabled_ticks < ECU_REARM_TICKS:
+            self.bridge.disengage("re-arming ECUs in their safe state")
+            delay = (ECU_REARM_TICKS + 2) * self.bridge.sender.period
+            self._rearm = self._loop.call_later(
+                delay, functools.partial(self._engage, f"{why}, ECUs re-armed", rearm=False)
+            )
+            self.event(
+                "info",
+                "safety",
+                f"ECU in its safe state: {', '.join(safe)}; re-arming with Enable=0, engaging in {1e3 * delay:.0f} ms",
+            )
             return False
         if not self.bridge.engage():
             self.event("warning", "safety", "engage refused by the envelope (ECUs not reporting?)")
             return False
+        self._engaged_at = self._loop.time()
+        self._auto_engaged = True  # engaged once, by whatever means: no auto-engage after this
         self.counters["engaged"] += 1
         self.event("info", "safety", f"engaged ({why})")
         return True
@@ -598,7 +659,12 @@ class Daemon(AsyncService):
     def request_engage(self, engage: bool, why: str = "request") -> bool:
         """An explicit engage or disengage (from the engage topic or a caller on the loop)."""
         if engage:
+            if self._rearm is not None:
+                return False  # an engage after re-arming the ECUs is on its way
             return self._engage(why)
+        if self._rearm is not None:
+            self._rearm.cancel()
+            self._rearm = None
         self.bridge.disengage(why)
         self.event("info", "safety", f"disengaged ({why})")
         return True
@@ -645,6 +711,7 @@ class Daemon(AsyncService):
         counters["can.ecu_status_rejected"] = self.bridge.status.rejected()
         ticks = self.bridge.sender.stats
         counters["can.missed_ticks"] = int(getattr(ticks, "missed", 0))
+        counters.update(self.gc_monitor.counters())
         if self.log is not None:
             stats = self.log.stats
             counters["log.written"] = int(stats.total_written)
@@ -667,7 +734,7 @@ class Daemon(AsyncService):
             state=self.bridge.state.name.lower(),
             inputs=self.health.to_status_inputs(mono),
             counters=counters,
-            latencies_ms=self.latency.summary(),
+            latencies_ms={**self.latency.summary(), **self.gc_monitor.percentiles_ms()},
             policy=self.policy.name,
             reasons=tuple(self.reasons),
             values={k: v for k, v in values.items() if math.isfinite(v)},

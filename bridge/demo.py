@@ -170,6 +170,7 @@ async def run_demo(
                     t_end = t_end or sim.sim_time + SETTLE_S
                     if sim.sim_time >= t_end:
                         break
+            counters = dict(daemon.status().counters)  # the daemon's, its inputs', CAN's and the GC's
         log_dir = daemon.log.run_dir if daemon.log is not None else None
     traj = np.array(samples) if samples else np.zeros((0, 5))
     outcome = sim.outcome if sim.outcome is not Outcome.RUNNING else Outcome.TIMEOUT
@@ -189,7 +190,7 @@ async def run_demo(
         latency_ms=daemon.latency.summary(),
         log_dir=log_dir,
         endpoint=endpoint,
-        counters={k: int(v) for k, v in daemon.counters.items()},
+        counters=counters,
         trajectory=traj,
         curvature=np.array(curv) if curv else np.zeros((0, 2)),
     )

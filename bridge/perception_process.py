@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.gc_pauses import freeze_startup_heap
 from control.policies import DrivingPolicy, PerceptionOutput, RouteView, VehicleState
 from vehicle.params import VehicleParams
 
@@ -90,6 +91,7 @@ def _child(conn: multiprocessing.connection.Connection, spec: PerceptionSpec) ->
         from perception.frames import decode_jpeg
 
         policy = build_in_child(spec)
+        freeze_startup_heap()  # torch's import heap: no later collection walks it (pauses of 50+ ms)
         # after the start-up (torch's import and first allocations use every core): favoured then,
         # the child would starve the daemon's loop on a two-core computer
         _take_niceness(spec.nice)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import gc
 import logging
 import time
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ from bridge.aio import TASK_CANCEL_TIMEOUT, cancel_and_wait
 from bridge.can_bus import CanSettings, open_bus
 from bridge.can_link import BusOpener
 from bridge.ecu_service import EcuService
+from bridge.gc_pauses import freeze_startup_heap
 from bridge.messages import CameraFrame, Odometry, Route
 from bridge.periodic import TickStats, ticks
 from bridge.service import AsyncService
@@ -135,6 +137,10 @@ class SimService(AsyncService):
             self._camera_pub = self._stack.enter_context(Publisher(self._session, self.vehicle, CameraFrame))
             self._odometry_pub = self._stack.enter_context(Publisher(self._session, self.vehicle, Odometry))
             self._route_pub = self._stack.enter_context(Publisher(self._session, self.vehicle, Route))
+            # the simulated ECUs time their command stream: a full collection walking the start-up
+            # heap (50-100 ms) would look like a CAN outage to them
+            freeze_startup_heap()
+            self._stack.callback(gc.unfreeze)
             await self.ecu_service.start()
         except BaseException:
             self._stack.close()

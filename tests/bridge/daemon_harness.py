@@ -165,7 +165,9 @@ def check_envelope(tap: CanTap, params: VehicleParams, period: float = 0.01) -> 
     for cmd in tap.steering:
         assert math.isfinite(cmd.steer)
         assert abs(cmd.steer) <= params.max_steer + 1e-3
-        if prev is not None:
+        if prev is not None and not (cmd.enable and not prev.enable):
+            # (an engage edge starts from the measured angle, where the ECU is, not from the
+            # disengaged stream's held value: that is no jump for the actuator.)
             # the envelope limits the change per tick; frames sent into a dead bus (a CAN outage)
             # never reach the tap, so the ticks between two seen frames count from their spacing.
             # The DBC's resolution rounds each value.

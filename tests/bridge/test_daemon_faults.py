@@ -11,6 +11,7 @@ import itertools
 import json
 import math
 import struct
+import time
 from pathlib import Path
 
 import psutil
@@ -20,6 +21,7 @@ from bridge.messages import Odometry
 from bridge.safety import EngagementState
 from replay.log_reader import read_log
 from tests.bridge.daemon_harness import Drive, check_envelope, drive
+from vehicle.ecu import EcuState, FaultCode
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -118,6 +120,40 @@ async def test_ecus_stop_answering_then_stop(tmp_path: Path) -> None:
         await d.wait_stopping(timeout=5)
         await d.wait_for(lambda: any("ecu" in r.lower() for r in d.daemon.reasons), 5, "the ECU reason")
         check_envelope(d.tap, d.params)
+
+
+async def test_ecu_timeout_then_stop_then_one_engage_rearms_and_engages(tmp_path: Path) -> None:
+    """A command stall longer than the ECUs' timeout: they fall into SAFE_STATE/TIMEOUT and the
+    daemon stops. An ECU leaves its safe state only on an enable edge, so one engage request from
+    the standstill sends Enable=0 frames first (re-arming them), then engages by itself."""
+    async with drive(tmp_path) as d:
+        await _engaged_then(d, 0.5)
+        ecus = (d.sim.ecu_service.steering, d.sim.ecu_service.powertrain)
+        assert all(e.state is EcuState.ACTIVE for e in ecus)
+
+        def stall() -> None:  # the sender cannot tick while the envelope's lock is held
+            with d.daemon.bridge.sender.lock:
+                time.sleep(0.3)
+
+        await asyncio.to_thread(stall)
+        await d.wait_for(lambda: all(e.fault is FaultCode.TIMEOUT for e in ecus), 5, "ECU timeouts")
+        await d.wait_for(lambda: d.daemon.bridge.state is EngagementState.SAFE_STOP, 10, "the standstill")
+        assert all(e.state is EcuState.SAFE_STATE for e in ecus)
+        assert d.daemon.request_engage(True, "test") is False  # re-arming first
+        rearm_from = time.monotonic()
+        assert d.daemon.bridge.state is EngagementState.DISENGAGED
+        await d.wait_engaged(timeout=2)
+        await d.wait_for(lambda: all(e.state is EcuState.ACTIVE for e in ecus), 2, "ACTIVE ECUs")
+        off = [c for c in d.tap.steering if c.time >= rearm_from and not c.enable]
+        assert len(off) >= 5  # the Enable=0 frames of the re-arm reached the bus
+        await asyncio.sleep(0.5)  # past the engage grace: the daemon drives on, no new stop
+        assert d.daemon.status().state == "engaged", d.daemon.reasons
+        assert d.daemon.request_engage(True, "test again") is True  # engaged already: nothing changes
+        check_envelope(d.tap, d.params)
+    events = [str(e["text"]) for e in _events(next(tmp_path.iterdir()))]
+    assert any("minimum-risk stop" in e and "safe state (TIMEOUT)" in e for e in events), events
+    assert any("re-arming with Enable=0" in e for e in events), events
+    assert any("ECUs re-armed" in e and e.startswith("engaged") for e in events), events
 
 
 async def test_can_bus_error_then_stop_and_reconnect(tmp_path: Path) -> None:

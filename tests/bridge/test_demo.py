@@ -50,6 +50,7 @@ async def test_demo_drives_with_the_shipped_lvd_network(tmp_path: Path) -> None:
     the road up to the first obstacle (the network does not go round obstacles yet)."""
     result = await run_demo(route=DEMO_ROUTE, policy="lvd-nmpc", seed=DEMO_SEED, out=tmp_path, duration=8.0)
     assert result.counters.get("engaged", 0) == 1
+    assert result.counters.get("gc.collections.gen0", 0) > 0  # the collector's pauses are reported
     assert result.distance_m > 30.0, result
     assert result.outcome is Outcome.TIMEOUT  # still driving after 8 s: no crash before the first obstacle
     assert result.e_xy is not None and result.e_xy < 1.0
