@@ -116,6 +116,16 @@ class LatencyStats:
 
 
 @dataclass(frozen=True)
+class _Step:
+    """A control step's output and what it was computed from."""
+
+    out: ControlOutput
+    state: VehicleState
+    perception: PerceptionOutput | None
+    mpc_done: float  # time.time() when the command was ready
+
+
+@dataclass(frozen=True)
 class _Pending:
     """A request waiting for its first CAN frame (for the latency record)."""
 
@@ -190,6 +200,10 @@ class Daemon(AsyncService):
         self._pending: _Pending | None = None
         self._vision_done = 0.0  # time.time() when the newest fresh vision output was ready
         self._last_can_frame_stamp: float | None = None
+        self._last_mpc_frame_stamp: float | None = None  # the frame of the last "mpc" latency sample
+        self._control_lock = threading.Lock()  # one control step at a time (two threads run them)
+        self._controlled_perception: PerceptionOutput | None = None  # the newest one a step used
+        self._vision_controlled = False  # the camera task ran the vision-triggered control step
         self._auto_engaged = False
         self._bus_lost_seen = 0  # CanLink "bus_lost" count already acted on
         self._perception_failures = 0
@@ -382,7 +396,9 @@ class Daemon(AsyncService):
                 continue
             state = self._vehicle_state(odo)
             try:
-                out = await loop.run_in_executor(self._perception_pool, self._perceive, frame, state, route)
+                out, done, step = await loop.run_in_executor(
+                    self._perception_pool, self._perceive_and_control, frame, state, route
+                )
             except FrameDecodeError as exc:
                 self.health["camera"].on_invalid("undecodable")
                 self.counters["camera.undecodable"] += 1
@@ -395,17 +411,42 @@ class Daemon(AsyncService):
                 self._perception_failed(f"non-finite output c={out.c} w={out.w}")
                 continue
             self._perception_failures = 0
-            done = time.time()
             if out.fresh:  # a frame the network skipped (it runs at its trained rate) changes nothing
                 self.latency.add("vision", done - frame.stamp)
                 self._vision_done = done
                 self.latency.add("perception_compute", out.compute_s)
                 self.perception = out
+                if isinstance(step, Exception):
+                    self._control_failed(step)
+                elif step is not None:
+                    self._supervise()
+                    self._after_control(step)
+                    self._vision_controlled = True
                 self._vision_event.set()
             else:
                 self.counters["perception.skipped_frames"] += 1
             if self.log is not None:
                 self.log.write_json(PERCEPTION_TOPIC, "lvd.Perception", perception_record(frame, state, out, done))
+
+    def _perceive_and_control(
+        self, frame: CameraFrame, state: VehicleState, route: RouteView
+    ) -> tuple[PerceptionOutput, float, _Step | Exception | None]:
+        """Perception worker thread: the frame's vision output and, when it is fresh and
+        `rates.control_on_vision`, the control step on it, its command sent from this thread (the
+        camera -> CAN path crosses no event-loop hop). Perception errors raise; a control error is
+        returned, for the loop to handle as the periodic step's. The middle value: time.time() when
+        the vision output was ready."""
+        out = self._perceive(frame, state, route)
+        done = time.time()
+        if not (self.settings.rates.control_on_vision and out.fresh and math.isfinite(out.c + out.w)):
+            return out, done, None
+        odo, latest_route = self._odometry, self._route  # the newest, as the periodic step takes them
+        if odo is None or latest_route is None:
+            return out, done, None
+        try:
+            return out, done, self._control_now(self._vehicle_state(odo), latest_route, out, done)
+        except Exception as exc:
+            return out, done, exc
 
     def _perceive(self, frame: CameraFrame, state: VehicleState, route: RouteView) -> PerceptionOutput:
         pp = self.perception_process
@@ -459,6 +500,9 @@ class Daemon(AsyncService):
             self._vision_event.clear()
             now = loop.time()
             deadline = now + period if early or deadline < now else deadline + period
+            if early and self._vision_controlled:  # the camera task ran this step already
+                self._vision_controlled = False
+                continue
             await self._control_step()
 
     async def _control_step(self) -> None:
@@ -469,33 +513,66 @@ class Daemon(AsyncService):
             return
         state = self._vehicle_state(odo)
         try:
-            out = await self._loop.run_in_executor(self._control_pool, self.policy.control, state, route, perception)
+            step = await self._loop.run_in_executor(self._control_pool, self._control_now, state, route, perception)
         except Exception as exc:  # a bug in a policy must not take the daemon down: stop the vehicle
-            self.counters["control.errors"] += 1
-            self.health.raise_fault(MPC_FAILING, time.monotonic(), f"{type(exc).__name__}: {exc}")
-            self.event("error", "control", f"control step failed: {exc!r}")
+            self._control_failed(exc)
             return
-        mpc_done = time.time()
+        self._after_control(step)
+
+    def _control_now(
+        self,
+        state: VehicleState,
+        route: RouteView,
+        perception: PerceptionOutput | None,
+        vision_done: float | None = None,
+    ) -> _Step:
+        """Worker thread: one control step, and its command handed to the CAN sender at once (from
+        this thread: a hop through the event loop costs milliseconds when the loop is busy).
+        Serialized: the periodic step and the vision-triggered one run in different threads."""
+        with self._control_lock:
+            newest = self._controlled_perception
+            if perception is None or (newest is not None and newest.frame_stamp > perception.frame_stamp):
+                # a periodic step that waited for the lock while the camera task controlled a newer
+                # vision output: never send a command from an older one after it
+                perception = newest
+            self._controlled_perception = perception
+            out = self.policy.control(state, route, perception)
+            step = _Step(out, state, perception, time.time())
+            if not (math.isfinite(out.steer) and math.isfinite(out.speed)):
+                self.counters["control.non_finite"] += 1
+                self.bridge.request(None)
+                return step
+            request = ActuatorRequest(out.steer, out.speed)
+            if perception is not None and perception.frame_stamp != self._last_can_frame_stamp:
+                # before the request: the tick that sends it must find its pending record
+                seen = self._vision_done if vision_done is None else vision_done
+                self._pending = _Pending(request, perception.frame_stamp, seen, step.mpc_done)
+                self.bridge.request(request)
+                if self.settings.can.event_send:  # at once, not up to 10 ms later at the next tick
+                    self.bridge.sender.kick()
+            else:
+                self.bridge.request(request)
+            return step
+
+    def _control_failed(self, exc: Exception) -> None:
+        self.counters["control.errors"] += 1
+        self.health.raise_fault(MPC_FAILING, time.monotonic(), f"{type(exc).__name__}: {exc}")
+        self.event("error", "control", f"control step failed: {exc!r}")
+
+    def _after_control(self, step: _Step) -> None:
+        """Loop: the bookkeeping of a control step whose command is already on its way."""
+        out, perception = step.out, step.perception
         self.last_control = out
         self.counters["control.steps"] += 1
         self.latency.add("control_compute", out.compute_s)
+        if perception is not None and perception.frame_stamp != self._last_mpc_frame_stamp:
+            self._last_mpc_frame_stamp = perception.frame_stamp
+            self.latency.add("mpc", step.mpc_done - perception.frame_stamp)
         if out.mpc is not None and out.mpc.fallback:
             self.counters["mpc.fallback"] += 1
-        finite = math.isfinite(out.steer) and math.isfinite(out.speed)
         if out.stop_requested and perception is not None and self.bridge.state is EngagementState.ENGAGED:
             self.health.raise_fault(MPC_FAILING, time.monotonic(), out.note or "controller requested a stop")
-        if not finite:
-            self.counters["control.non_finite"] += 1
-            self.bridge.request(None)
-        else:
-            request = ActuatorRequest(out.steer, out.speed)
-            self.bridge.request(request)
-            if perception is not None and perception.frame_stamp != self._last_can_frame_stamp:
-                self.latency.add("mpc", mpc_done - perception.frame_stamp)
-                self._pending = _Pending(request, perception.frame_stamp, self._vision_done, mpc_done)
-                if self.settings.can.event_send:  # at once, not up to 10 ms later at the next tick
-                    self.bridge.sender.kick()
-        plan = self._plan_message(out, state)
+        plan = self._plan_message(out, step.state)
         if plan is not None:
             if self._plan_pub is not None:
                 self._plan_pub.publish(plan)

@@ -54,3 +54,16 @@ async def test_demo_drives_with_the_shipped_lvd_network(tmp_path: Path) -> None:
     assert result.distance_m > 30.0, result
     assert result.outcome is Outcome.TIMEOUT  # still driving after 8 s: no crash before the first obstacle
     assert result.e_xy is not None and result.e_xy < 1.0
+    # each fresh vision output's command goes out once, newest last: the vision-triggered step (in
+    # the perception thread) and the periodic one (in the control thread) never send an older one
+    assert result.log_dir is not None
+    fresh, sent = [], []
+    for record in read_log(result.log_dir):
+        if record.topic == "/perception" and record.value["fresh"]:
+            fresh.append(record.value["frame_stamp"])
+        elif record.topic == "/latency":
+            sent.append(record.value["frame_stamp"])
+    assert len(fresh) > 40
+    assert all(a < b for a, b in zip(sent, sent[1:], strict=False)), "a command from an older vision output"
+    assert set(sent) <= set(fresh)
+    assert len(sent) >= 0.9 * len(fresh)
