@@ -3,13 +3,18 @@
 Renders real camera frames (vehicle.camera, the expert's drive along one route, the world's
 obstacles drawn, 640 x 360 RGB), then times per frame, after a warm-up, on the same frames:
   lvd cached    - perception.inference.LvdPerception.on_frame: preprocess, one CNN encode, the
-                  augmented memory, the LSTMs and heads (what the daemon runs)
-  lvd re-encode - the same with reencode=True: the CNN runs on all tau_i frames every frame (the peer)
+                  augmented memory, the LSTMs and heads, the large layers in int8
+                  (perception.int8_linear: what the daemon runs on x86)
+  lvd float32   - the same network in float32 throughout (the peer of int8)
+  lvd re-encode - float32 with reencode=True: the CNN runs on all tau_i frames every frame (the peer)
   pilotnet      - perception.inference.PilotNetPerception.on_frame (one frame -> steering)
-Each is measured with 1 and 2 torch threads (the machine has 2 cores, shared: others use the
-CPU too, so run it a few times); wall time and this process's CPU time per call are both shown,
-with the load average when each row finished. The weights are random: latency does not depend on them.
-Target: lvd cached p99 <= 5 ms. Last line: lvd_p99_ms=<n> pilotnet_p99_ms=<n> (the default thread count).
+Each is measured with 1 and 2 torch threads, back to back, and once more at one thread paced at
+the daemon's 10 Hz ("@10Hz": the weights are cold in the caches at every call, as in the daemon).
+The machine has 2 cores, shared: others use the CPU too, so run it a few times; wall time and
+this process's CPU time per call are both shown, with the load average when each row finished.
+The weights are random: latency does not depend on them.
+Target: lvd cached p99 <= 5 ms. Last line: lvd_p99_ms=<n> lvd_float_p99_ms=<n> pilotnet_p99_ms=<n>
+(back to back, the default thread count) and lvd_10hz_p99_ms=<n> (int8, paced).
 
 Usage: .venv/bin/python bench/inference.py [--frames 200] [--calls 400] [--repeats 2] [--threads 1,2]
                                           [--route s-bend] [--preset passenger-car]
@@ -27,6 +32,7 @@ import torch
 from numpy.typing import NDArray
 
 from perception.inference import DEFAULT_THREADS, LvdPerception, PilotNetPerception
+from perception.int8_linear import available, quantize_for_inference
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.pilotnet import PilotNet, PilotNetConfig
 from vehicle.camera import Camera
@@ -34,6 +40,9 @@ from vehicle.expert import run_episode
 from vehicle.params import VehicleParams, preset
 from vehicle.routes import road
 from vehicle.world import make_world, training_seeds
+
+PACED_PERIOD = 0.1  # s, the daemon runs the network at the 10 Hz its memory was trained on
+PACED_CALLS = 150  # calls per paced run (15 s each)
 
 Frame = tuple[NDArray[np.uint8], float, NDArray[np.float64]]
 
@@ -59,15 +68,18 @@ def render_frames(
 
 
 def time_calls(
-    call: Callable[[int], object], n: int, warmup: int, max_s: float
+    call: Callable[[int], object], n: int, warmup: int, max_s: float, period: float = 0.0
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(wall ms, process CPU ms) per call, at most n calls or max_s seconds. CPU time counts only
-    this process's work: on a shared machine wall time also holds the waits for a core."""
+    """(wall ms, process CPU ms) per call, at most n calls or max_s seconds; `period` > 0 (s):
+    one call per period, sleeping in between. CPU time counts only this process's work: on a
+    shared machine wall time also holds the waits for a core."""
     for k in range(warmup):
         call(k)
     wall, cpu = [], []
     start = time.perf_counter()
     for k in range(n):
+        if period > 0:
+            time.sleep(max(0.0, start + k * period - time.perf_counter()))
         c0, t0 = time.process_time(), time.perf_counter()
         call(warmup + k)
         wall.append(time.perf_counter() - t0)
@@ -96,6 +108,7 @@ def main() -> None:
     torch.manual_seed(0)
     config = LvdNetConfig.for_vehicle(params)
     lvd = LvdNet(config).eval()
+    lvd8 = quantize_for_inference(lvd) if available() else lvd
     pilot = PilotNet(PilotNetConfig(steer_scale=params.max_steer)).eval()
     n_frames = len(frames)
     print(f"input {config.image_width}x{config.image_height}, tau_i={config.tau_i}, features={lvd.feature_dim}")
@@ -121,7 +134,8 @@ def main() -> None:
     for threads in thread_counts:
         for rep in range(args.repeats):
             calls: list[tuple[str, Callable[[int], object]]] = [
-                ("lvd cached", lvd_call(LvdPerception(lvd, config, params, num_threads=threads))),
+                ("lvd cached", lvd_call(LvdPerception(lvd8, config, params, num_threads=threads))),
+                ("lvd float32", lvd_call(LvdPerception(lvd, config, params, num_threads=threads))),
                 ("lvd re-encode", lvd_call(LvdPerception(lvd, config, params, num_threads=threads, reencode=True))),
                 ("pilotnet", pilot_call(PilotNetPerception(pilot, num_threads=threads))),
             ]
@@ -131,22 +145,38 @@ def main() -> None:
                 cpu_med, cpu_p99 = (float(v) for v in np.percentile(cpu, [50, 99]))
                 rows.append((name, threads, rep, len(ms), med, p99, mx, cpu_med, cpu_p99, os.getloadavg()[0]))
                 if threads == DEFAULT_THREADS:
-                    key = {"lvd cached": "lvd", "pilotnet": "pilotnet"}.get(name)
+                    key = {"lvd cached": "lvd", "lvd float32": "lvd_float", "pilotnet": "pilotnet"}.get(name)
                     if key is not None:
                         headline[key] = min(headline.get(key, float("inf")), p99)  # best run: least disturbed
+    # paced as in the daemon (the network at 10 Hz): the caches lose the weights between calls
+    paced_calls = min(args.calls, PACED_CALLS)
+    for name, net in (("lvd cached", lvd8), ("lvd float32", lvd)):
+        call = lvd_call(LvdPerception(net, config, params, num_threads=DEFAULT_THREADS))
+        ms, cpu = time_calls(call, paced_calls, args.warmup, args.max_seconds, period=PACED_PERIOD)
+        med, p99, mx = (float(v) for v in np.percentile(ms, [50, 99, 100]))
+        cpu_med, cpu_p99 = (float(v) for v in np.percentile(cpu, [50, 99]))
+        rows.append((f"{name} @10Hz", DEFAULT_THREADS, 0, len(ms), med, p99, mx, cpu_med, cpu_p99, os.getloadavg()[0]))
+        headline[{"lvd cached": "lvd_10hz", "lvd float32": "lvd_float_10hz"}[name]] = p99
 
-    print(f"\n{'path':<15}{'threads':>8}{'run':>4}{'calls':>6}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}", end="")
+    print(f"\n{'path':<19}{'threads':>8}{'run':>4}{'calls':>6}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}", end="")
     print(f"{'cpu med ms':>12}{'cpu p99 ms':>12}{'load':>6}")
     for name, th, rep, n, med, p99, mx, cpu_med, cpu_p99, load in rows:
         print(
-            f"{name:<15}{th:>8}{rep:>4}{n:>6}{med:>11.2f}{p99:>9.2f}{mx:>9.2f}{cpu_med:>12.2f}{cpu_p99:>12.2f}{load:>6.1f}"
+            f"{name:<19}{th:>8}{rep:>4}{n:>6}{med:>11.2f}{p99:>9.2f}{mx:>9.2f}{cpu_med:>12.2f}{cpu_p99:>12.2f}{load:>6.1f}"
         )
     print(f"\ntarget: lvd cached p99 <= 5 ms; headline = best of {args.repeats} runs at {DEFAULT_THREADS} thread(s)")
     print(
         f"load average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
         " (wall time includes waits for a core; CPU time does not, but still feels shared caches)"
     )
-    print(f"lvd_p99_ms={headline['lvd']:.2f} pilotnet_p99_ms={headline['pilotnet']:.2f}")
+    print(
+        f"paced at 10 Hz (daemon cadence): int8 p99 {headline['lvd_10hz']:.2f} ms, "
+        f"float32 p99 {headline['lvd_float_10hz']:.2f} ms"
+    )
+    print(
+        f"lvd_p99_ms={headline['lvd']:.2f} lvd_float_p99_ms={headline['lvd_float']:.2f} "
+        f"pilotnet_p99_ms={headline['pilotnet']:.2f} lvd_10hz_p99_ms={headline['lvd_10hz']:.2f}"
+    )
 
 
 if __name__ == "__main__":

@@ -411,22 +411,22 @@ class Daemon(AsyncService):
                 self._perception_failed(f"non-finite output c={out.c} w={out.w}")
                 continue
             self._perception_failures = 0
-            if out.fresh:  # a frame the network skipped (it runs at its trained rate) changes nothing
-                self.latency.add("vision", done - frame.stamp)
-                self._vision_done = done
-                self.latency.add("perception_compute", out.compute_s)
-                self.perception = out
-                if isinstance(step, Exception):
-                    self._control_failed(step)
-                elif step is not None:
-                    self._supervise()
-                    self._after_control(step)
-                    self._vision_controlled = True
-                self._vision_event.set()
-            else:
-                self.counters["perception.skipped_frames"] += 1
-            if self.log is not None:
+            if self.log is not None:  # before the plan made from it: a re-run reads them in this order
                 self.log.write_json(PERCEPTION_TOPIC, "lvd.Perception", perception_record(frame, state, out, done))
+            if not out.fresh:  # a frame the network skipped (it runs at its trained rate) changes nothing
+                self.counters["perception.skipped_frames"] += 1
+                continue
+            self.latency.add("vision", done - frame.stamp)
+            self._vision_done = done
+            self.latency.add("perception_compute", out.compute_s)
+            self.perception = out
+            if isinstance(step, Exception):
+                self._control_failed(step)
+            elif step is not None:
+                self._supervise()
+                self._after_control(step)
+                self._vision_controlled = True
+            self._vision_event.set()
 
     def _perceive_and_control(
         self, frame: CameraFrame, state: VehicleState, route: RouteView

@@ -129,6 +129,7 @@ async def run_demo(
         lvd_weights=settings.models.lvd_weights,
         pilotnet_weights=settings.models.pilotnet_weights,
         torch_threads=settings.models.torch_threads,
+        int8=settings.models.int8_inference,
     )
     sim = demo_sim(settings, route, seed, endpoint, channel, camera_hz)
     say = report or (lambda _line: None)

@@ -55,6 +55,7 @@ class PerceptionSpec:
     torch_threads: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
     nice: int | None = None  # the child's niceness where permitted (lower: favoured for a core)
+    int8: bool = True  # the LVD network's large layers in int8 (build_policy's `int8`)
 
 
 def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
@@ -73,6 +74,7 @@ def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
         lvd_sha256=spec.lvd_sha256,
         pilotnet_sha256=spec.pilotnet_sha256,
         torch_threads=spec.torch_threads,
+        int8=spec.int8,
     ).policy
 
 

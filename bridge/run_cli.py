@@ -135,6 +135,7 @@ async def _run(settings: DaemonSettings, duration: float | None) -> int:
             lvd_sha256=settings.models.lvd_weights_sha256,
             pilotnet_sha256=settings.models.pilotnet_weights_sha256,
             torch_threads=settings.models.torch_threads,
+            int8=settings.models.int8_inference,
         )
     except PolicyError as exc:
         print(f"lvd run: {exc}", file=sys.stderr)

@@ -48,18 +48,23 @@ def build_policy(
     lvd_sha256: str | None = None,
     pilotnet_sha256: str | None = None,
     torch_threads: int = 1,
+    int8: bool = True,
 ) -> BuiltPolicy:
-    """The policy `name` (one of POLICY_NAMES) for vehicle `params`."""
+    """The policy `name` (one of POLICY_NAMES) for vehicle `params`. `int8`: the LVD network's large
+    layers in int8 where the CPU supports it (perception.int8_linear; float32 elsewhere)."""
     if name not in POLICY_NAMES:
         raise PolicyError(f"unknown policy {name!r}: choose one of {', '.join(POLICY_NAMES)}")
     if name == "lvd-nmpc":
         from perception.inference import LvdPerception
+        from perception.int8_linear import available, quantize_for_inference
         from perception.weights import WeightsError, file_sha256, load_lvd
 
         try:
             net, meta = load_lvd(lvd_weights, lvd_sha256)
         except (WeightsError, OSError) as exc:
             raise PolicyError(f"lvd-nmpc: {exc}") from exc
+        if int8 and available():
+            net = quantize_for_inference(net)
         perception = LvdPerception(net, net.config, params, num_threads=torch_threads)
         camera_hz = meta.get("camera_hz")  # the frame rate the network's memory was trained on
         period = 1.0 / float(camera_hz) if camera_hz else None

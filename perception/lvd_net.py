@@ -187,11 +187,13 @@ def _stack_heads(a: _Head, b: _Head) -> _HeadWeights:
     )
 
 
-def _fused_heads(seq: Tensor, hw: _HeadWeights, hidden: int) -> Tensor:
-    """[2, B] outputs of the two heads on seq [B, T, D] (single-layer LSTMs, zero initial state)."""
+def _fused_heads(seq: Tensor, hw: _HeadWeights, hidden: int, input_proj: nn.Module | None = None) -> Tensor:
+    """[2, B] outputs of the two heads on seq [B, T, D] (single-layer LSTMs, zero initial state).
+    `input_proj`: computes `seq @ w_ih^T + bias` instead of hw's float weights (int8 inference)."""
     bsz, steps, _ = seq.shape
     # [2, T, B, 4H] input contributions of both LSTMs, all steps in one matmul.
-    gates_x = nn.functional.linear(seq, hw.w_ih, hw.bias).view(bsz, steps, 2, 4 * hidden).permute(2, 1, 0, 3)
+    proj = nn.functional.linear(seq, hw.w_ih, hw.bias) if input_proj is None else input_proj(seq)
+    gates_x = proj.view(bsz, steps, 2, 4 * hidden).permute(2, 1, 0, 3)
     h = seq.new_zeros(2, bsz, hidden)
     c = seq.new_zeros(2, bsz, hidden)
     for t in range(steps):  # PyTorch's gate order: input, forget, cell, output
@@ -226,6 +228,8 @@ class LvdNet(nn.Module):
         self.c_head = _Head(cfg.reduced, cfg.head_hidden)
         self.w_head = _Head(cfg.reduced, cfg.head_hidden)
         self._head_cache: tuple[tuple[tuple[int, int], ...], _HeadWeights] | None = None
+        # the heads' LSTM input projection in int8 (perception.int8_linear); None: float weights
+        self.head_input: nn.Module | None = None
         self.q_latent = nn.Linear(cfg.reduced, cfg.q_hidden)
         self.q_candidate = nn.Linear(2, cfg.q_hidden)
         self.q_out = nn.Sequential(
@@ -275,7 +279,7 @@ class LvdNet(nn.Module):
         `c_head` and `w_head` (nn.LSTM + nn.Linear) one after the other, in about 0.7 instead of
         1.6 ms at batch 1 (nn.LSTM's per-step overhead; the stacked weights are cached while no
         gradient is recorded); `heads_reference` is that plain form."""
-        z = _fused_heads(latent, self._head_weights(), self.config.head_hidden)
+        z = _fused_heads(latent, self._head_weights(), self.config.head_hidden, self.head_input)
         c = self.config.c_scale * torch.tanh(z[0])
         w = torch.sigmoid(z[1])
         return torch.stack((c, w), dim=-1)

@@ -80,6 +80,10 @@ def logged_settings(config: dict[str, Any]) -> DaemonSettings:
     """The daemon configuration a log recorded (RerunError if it has none)."""
     if not config:
         raise RerunError("the log has no daemon configuration (not written by `lvd run` / `lvd demo`?)")
+    models = config.get("models")
+    if isinstance(models, dict) and "int8_inference" not in models:
+        # recorded before the setting existed, when the network always ran in float32
+        config = {**config, "models": {**models, "int8_inference": False}}
     return DaemonSettings.model_validate(config)
 
 
@@ -116,6 +120,7 @@ def build_for_log(settings: DaemonSettings, params: VehicleParams) -> tuple[Driv
         lvd_weights=m.lvd_weights,
         pilotnet_weights=m.pilotnet_weights,
         torch_threads=m.torch_threads,
+        int8=m.int8_inference,
     )
     return built.policy, built.weights_hash
 
@@ -130,7 +135,8 @@ class _Outputs:
     control stage; those older than the last one asked for are dropped (a plan's frame stamp never
     goes back), and the producer waits while it is `READ_AHEAD` outputs ahead."""
 
-    def __init__(self, limit: int | None = None) -> None:
+    def __init__(self, limit: int | None = None, *, blocking: bool = True) -> None:
+        self._blocking = blocking  # False: one thread puts and gets, so a missing output never comes
         self._cond = threading.Condition()
         self._by_stamp: dict[float, PerceptionOutput | None] = {}
         self._limit = limit
@@ -154,7 +160,7 @@ class _Outputs:
 
     def get(self, stamp: float) -> PerceptionOutput | None:
         with self._cond:
-            while stamp not in self._by_stamp and not self._done:
+            while self._blocking and stamp not in self._by_stamp and not self._done:
                 self._cond.wait()
             old = [k for k in self._by_stamp if k < stamp]
             for k in old:
@@ -199,7 +205,8 @@ def rerun_log(
         if output is not None
         else None
     )
-    outputs = _Outputs(None if mode == "inline" else READ_AHEAD)  # inline: put and get on one thread
+    # inline: put and get on one thread (a plan read before its frame's perception gets None)
+    outputs = _Outputs(None, blocking=False) if mode == "inline" else _Outputs(READ_AHEAD)
     errors: list[BaseException] = []
 
     def emit(stamp: float, out: PerceptionOutput | None, record: dict[str, Any] | None) -> None:

@@ -5,6 +5,7 @@ with increasing sequence numbers."""
 from __future__ import annotations
 
 import collections
+import itertools
 from pathlib import Path
 
 import pytest
@@ -64,6 +65,6 @@ async def test_demo_drives_with_the_shipped_lvd_network(tmp_path: Path) -> None:
         elif record.topic == "/latency":
             sent.append(record.value["frame_stamp"])
     assert len(fresh) > 40
-    assert all(a < b for a, b in zip(sent, sent[1:], strict=False)), "a command from an older vision output"
+    assert all(a < b for a, b in itertools.pairwise(sent)), "a command from an older vision output"
     assert set(sent) <= set(fresh)
     assert len(sent) >= 0.9 * len(fresh)

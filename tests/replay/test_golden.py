@@ -88,3 +88,16 @@ def test_rerun_with_a_bad_weight_file_says_so(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stderr
     assert "lvd replay rerun: error:" in proc.stderr and "checksum" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_log_from_before_int8_inference_reruns_in_float32() -> None:
+    """Logs written before `models.int8_inference` existed ran the network in float32: their
+    re-run must too, or it would not reproduce them. A log that names the setting keeps it."""
+    from bridge.daemon_config import DaemonSettings, settings_json
+    from replay.rerun import logged_settings
+
+    config = settings_json(DaemonSettings())
+    assert config["models"]["int8_inference"] is True
+    assert logged_settings(config).models.int8_inference is True
+    del config["models"]["int8_inference"]
+    assert logged_settings(config).models.int8_inference is False
