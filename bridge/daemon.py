@@ -388,17 +388,19 @@ class Daemon(AsyncService):
         while True:
             frame = await sub.next()
             self.health["camera"].on_message(time.monotonic())  # arrival rate (perception may skip frames)
-            if self.log is not None and self.settings.log.camera:
-                self.log.write(frame)
+            frame_log = self.log if self.settings.log.camera else None
             odo, route = self._odometry_at(frame.stamp), self._route
             if odo is None or route is None:
+                if frame_log is not None:
+                    frame_log.write(frame)
                 self.counters["camera.before_state"] += 1
                 continue
             state = self._vehicle_state(odo)
+            work = loop.run_in_executor(self._perception_pool, self._perceive_and_control, frame, state, route)
+            if frame_log is not None:  # while perception runs, off the frame's way to CAN
+                frame_log.write(frame)
             try:
-                out, done, step = await loop.run_in_executor(
-                    self._perception_pool, self._perceive_and_control, frame, state, route
-                )
+                out, done, step = await work
             except FrameDecodeError as exc:
                 self.health["camera"].on_invalid("undecodable")
                 self.counters["camera.undecodable"] += 1
