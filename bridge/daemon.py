@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import contextlib
 import functools
 import gc
@@ -201,9 +202,10 @@ class Daemon(AsyncService):
         self._vision_done = 0.0  # time.time() when the newest fresh vision output was ready
         self._last_can_frame_stamp: float | None = None
         self._last_mpc_frame_stamp: float | None = None  # the frame of the last "mpc" latency sample
-        self._control_lock = threading.Lock()  # one control step at a time (two threads run them)
+        self._control_lock = threading.Lock()  # one control step at a time, whoever submitted it
         self._controlled_perception: PerceptionOutput | None = None  # the newest one a step used
         self._vision_controlled = False  # the camera task ran the vision-triggered control step
+        self._closing = False
         self._auto_engaged = False
         self._bus_lost_seen = 0  # CanLink "bus_lost" count already acted on
         self._perception_failures = 0
@@ -283,6 +285,7 @@ class Daemon(AsyncService):
     async def close(self) -> None:
         """Commands to neutral, a final disengaged heartbeat, the log flushed and closed, Zenoh closed."""
         notify_stopping("shutting down")
+        self._closing = True
         self._stop_watchdog.set()
         if self._rearm is not None:
             self._rearm.cancel()
@@ -422,22 +425,19 @@ class Daemon(AsyncService):
             self._vision_done = done
             self.latency.add("perception_compute", out.compute_s)
             self.perception = out
-            if isinstance(step, Exception):
-                self._control_failed(step)
-            elif step is not None:
-                self._supervise()
-                self._after_control(step)
+            if step is not None:
                 self._vision_controlled = True
+                asyncio.wrap_future(step, loop=loop).add_done_callback(self._vision_step_done)
             self._vision_event.set()
 
     def _perceive_and_control(
         self, frame: CameraFrame, state: VehicleState, route: RouteView
-    ) -> tuple[PerceptionOutput, float, _Step | Exception | None]:
+    ) -> tuple[PerceptionOutput, float, concurrent.futures.Future[_Step] | None]:
         """Perception worker thread: the frame's vision output and, when it is fresh and
-        `rates.control_on_vision`, the control step on it, its command sent from this thread (the
-        camera -> CAN path crosses no event-loop hop). Perception errors raise; a control error is
-        returned, for the loop to handle as the periodic step's. The middle value: time.time() when
-        the vision output was ready."""
+        `rates.control_on_vision`, the control step on it submitted from here to the control thread,
+        which sends its command (the camera -> CAN path crosses no event-loop hop, and the next
+        frame's perception overlaps this frame's control). Perception errors raise. The middle
+        value: time.time() when the vision output was ready."""
         out = self._perceive(frame, state, route)
         done = time.time()
         if not (self.settings.rates.control_on_vision and out.fresh and math.isfinite(out.c + out.w)):
@@ -446,9 +446,10 @@ class Daemon(AsyncService):
         if odo is None or latest_route is None:
             return out, done, None
         try:
-            return out, done, self._control_now(self._vehicle_state(odo), latest_route, out, done)
-        except Exception as exc:
-            return out, done, exc
+            step = self._control_pool.submit(self._control_now, self._vehicle_state(odo), latest_route, out, done)
+        except RuntimeError:  # the pool is shut down: the daemon is closing
+            return out, done, None
+        return out, done, step
 
     def _perceive(self, frame: CameraFrame, state: VehicleState, route: RouteView) -> PerceptionOutput:
         pp = self.perception_process
@@ -528,9 +529,10 @@ class Daemon(AsyncService):
         perception: PerceptionOutput | None,
         vision_done: float | None = None,
     ) -> _Step:
-        """Worker thread: one control step, and its command handed to the CAN sender at once (from
-        this thread: a hop through the event loop costs milliseconds when the loop is busy).
-        Serialized: the periodic step and the vision-triggered one run in different threads."""
+        """Control thread: one control step, and its command handed to the CAN sender at once (from
+        this thread: a hop through the event loop costs milliseconds when the loop is busy). The
+        periodic steps (submitted from the loop) and the vision-triggered ones (submitted from the
+        perception thread) queue for this one thread; the lock keeps them one at a time."""
         with self._control_lock:
             newest = self._controlled_perception
             if perception is None or (newest is not None and newest.frame_stamp > perception.frame_stamp):
@@ -556,7 +558,18 @@ class Daemon(AsyncService):
                 self.bridge.request(request)
             return step
 
-    def _control_failed(self, exc: Exception) -> None:
+    def _vision_step_done(self, fut: asyncio.Future[_Step]) -> None:
+        """Loop: the bookkeeping of a vision-triggered step (its command is on CAN already)."""
+        if fut.cancelled() or self._closing:
+            return
+        exc = fut.exception()
+        if exc is not None:
+            self._control_failed(exc)
+            return
+        self._supervise()
+        self._after_control(fut.result())
+
+    def _control_failed(self, exc: BaseException) -> None:
         self.counters["control.errors"] += 1
         self.health.raise_fault(MPC_FAILING, time.monotonic(), f"{type(exc).__name__}: {exc}")
         self.event("error", "control", f"control step failed: {exc!r}")

@@ -66,5 +66,6 @@ async def test_demo_drives_with_the_shipped_lvd_network(tmp_path: Path) -> None:
             sent.append(record.value["frame_stamp"])
     assert len(fresh) > 40
     assert all(a < b for a, b in itertools.pairwise(sent)), "a command from an older vision output"
-    assert set(sent) <= set(fresh)
+    # (a command can leave just before the shutdown logs its frame's perception record)
+    assert {s for s in sent if s <= fresh[-1]} <= set(fresh)
     assert len(sent) >= 0.9 * len(fresh)
