@@ -206,6 +206,7 @@ class Daemon(AsyncService):
         self._controlled_perception: PerceptionOutput | None = None  # the newest one a step used
         self._vision_controlled = False  # the camera task ran the vision-triggered control step
         self._closing = False
+        self._vision_step: concurrent.futures.Future[_Step] | None = None  # the last one submitted
         self._auto_engaged = False
         self._bus_lost_seen = 0  # CanLink "bus_lost" count already acted on
         self._perception_failures = 0
@@ -443,12 +444,14 @@ class Daemon(AsyncService):
         if not (self.settings.rates.control_on_vision and out.fresh and math.isfinite(out.c + out.w)):
             return out, done, None
         odo, latest_route = self._odometry, self._route  # the newest, as the periodic step takes them
-        if odo is None or latest_route is None:
-            return out, done, None
+        previous = self._vision_step
+        if odo is None or latest_route is None or (previous is not None and not previous.done()):
+            return out, done, None  # (control still busy with the last one: the control loop takes it)
         try:
             step = self._control_pool.submit(self._control_now, self._vehicle_state(odo), latest_route, out, done)
         except RuntimeError:  # the pool is shut down: the daemon is closing
             return out, done, None
+        self._vision_step = step
         return out, done, step
 
     def _perceive(self, frame: CameraFrame, state: VehicleState, route: RouteView) -> PerceptionOutput:
@@ -506,6 +509,9 @@ class Daemon(AsyncService):
             if early and self._vision_controlled:  # the camera task ran this step already
                 self._vision_controlled = False
                 continue
+            inflight = self._vision_step
+            if inflight is not None and not inflight.done():
+                continue  # a vision-triggered step is on its way, newer than what this tick would use
             await self._control_step()
 
     async def _control_step(self) -> None:
