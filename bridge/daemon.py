@@ -202,7 +202,6 @@ class Daemon(AsyncService):
         self._vision_done = 0.0  # time.time() when the newest fresh vision output was ready
         self._last_can_frame_stamp: float | None = None
         self._last_mpc_frame_stamp: float | None = None  # the frame of the last "mpc" latency sample
-        self._control_lock = threading.Lock()  # one control step at a time, whoever submitted it
         self._controlled_perception: PerceptionOutput | None = None  # the newest one a step used
         self._vision_controlled = False  # the camera task ran the vision-triggered control step
         self._closing = False
@@ -538,31 +537,31 @@ class Daemon(AsyncService):
         """Control thread: one control step, and its command handed to the CAN sender at once (from
         this thread: a hop through the event loop costs milliseconds when the loop is busy). The
         periodic steps (submitted from the loop) and the vision-triggered ones (submitted from the
-        perception thread) queue for this one thread; the lock keeps them one at a time."""
-        with self._control_lock:
-            newest = self._controlled_perception
-            if perception is None or (newest is not None and newest.frame_stamp > perception.frame_stamp):
-                # a periodic step that waited for the lock while the camera task controlled a newer
-                # vision output: never send a command from an older one after it
-                perception = newest
-            self._controlled_perception = perception
-            out = self.policy.control(state, route, perception)
-            step = _Step(out, state, perception, time.time())
-            if not (math.isfinite(out.steer) and math.isfinite(out.speed)):
-                self.counters["control.non_finite"] += 1
-                self.bridge.request(None)
-                return step
-            request = ActuatorRequest(out.steer, out.speed)
-            if perception is not None and perception.frame_stamp != self._last_can_frame_stamp:
-                # before the request: the tick that sends it must find its pending record
-                seen = self._vision_done if vision_done is None else vision_done
-                self._pending = _Pending(request, perception.frame_stamp, seen, step.mpc_done)
-                self.bridge.request(request)
-                if self.settings.can.event_send:  # at once, not up to 10 ms later at the next tick
-                    self.bridge.sender.kick()
-            else:
-                self.bridge.request(request)
+        perception thread) queue for `_control_pool`'s single thread, which runs them one at a time."""
+        newest = self._controlled_perception
+        if perception is None or (newest is not None and newest.frame_stamp > perception.frame_stamp):
+            # a periodic step queued behind the step on a newer vision output: never send a command
+            # from an older one after it
+            perception = newest
+        self._controlled_perception = perception
+        out = self.policy.control(state, route, perception)
+        step = _Step(out, state, perception, time.time())
+        if not (math.isfinite(out.steer) and math.isfinite(out.speed)):
+            self.counters["control.non_finite"] += 1
+            self.bridge.request(None)
             return step
+        request = ActuatorRequest(out.steer, out.speed)
+        kick = False
+        if perception is not None and perception.frame_stamp != self._last_can_frame_stamp:
+            # the first command on this vision output; its pending record before the request (the
+            # tick that sends it must find it), sent at once rather than up to 10 ms later
+            seen = self._vision_done if vision_done is None else vision_done
+            self._pending = _Pending(request, perception.frame_stamp, seen, step.mpc_done)
+            kick = self.settings.can.event_send
+        self.bridge.request(request)
+        if kick:
+            self.bridge.sender.kick()
+        return step
 
     def _vision_step_done(self, fut: asyncio.Future[_Step]) -> None:
         """Loop: the bookkeeping of a vision-triggered step (its command is on CAN already)."""
