@@ -34,6 +34,9 @@ from vehicle.can_db import (
 )
 
 SEND_TIME_HISTORY = 6000  # last 60 s of tick times at 100 Hz, for cadence statistics
+# s, the least time between a tick and an event-triggered send (AUTOSAR COM's minimum delay time):
+# one tick's three frames take ~0.4 ms on a 500 kbit/s bus; 2 ms made one kick in five wait ~1 ms
+MIN_SEND_GAP = 0.001
 
 
 def _frame(encoder: FrameEncoder, signals: dict[str, float | int]) -> can.Message:
@@ -105,7 +108,9 @@ class CommandSender:
     def start(self) -> None:
         """Start ticking in the sender thread."""
         if self._thread is None:
-            self._thread = PeriodicThread(self.period, self.tick, name="can-commands", priority=self.priority)
+            self._thread = PeriodicThread(
+                self.period, self.tick, name="can-commands", priority=self.priority, min_gap=MIN_SEND_GAP
+            )
             self._thread.start()
 
     def stop(self) -> None:

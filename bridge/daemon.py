@@ -10,7 +10,11 @@
 
 Latest value wins everywhere: the perception worker takes the newest camera frame when it is free
 (older ones are dropped and counted), the control task the newest odometry and vision output.
-The event loop never runs inference or the MPC; it only moves references between tasks.
+The event loop never runs inference or the MPC; it only moves references between tasks. Frames go
+from the Zenoh thread straight to the perception thread (`LatestWorker`), and a fresh vision
+output's control step from there to the control thread, which hands its command to the CAN
+sender: the camera -> CAN path crosses no event-loop hop; the loop does the bookkeeping (health,
+the log, the status) from callbacks posted in order.
 
 Safety: the daemon engages only on an explicit request (`lvd/<vehicle>/engage`, payload
 `engage` / `disengage`), or once at start-up with `engage.mode = "auto"` (the demo). While
@@ -51,9 +55,9 @@ from bridge.can_link import BusOpener
 from bridge.daemon_config import DaemonSettings, settings_json
 from bridge.gc_pauses import GcPauseMonitor, freeze_startup_heap
 from bridge.health import CAN_LOST, ECU_FAULT, MPC_FAILING, HealthMonitor, InputMonitor
+from bridge.latest_worker import LatestWorker
 from bridge.messages import (
     CameraFrame,
-    ImageEncoding,
     Odometry,
     PathPoint,
     Plan,
@@ -68,8 +72,7 @@ from bridge.service import AsyncService
 from bridge.systemd_notify import notify_ready, notify_status, notify_stopping, run_watchdog
 from bridge.zenoh_io import LatestSubscriber, Publisher
 from bridge.zenoh_session import open_session
-from control.policies import ControlOutput, DrivingPolicy, PerceptionOutput, RouteView, VehicleState
-from perception.frames import decode_jpeg
+from control.policies import ControlOutput, DrivingPolicy, PerceptionOutput, RouteView, VehicleState, decode_frame
 from replay.log_format import SOLVER_TOPIC
 from replay.log_writer import LogWriter
 from vehicle.can_db import POWERTRAIN_STATUS, STEERING_STATUS
@@ -197,6 +200,8 @@ class Daemon(AsyncService):
         self._tasks: list[asyncio.Task[Any]] = []
         self._stop_watchdog = asyncio.Event()
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="lvd-perception")
+        # camera frames: from the Zenoh thread straight to the perception thread, newest first
+        self._frames: LatestWorker[CameraFrame] = LatestWorker(self._perception_pool, self._frame_on_thread, "camera")
         self._control_pool = ThreadPoolExecutor(1, thread_name_prefix="lvd-control")
         self._pending: _Pending | None = None
         self._vision_done = 0.0  # time.time() when the newest fresh vision output was ready
@@ -238,7 +243,7 @@ class Daemon(AsyncService):
                 self._stack.push_async_callback(self.log.aclose)
             self._session = self._stack.enter_context(open_session(s.zenoh))
             self._camera_sub = await self._stack.enter_async_context(
-                LatestSubscriber(self._session, s.vehicle, CameraFrame, max_pending=2)
+                LatestSubscriber(self._session, s.vehicle, CameraFrame, on_thread=self._frame_arrived)
             )
             self._odometry_sub = await self._stack.enter_async_context(
                 LatestSubscriber(self._session, s.vehicle, Odometry)
@@ -270,7 +275,6 @@ class Daemon(AsyncService):
             raise
         loop = self._loop
         self._tasks = [
-            loop.create_task(self._camera_loop(), name="daemon:camera"),
             loop.create_task(self._odometry_loop(), name="daemon:odometry"),
             loop.create_task(self._route_loop(), name="daemon:route"),
             loop.create_task(self._control_loop(), name="daemon:control"),
@@ -300,6 +304,7 @@ class Daemon(AsyncService):
             with contextlib.suppress(zenoh.ZError):
                 self._engage_sub.undeclare()
             self._engage_sub = None
+        self._frames.close()
         self._perception_pool.shutdown(wait=True, cancel_futures=True)
         self._control_pool.shutdown(wait=True, cancel_futures=True)
         await self._stack.aclose()  # subscribers, publishers, session, then the log
@@ -369,12 +374,13 @@ class Daemon(AsyncService):
     def _odometry_at(self, stamp: float) -> Odometry | None:
         """The newest odometry not newer than `stamp` (the state when the frame was taken)."""
         best = None
-        for msg in reversed(self._odometry_history):
+        history = tuple(self._odometry_history)  # a snapshot: the loop appends while a thread reads
+        for msg in reversed(history):
             if msg.stamp <= stamp:
                 best = msg
                 break
-        if best is None and self._odometry_history:
-            best = self._odometry_history[0]
+        if best is None and history:
+            best = history[0]
         return best
 
     def _vehicle_state(self, odo: Odometry) -> VehicleState:
@@ -384,51 +390,91 @@ class Daemon(AsyncService):
 
     # -- perception -------------------------------------------------------------------------
 
-    async def _camera_loop(self) -> None:
-        assert self._camera_sub is not None and self._loop is not None
-        sub = self._camera_sub
+    def _frame_arrived(self, frame: CameraFrame) -> None:
+        """Zenoh thread: the newest frame to the perception thread (latest wins, no loop hop)."""
+        self._frames.put(frame)
+
+    def _post(self, callback: Callable[..., None], *args: Any) -> None:
+        """Perception thread -> the loop, in order (a closed loop: the daemon is gone, drop it)."""
         loop = self._loop
-        while True:
-            frame = await sub.next()
-            self.health["camera"].on_message(time.monotonic())  # arrival rate (perception may skip frames)
-            frame_log = self.log if self.settings.log.camera else None
-            odo, route = self._odometry_at(frame.stamp), self._route
-            if odo is None or route is None:
-                if frame_log is not None:
-                    frame_log.write(frame)
-                self.counters["camera.before_state"] += 1
-                continue
-            state = self._vehicle_state(odo)
-            work = loop.run_in_executor(self._perception_pool, self._perceive_and_control, frame, state, route)
-            if frame_log is not None:  # while perception runs, off the frame's way to CAN
-                frame_log.write(frame)
-            try:
-                out, done, step = await work
-            except FrameDecodeError as exc:
-                self.health["camera"].on_invalid("undecodable")
-                self.counters["camera.undecodable"] += 1
-                self.event("warning", "camera", f"frame {frame.seq} rejected: {exc}")
-                continue
-            except Exception as exc:
-                self._perception_failed(f"{type(exc).__name__}: {exc}")
-                continue
-            if not (math.isfinite(out.c) and math.isfinite(out.w)):
-                self._perception_failed(f"non-finite output c={out.c} w={out.w}")
-                continue
-            self._perception_failures = 0
-            if self.log is not None:  # before the plan made from it: a re-run reads them in this order
-                self.log.write_json(PERCEPTION_TOPIC, "lvd.Perception", perception_record(frame, state, out, done))
-            if not out.fresh:  # a frame the network skipped (it runs at its trained rate) changes nothing
-                self.counters["perception.skipped_frames"] += 1
-                continue
-            self.latency.add("vision", done - frame.stamp)
-            self._vision_done = done
-            self.latency.add("perception_compute", out.compute_s)
-            self.perception = out
-            if step is not None:
-                self._vision_controlled = True
-                asyncio.wrap_future(step, loop=loop).add_done_callback(self._vision_step_done)
-            self._vision_event.set()
+        if loop is None:
+            return
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(self._guarded, callback, *args)
+
+    def _guarded(self, callback: Callable[..., None], *args: Any) -> None:
+        """A loop callback of the camera path: a bug in it stops the vehicle, as a crashed task does."""
+        try:
+            callback(*args)
+        except Exception as exc:
+            self.counters["task_crashed"] += 1
+            log.error("camera path: %s crashed: %r", callback.__name__, exc, exc_info=exc)
+            self.event("error", "daemon", f"camera path {callback.__name__} crashed: {exc!r}")
+            self.bridge.degrade("internal error in the camera path")
+
+    def _frame_on_thread(self, frame: CameraFrame) -> None:
+        """Perception thread: one frame, perceived and (when fresh) controlled; the bookkeeping is
+        posted to the loop (the frame before its result, so the log keeps that order)."""
+        odo, route = self._odometry_at(frame.stamp), self._route
+        if odo is None or route is None:
+            self._post(self._frame_before_state, frame)
+            return
+        state = self._vehicle_state(odo)
+        self._post(self._frame_started, frame)
+        try:
+            out, done, step = self._perceive_and_control(frame, state, route)
+        except Exception as exc:
+            self._post(self._frame_failed, frame, exc)
+            return
+        if step is None:
+            self._post(self._frame_perceived, frame, state, out, done, step)
+        else:  # the bookkeeping after the step: the loop's work would share the GIL with it
+            step.add_done_callback(lambda _: self._post(self._frame_perceived, frame, state, out, done, step))
+
+    def _frame_before_state(self, frame: CameraFrame) -> None:
+        self.health["camera"].on_message(time.monotonic())  # arrival rate (perception may skip frames)
+        if self.settings.log.camera and self.log is not None:
+            self.log.write(frame)
+        self.counters["camera.before_state"] += 1
+
+    def _frame_started(self, frame: CameraFrame) -> None:
+        self.health["camera"].on_message(time.monotonic())
+        if self.settings.log.camera and self.log is not None:  # while perception runs, off its way
+            self.log.write(frame)
+
+    def _frame_failed(self, frame: CameraFrame, exc: Exception) -> None:
+        if isinstance(exc, FrameDecodeError):
+            self.health["camera"].on_invalid("undecodable")
+            self.counters["camera.undecodable"] += 1
+            self.event("warning", "camera", f"frame {frame.seq} rejected: {exc}")
+        else:
+            self._perception_failed(f"{type(exc).__name__}: {exc}")
+
+    def _frame_perceived(
+        self,
+        frame: CameraFrame,
+        state: VehicleState,
+        out: PerceptionOutput,
+        done: float,
+        step: concurrent.futures.Future[_Step] | None,
+    ) -> None:
+        if not (math.isfinite(out.c) and math.isfinite(out.w)):
+            self._perception_failed(f"non-finite output c={out.c} w={out.w}")
+            return
+        self._perception_failures = 0
+        if self.log is not None:  # before the plan made from it: a re-run reads them in this order
+            self.log.write_json(PERCEPTION_TOPIC, "lvd.Perception", perception_record(frame, state, out, done))
+        if not out.fresh:  # a frame the network skipped (it runs at its trained rate) changes nothing
+            self.counters["perception.skipped_frames"] += 1
+            return
+        self.latency.add("vision", done - frame.stamp)
+        self._vision_done = done
+        self.latency.add("perception_compute", out.compute_s)
+        self.perception = out
+        if step is not None:
+            self._vision_controlled = True
+            asyncio.wrap_future(step, loop=self._loop).add_done_callback(self._vision_step_done)
+        self._vision_event.set()
 
     def _perceive_and_control(
         self, frame: CameraFrame, state: VehicleState, route: RouteView
@@ -472,13 +518,10 @@ class Daemon(AsyncService):
         skipped = self.policy.skip(frame.stamp)
         if skipped is not None:
             return skipped
-        if frame.encoding is ImageEncoding.RGB8:
-            image = np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.height, frame.width, 3)
-        else:
-            try:
-                image = decode_jpeg(frame.data)
-            except ValueError as exc:
-                raise FrameDecodeError(str(exc)) from exc
+        try:
+            image = decode_frame(self.policy, frame.data, frame.encoding.value, frame.width, frame.height)
+        except ValueError as exc:
+            raise FrameDecodeError(str(exc)) from exc
         return self.policy.perceive(image, frame.stamp, state, route)
 
     def _perception_failed(self, why: str) -> None:
@@ -847,7 +890,7 @@ class Daemon(AsyncService):
                 new = count - monitor.invalid.get(f"wire.{reason}", 0)
                 if new > 0:
                     monitor.on_invalid(f"wire.{reason}", new)
-            dropped = sub.dropped - monitor.dropped
+            dropped = sub.dropped + (self._frames.overwritten if name == "camera" else 0) - monitor.dropped
             if dropped > 0:
                 monitor.on_dropped(dropped)
 

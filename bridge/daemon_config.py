@@ -95,6 +95,11 @@ class PolicyConfig(BaseModel):
         description="the LVD network's large layers in int8 on x86 CPUs (about 2 ms less per frame; "
         "outputs within 1e-3 of float32); false: float32 throughout",
     )
+    jpeg_dct_decode: bool = Field(
+        default=True,
+        description="decode LVD-NMPC's JPEG frames at the network's input scale in the DCT domain "
+        "(0.6 ms less per frame; c and w within 1e-5 1/m and 1e-4 of a full-size decode); false: full size",
+    )
     perception_nice: int | None = Field(
         default=-10,
         ge=-20,
@@ -271,6 +276,7 @@ def perception_spec(settings: DaemonSettings, params: VehicleParams) -> Percepti
         m.torch_threads,
         nice=m.perception_nice,
         int8=m.int8_inference,
+        dct_decode=m.jpeg_dct_decode,
     )
 
 

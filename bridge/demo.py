@@ -130,6 +130,7 @@ async def run_demo(
         pilotnet_weights=settings.models.pilotnet_weights,
         torch_threads=settings.models.torch_threads,
         int8=settings.models.int8_inference,
+        dct_decode=settings.models.jpeg_dct_decode,
     )
     sim = demo_sim(settings, route, seed, endpoint, channel, camera_hz)
     say = report or (lambda _line: None)

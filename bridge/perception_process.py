@@ -56,6 +56,7 @@ class PerceptionSpec:
     extra: dict[str, Any] = field(default_factory=dict)
     nice: int | None = None  # the child's niceness where permitted (lower: favoured for a core)
     int8: bool = True  # the LVD network's large layers in int8 (build_policy's `int8`)
+    dct_decode: bool = True  # JPEG frames decoded at the network's scale (build_policy's `dct_decode`)
 
 
 def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
@@ -75,6 +76,7 @@ def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
         pilotnet_sha256=spec.pilotnet_sha256,
         torch_threads=spec.torch_threads,
         int8=spec.int8,
+        dct_decode=spec.dct_decode,
     ).policy
 
 
@@ -90,7 +92,7 @@ def _take_niceness(nice: int | None) -> None:
 def _child(conn: multiprocessing.connection.Connection, spec: PerceptionSpec) -> None:
     """The child's main loop: build the policy, then answer one request per frame."""
     try:
-        from perception.frames import decode_jpeg
+        from control.policies import decode_frame
 
         policy = build_in_child(spec)
         freeze_startup_heap()  # torch's import heap: no later collection walks it (pauses of 50+ ms)
@@ -125,11 +127,7 @@ def _child(conn: multiprocessing.connection.Connection, spec: PerceptionSpec) ->
             if skipped is not None:
                 conn.send(("ok", skipped))
                 continue
-            if encoding == "rgb8":
-                image = np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
-            else:
-                image = decode_jpeg(data)
-            out = policy.perceive(image, stamp, state, route)
+            out = policy.perceive(decode_frame(policy, data, encoding, width, height), stamp, state, route)
             conn.send(("ok", out))
         except ValueError as exc:
             conn.send(("bad_frame", f"{type(exc).__name__}: {exc}"))

@@ -136,6 +136,7 @@ async def _run(settings: DaemonSettings, duration: float | None) -> int:
             pilotnet_sha256=settings.models.pilotnet_weights_sha256,
             torch_threads=settings.models.torch_threads,
             int8=settings.models.int8_inference,
+            dct_decode=settings.models.jpeg_dct_decode,
         )
     except PolicyError as exc:
         print(f"lvd run: {exc}", file=sys.stderr)

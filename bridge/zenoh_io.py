@@ -7,6 +7,11 @@ callback therefore only copies the payload out of Zenoh and hands it to the even
 grow without bound when the loop stalls); beyond that the newest payloads are discarded on the
 Zenoh thread and counted in `overflowed` (and `dropped`). On the loop only the newest valid
 message is kept: one overwritten before it was consumed counts in `dropped`.
+
+With `on_thread`, a subscriber hands its messages to a thread instead: the payload is decoded and
+checked on the Zenoh thread and passed to `on_thread` there (the daemon's camera frames go
+straight to its perception thread: two event-loop hops, up to 3 ms each on a busy loop, were on
+the camera -> CAN path). `next()` and `poll()` then deliver nothing.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import logging
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from types import TracebackType
 from typing import Any, Generic, Self, TypeVar
 
@@ -111,6 +117,7 @@ class LatestSubscriber(Generic[M]):
         *,
         max_pending: int = DEFAULT_MAX_PENDING,
         reject_log_interval: float = REJECT_LOG_INTERVAL,
+        on_thread: Callable[[M], None] | None = None,
     ) -> None:
         if max_pending < 1:
             raise ValueError("max_pending must be at least 1")
@@ -125,6 +132,7 @@ class LatestSubscriber(Generic[M]):
         self._session = session
         self._max_pending = max_pending
         self._reject_log_interval = reject_log_interval
+        self._on_thread = on_thread  # None: messages go to the loop (next/poll)
         self._lock = threading.Lock()  # guards _pending and overflowed (Zenoh thread vs loop)
         self._pending = 0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -187,6 +195,8 @@ class LatestSubscriber(Generic[M]):
         """The newest message not consumed yet, waiting for one if needed.
 
         TimeoutError after `timeout` seconds; SubscriberClosedError once closed."""
+        if self._on_thread is not None:
+            raise RuntimeError(f"subscriber on {self.key} hands its messages to a thread, not to next()")
         async with asyncio.timeout(timeout):
             while self._unconsumed is None:
                 if self._closed:
@@ -204,6 +214,9 @@ class LatestSubscriber(Generic[M]):
             loop = self._loop
             if loop is None or self._closed:
                 return
+            if self._on_thread is not None:
+                self._deliver_on_thread(sample.payload.to_bytes(), self._on_thread)
+                return
             with self._lock:
                 if self._pending >= self._max_pending:
                     self.overflowed += 1
@@ -217,6 +230,25 @@ class LatestSubscriber(Generic[M]):
         except Exception:  # never raise into Zenoh
             log.exception("subscriber callback on %s failed", self.key)
 
+    def _deliver_on_thread(self, payload: bytes, on_thread: Callable[[M], None]) -> None:
+        with self._lock:  # Zenoh may call back on more than one thread: the checks stay in order
+            msg = self._accept(payload)
+        if msg is not None:
+            on_thread(msg)
+
+    def _accept(self, payload: bytes) -> M | None:
+        """The decoded, stream-checked message (counted as received), or None (counted as rejected)."""
+        try:
+            msg = decode(payload, self.message_type)
+            self.checker.check(msg)
+        except DecodeError as exc:
+            self._reject(exc)
+            return None
+        self._latest = msg
+        self.received += 1
+        self.last_receive_time = time.monotonic()
+        return msg
+
     # -- delivery (on the loop) -------------------------------------------------------------
 
     def _deliver(self, payload: bytes) -> None:
@@ -224,18 +256,12 @@ class LatestSubscriber(Generic[M]):
             self._pending -= 1
         if self._closed:
             return
-        try:
-            msg = decode(payload, self.message_type)
-            self.checker.check(msg)
-        except DecodeError as exc:
-            self._reject(exc)
+        msg = self._accept(payload)
+        if msg is None:
             return
         if self._unconsumed is not None:
             self.overwritten += 1
         self._unconsumed = msg
-        self._latest = msg
-        self.received += 1
-        self.last_receive_time = time.monotonic()
         self._wakeup.set()
 
     def _reject(self, exc: DecodeError) -> None:

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from control.dwa import Dwa, DwaSettings
 from control.mpc import Mpc, MpcSettings, MpcStats
 from control.reference import Path, align_heading
+from perception.frames import dct_scale, decode_jpeg
 from perception.geometry import vision_dynamics_term
 from vehicle.model import steer_to_slip
 from vehicle.params import VehicleParams
@@ -115,11 +116,27 @@ class DrivingPolicy(Protocol):
         and call `perceive`. Lets callers skip decoding frames the network would ignore."""
         ...
 
+    def decode_scale(self, width: int, height: int) -> int:
+        """The JPEG DCT-domain reduction (1, 2, 4 or 8) at which `perceive` wants a width x height
+        camera frame decoded (`decode_frame`); 1: full size."""
+        ...
+
     def perceive(self, image: Image, frame_stamp: float, state: VehicleState, route: RouteView) -> PerceptionOutput: ...
 
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput: ...
 
     def reset(self) -> None: ...
+
+
+def decode_frame(
+    policy: DrivingPolicy, data: bytes | bytearray | memoryview, encoding: str, width: int, height: int
+) -> Image:
+    """A camera frame's bytes as `policy.perceive` takes them: raw "rgb8" as is, a JPEG decoded at the
+    policy's DCT scale (ValueError for undecodable bytes). The daemon, its perception process, the
+    re-run and the evaluation all decode through here, so they feed the network alike."""
+    if encoding == "rgb8":
+        return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
+    return decode_jpeg(data, reduce=policy.decode_scale(width, height))
 
 
 def _empty() -> FloatArray:
@@ -210,7 +227,9 @@ class LvdNmpcPolicy:
     curvature departs from the route's and z_d bends away by the difference.
 
     `frame_period`: the network's memory was trained on frames this far apart (the weight file's
-    `camera_hz`); a faster camera's frames in between are skipped (`PerceptionOutput.fresh`)."""
+    `camera_hz`); a faster camera's frames in between are skipped (`PerceptionOutput.fresh`).
+    `input_size`: the network's (width, height); given, JPEG frames are decoded at the DCT scale
+    that leaves it (`perception.frames.dct_scale`), else at full size."""
 
     name: ClassVar[str] = "lvd-nmpc"
 
@@ -222,9 +241,11 @@ class LvdNmpcPolicy:
         *,
         h_gains: tuple[float, float, float] = (0.0, 0.0, 0.0),
         frame_period: float | None = None,
+        input_size: tuple[int, int] | None = None,
     ) -> None:
         self.params = params
         self.perception = perception
+        self.input_size = input_size
         self.tracker = _MpcTracker(params, mpc_settings or MpcSettings())
         self.h_gains = h_gains  # (k_x, k_y, k_rho) of the vision dynamics term; 0: the nominal model alone
         self.frame_period = frame_period  # s between the frames the network sees; None: every frame
@@ -246,6 +267,9 @@ class LvdNmpcPolicy:
         if last is not None and period is not None and 0.0 <= frame_stamp - last.frame_stamp < 0.75 * period:
             return PerceptionOutput(last.frame_stamp, last.c, last.w, 0.0, fresh=False)
         return None
+
+    def decode_scale(self, width: int, height: int) -> int:
+        return 1 if self.input_size is None else dct_scale(width, height, *self.input_size)
 
     def perceive(self, image: Image, frame_stamp: float, state: VehicleState, route: RouteView) -> PerceptionOutput:
         t0 = time.perf_counter()
@@ -402,6 +426,9 @@ class DwaNmpcPolicy:
     def skip(self, frame_stamp: float) -> PerceptionOutput | None:
         return None  # the detector looks at every frame
 
+    def decode_scale(self, width: int, height: int) -> int:
+        return 1  # the detector's thresholds are tuned on full-size frames
+
     def perceive(self, image: Image, frame_stamp: float, state: VehicleState, route: RouteView) -> PerceptionOutput:
         t0 = time.perf_counter()
         world = np.asarray(self.detector(image, state.pose), dtype=float).reshape(-1, 3)
@@ -477,6 +504,9 @@ class PilotNetPolicy:
 
     def skip(self, frame_stamp: float) -> PerceptionOutput | None:
         return None  # PilotNet looks at every frame
+
+    def decode_scale(self, width: int, height: int) -> int:
+        return 1  # trained on full-size frames resized by its own preprocessing
 
     def perceive(self, image: Image, frame_stamp: float, state: VehicleState, route: RouteView) -> PerceptionOutput:
         t0 = time.perf_counter()

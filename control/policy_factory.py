@@ -49,9 +49,11 @@ def build_policy(
     pilotnet_sha256: str | None = None,
     torch_threads: int = 1,
     int8: bool = True,
+    dct_decode: bool = True,
 ) -> BuiltPolicy:
     """The policy `name` (one of POLICY_NAMES) for vehicle `params`. `int8`: the LVD network's large
-    layers in int8 where the CPU supports it (perception.int8_linear; float32 elsewhere)."""
+    layers in int8 where the CPU supports it (perception.int8_linear; float32 elsewhere).
+    `dct_decode`: LVD-NMPC's JPEG frames decoded at the network's scale (LvdNmpcPolicy.input_size)."""
     if name not in POLICY_NAMES:
         raise PolicyError(f"unknown policy {name!r}: choose one of {', '.join(POLICY_NAMES)}")
     if name == "lvd-nmpc":
@@ -68,7 +70,8 @@ def build_policy(
         perception = LvdPerception(net, net.config, params, num_threads=torch_threads)
         camera_hz = meta.get("camera_hz")  # the frame rate the network's memory was trained on
         period = 1.0 / float(camera_hz) if camera_hz else None
-        policy = LvdNmpcPolicy(params, perception, mpc_settings, frame_period=period)
+        size = (net.config.image_width, net.config.image_height) if dct_decode else None
+        policy = LvdNmpcPolicy(params, perception, mpc_settings, frame_period=period, input_size=size)
         return BuiltPolicy(policy, file_sha256(lvd_weights))
     if name == "pilotnet":
         from perception.inference import PilotNetPerception

@@ -49,9 +49,8 @@ from bridge.safety import ActuatorRequest, EngagementState, SafetyEnvelope
 from bridge.sim_record import params_for
 from bridge.sim_vehicle import CommandFrames, encode_jpeg, make_camera, odometry_noise, start_pose
 from control.mpc import MpcSettings
-from control.policies import ControlOutput, DrivingPolicy, PerceptionOutput, RouteView, VehicleState
+from control.policies import ControlOutput, DrivingPolicy, PerceptionOutput, RouteView, VehicleState, decode_frame
 from control.policy_factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS, build_policy
-from perception.frames import decode_jpeg
 from perception.geometry import desired_path, to_world
 from replay.metrics import CRASH_OUTCOMES, Trajectory, TrialRecord
 from vehicle.ecu import PowertrainEcu, SteeringEcu
@@ -339,7 +338,9 @@ def _fast_trial(
             break
         state = VehicleState(t, odo.x, odo.y, odo.heading, odo.speed, odo.yaw_rate, steering.angle)
         if counters["frames"] <= t * camera_hz + 1e-9:  # a camera frame is due
-            image = decode_jpeg(encode_jpeg(camera.render_world(world, pose, t, counters["frames"])))
+            rendered = camera.render_world(world, pose, t, counters["frames"])
+            height, width = rendered.shape[:2]  # decoded as the daemon decodes the camera's JPEG
+            image = decode_frame(policy, encode_jpeg(rendered), "jpeg", width, height)
             counters["frames"] += 1
             try:
                 out = policy.perceive(image, t, state, view)

@@ -45,7 +45,7 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Chunk, ChunkIndex, Header, McapRecord, Metadata, Schema
 from mcap.records import Message as McapMessage
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
 from mcap.well_known import MessageEncoding
 from mcap_protobuf.decoder import DecoderFactory
@@ -76,6 +76,7 @@ log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # a Message record's channel id, sequence, log and publish time
 CAMERA_TOPIC = lvd_topic(CameraFrame)
 _IMAGE_TOPICS = (IMAGE_TOPIC, RAW_IMAGE_TOPIC)
 _MAX_UNPAIRED = 256  # camera metadata/images kept while waiting for their other half
@@ -503,7 +504,12 @@ class LogPart:
     ) -> list[RawMessage]:
         try:
             f.seek(ci.chunk_start_offset + _RECORD_HEAD.size)
-            records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+            chunk = Chunk.read(ReadDataStream(f))
+            if wanted is None:
+                records: Iterable[McapRecord] = breakup_chunk(chunk, validate_crc=True)
+            else:  # the wanted channels' messages only: the others (camera frames) are not parsed
+                stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+                records = list(_messages_of(stream.read(size), wanted))
         except Exception as exc:  # CRC mismatch, zstd/lz4 errors, garbage lengths
             region = Damage(self.path, ci.chunk_start_offset, ci.chunk_length, f"unreadable chunk: {exc}")
             self.damage.append(region)
@@ -518,6 +524,34 @@ class LogPart:
                     continue
                 out.append(RawMessage(summary.schemas.get(channel.schema_id), channel, record))
         return out
+
+
+def _messages_of(data: bytes, wanted: set[int]) -> Iterator[McapMessage]:
+    """The Message records of the `wanted` channels in a decompressed chunk; every other record is
+    stepped over by its length, unparsed (a re-run's plans without copying its camera frames out
+    of each chunk: the filtered read takes a third of the time). ValueError for a record that
+    runs past the chunk's end."""
+    view = memoryview(data)
+    pos, end = 0, len(data)
+    while pos < end:
+        if pos + _RECORD_HEAD.size > end:
+            raise ValueError(f"a record header runs past the chunk's end at byte {pos}")
+        opcode, length = _RECORD_HEAD.unpack_from(view, pos)
+        body = pos + _RECORD_HEAD.size
+        if body + length > end:
+            raise ValueError(f"a record of {length} bytes runs past the chunk's end at byte {pos}")
+        if opcode == Opcode.MESSAGE and length >= _MESSAGE_HEAD.size:
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(view, body)
+            if channel_id in wanted:
+                data_start = body + _MESSAGE_HEAD.size
+                yield McapMessage(
+                    channel_id=channel_id,
+                    sequence=sequence,
+                    log_time=log_time,
+                    publish_time=publish_time,
+                    data=bytes(view[data_start : body + length]),
+                )
+        pos = body + length
 
 
 # --- decoding ------------------------------------------------------------------------------------

@@ -33,10 +33,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
-from bridge.messages import CameraFrame, ImageEncoding, Odometry, Route
-from control.policies import DrivingPolicy, RouteView, VehicleState
+from bridge.messages import CameraFrame, Odometry, Route
+from control.policies import DrivingPolicy, RouteView, VehicleState, decode_frame
 from control.policy_factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS
-from perception.frames import decode_jpeg
 from replay.eval_report import summary_dict
 from replay.evaluation import DESIRED_DT, implied_desired, make_policy
 from replay.log_format import lvd_topic
@@ -163,18 +162,9 @@ def _frame(
     odo = log.odometry[-1]
     state = VehicleState(frame.stamp, odo.x, odo.y, odo.heading, odo.speed, odo.yaw_rate, _steer(odo, log.params))
     assert log.route is not None
-    try:
-        image = (
-            np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.height, frame.width, 3)
-            if frame.encoding is ImageEncoding.RGB8
-            else decode_jpeg(frame.data)
-        )
-    except ValueError:
-        for name in policies:
-            errors[name] += 1
-        return
     for name, policy in policies.items():
-        try:
+        try:  # each policy's own decode (control.policies.decode_frame), as the daemon feeds it
+            image = decode_frame(policy, frame.data, frame.encoding.value, frame.width, frame.height)
             out = policy.perceive(image, frame.stamp, state, log.route)
             ctrl = policy.control(state, log.route, out)
         except Exception:  # a bad frame for this method: counted, skipped

@@ -81,9 +81,11 @@ def logged_settings(config: dict[str, Any]) -> DaemonSettings:
     if not config:
         raise RerunError("the log has no daemon configuration (not written by `lvd run` / `lvd demo`?)")
     models = config.get("models")
-    if isinstance(models, dict) and "int8_inference" not in models:
-        # recorded before the setting existed, when the network always ran in float32
-        config = {**config, "models": {**models, "int8_inference": False}}
+    if isinstance(models, dict):
+        # recorded before a setting existed: the network always ran in float32 on full-size frames
+        added = {key: False for key in ("int8_inference", "jpeg_dct_decode") if key not in models}
+        if added:
+            config = {**config, "models": {**models, **added}}
     return DaemonSettings.model_validate(config)
 
 
@@ -121,6 +123,7 @@ def build_for_log(settings: DaemonSettings, params: VehicleParams) -> tuple[Driv
         pilotnet_weights=m.pilotnet_weights,
         torch_threads=m.torch_threads,
         int8=m.int8_inference,
+        dct_decode=m.jpeg_dct_decode,
     )
     return built.policy, built.weights_hash
 

@@ -17,9 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from bridge.messages import CameraFrame, ImageEncoding, Route
-from control.policies import DrivingPolicy, PerceptionOutput, RouteView, VehicleState
-from perception.frames import decode_jpeg
+from bridge.messages import CameraFrame, Route
+from control.policies import DrivingPolicy, PerceptionOutput, RouteView, VehicleState, decode_frame
 from replay.log_format import lvd_topic
 
 CAMERA_TOPIC = lvd_topic(CameraFrame)
@@ -45,10 +44,9 @@ def logged_state(data: dict[str, Any]) -> VehicleState:
     )
 
 
-def frame_image(frame: CameraFrame) -> np.ndarray[Any, Any]:
-    if frame.encoding is ImageEncoding.RGB8:
-        return np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.height, frame.width, 3)
-    return decode_jpeg(frame.data)
+def frame_image(frame: CameraFrame, policy: DrivingPolicy) -> np.ndarray[Any, Any]:
+    """The frame as the daemon fed it to `policy` (control.policies.decode_frame)."""
+    return decode_frame(policy, frame.data, frame.encoding.value, frame.width, frame.height)
 
 
 def route_view(route: Route) -> RouteView:
@@ -93,7 +91,7 @@ class PerceptionStage:
         state = logged_state(record["state"])
         pol = self.policy
         try:
-            out = pol.skip(frame.stamp) or pol.perceive(frame_image(frame), frame.stamp, state, route)
+            out = pol.skip(frame.stamp) or pol.perceive(frame_image(frame, pol), frame.stamp, state, route)
         except Exception:  # the daemon skipped such frames too: no output for this stamp
             self.emit(stamp, None, None)
             return

@@ -14,6 +14,7 @@ import ipaddress
 import os
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections import Counter
@@ -479,3 +480,31 @@ async def test_both_processes_use_loopback_only(listening: tuple[zenoh.Session, 
     assert any(s.remote_port == port and s.state == 0x01 for s in peer_sockets)  # the peer's link
     assert not any(s.state == 0x0A for s in peer_sockets)  # the peer listens on nothing
     assert not any(s.table.startswith("udp") for s in test_sockets + peer_sockets)  # no scouting
+
+
+async def test_thread_mode_hands_decoded_messages_to_the_zenoh_thread_and_rejects_garbage(
+    listening: tuple[zenoh.Session, int],
+) -> None:
+    """`on_thread`: every valid message reaches the callback on a Zenoh thread (not the loop's), in
+    order; malformed payloads are rejected and counted as in loop mode; next() is refused."""
+    session, port = listening
+    vehicle, frames = _vehicle(), 15
+    got: list[tuple[int, str]] = []
+    done = threading.Event()
+
+    def on_frame(frame: CameraFrame) -> None:
+        got.append((frame.seq, threading.current_thread().name))
+        if frame.seq == frames - 1:
+            done.set()
+
+    async with LatestSubscriber(session, vehicle, CameraFrame, on_thread=on_frame) as camera:
+        args = ("--frames", str(frames), "--rate", "50", "--odometry-rate", "0", "--malformed-after", "5")
+        with peer(port, vehicle, *args) as process:
+            assert await asyncio.to_thread(done.wait, PEER_TIMEOUT)
+            await _expect_clean_exit(process)
+        with pytest.raises(RuntimeError, match="thread"):
+            await camera.next(timeout=0.1)
+    assert [seq for seq, _ in got] == list(range(frames))
+    assert all(name != threading.main_thread().name for _, name in got)
+    assert camera.rejected == Counter({"bad_magic": 1, "wrong_kind": 1, "truncated": 1})
+    assert camera.received == frames and camera.latest is not None and camera.latest.seq == frames - 1

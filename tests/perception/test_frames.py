@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from perception.frames import CROP_TOP, INPUT_HEIGHT, INPUT_WIDTH, decode_jpeg, preprocess, preprocess_batch
+from perception.frames import CROP_TOP, INPUT_HEIGHT, INPUT_WIDTH, dct_scale, decode_jpeg, preprocess, preprocess_batch
 
 
 def _image(seed: int = 0) -> np.ndarray:
@@ -77,3 +77,33 @@ def test_decode_jpeg_reduced_size() -> None:
 def test_decode_jpeg_garbage_raises_value_error(garbage: bytes) -> None:
     with pytest.raises(ValueError):
         decode_jpeg(garbage)
+
+
+def test_dct_scale_leaves_the_network_input_after_the_sky_crop() -> None:
+    assert dct_scale(640, 360) == 4  # 160 x 90, 26 rows of sky cut: 160 x 64
+    assert dct_scale(1280, 720) == 8
+    assert dct_scale(320, 180) == 2
+    assert dct_scale(160, 90) == 1 and dct_scale(641, 360) == 1  # no smaller one fits / not divisible
+    assert dct_scale(640, 360, input_width=200, input_height=66) == 2
+
+
+def test_a_dct_scaled_decode_feeds_the_network_the_same_image_closely() -> None:
+    """A rendered road frame: the DCT-domain 1/4 decode then the sky crop gives the network's input
+    size directly, within a few grey levels of the full decode + area resize."""
+    from bridge.sim_vehicle import encode_jpeg
+    from vehicle.camera import Camera
+    from vehicle.params import PASSENGER_CAR
+    from vehicle.routes import road
+    from vehicle.world import World
+
+    rd = road("s-bend")
+    camera = Camera.for_vehicle(PASSENGER_CAR)
+    x, y, h = (float(v) for v in rd.pose_at(20.0)[:3])
+    frame = encode_jpeg(camera.render_world(World(rd, PASSENGER_CAR, 0), (x, y, h), 0.0, 0))
+    full = preprocess(decode_jpeg(frame))
+    scale = dct_scale(camera.intrinsics.width, camera.intrinsics.height)
+    assert scale == 4
+    scaled = preprocess(decode_jpeg(frame, reduce=scale))
+    assert scaled.shape == full.shape == (3, INPUT_HEIGHT, INPUT_WIDTH)
+    diff = np.abs(scaled - full) * 127.5  # grey levels
+    assert diff.mean() < 1.5 and np.percentile(diff, 99) < 12

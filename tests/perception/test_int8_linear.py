@@ -86,3 +86,26 @@ def test_build_policy_uses_int8_unless_told_not_to() -> None:
 def test_available_only_on_cpu() -> None:
     assert available("cpu")
     assert not available("meta")
+
+
+@pytest.mark.skipif(not DEFAULT_LVD_WEIGHTS.exists(), reason="no shipped LVD weights")
+def test_policies_decode_camera_frames_at_their_own_scale() -> None:
+    """LVD-NMPC decodes a 640 x 360 JPEG at 1/4 in the DCT domain (its 160 x 64 input after the sky
+    crop), unless `dct_decode` is off; the detector and PilotNet keep full-size frames."""
+    from bridge.sim_vehicle import encode_jpeg
+    from control.policies import decode_frame
+
+    params = preset("passenger-car")
+    on = build_policy("lvd-nmpc", params).policy
+    off = build_policy("lvd-nmpc", params, dct_decode=False).policy
+    assert on.decode_scale(640, 360) == 4 and off.decode_scale(640, 360) == 1
+    for other in ("dwa-nmpc", "pilotnet"):
+        assert build_policy(other, params).policy.decode_scale(640, 360) == 1
+    rgb = np.zeros((360, 640, 3), dtype=np.uint8)
+    rgb[:, :, 0] = 200
+    jpeg = encode_jpeg(rgb)
+    assert decode_frame(on, jpeg, "jpeg", 640, 360).shape == (90, 160, 3)
+    assert decode_frame(off, jpeg, "jpeg", 640, 360).shape == (360, 640, 3)
+    assert decode_frame(on, rgb.tobytes(), "rgb8", 640, 360).shape == (360, 640, 3)  # raw: as sent
+    with pytest.raises(ValueError):
+        decode_frame(on, b"garbage", "jpeg", 640, 360)

@@ -101,3 +101,26 @@ def test_a_log_from_before_int8_inference_reruns_in_float32() -> None:
     assert logged_settings(config).models.int8_inference is True
     del config["models"]["int8_inference"]
     assert logged_settings(config).models.int8_inference is False
+
+
+def test_a_log_from_before_dct_decoding_reruns_on_full_size_frames() -> None:
+    """Likewise `models.jpeg_dct_decode`: older logs' frames were decoded at full size."""
+    from bridge.daemon_config import DaemonSettings, settings_json
+    from replay.rerun import logged_settings
+
+    config = settings_json(DaemonSettings())
+    assert logged_settings(config).models.jpeg_dct_decode is True
+    del config["models"]["jpeg_dct_decode"]
+    settings = logged_settings(config)
+    assert settings.models.jpeg_dct_decode is False and settings.models.int8_inference is True
+
+
+def test_a_topic_filtered_read_gives_the_same_messages_as_a_full_one() -> None:
+    """The filtered chunk walk (the wanted channels' records parsed, the camera frames stepped
+    over) yields exactly the full read's messages of those topics, in the same order."""
+    from replay.log_reader import read_log
+
+    topics = ["/lvd/plan", "/lvd/route", "/perception"]
+    full = [(r.topic, r.log_time_ns, r.sequence, r.value) for r in read_log(GOLDEN) if r.topic in topics]
+    filtered = [(r.topic, r.log_time_ns, r.sequence, r.value) for r in read_log(GOLDEN, topics=topics)]
+    assert len(filtered) > 200 and filtered == full
