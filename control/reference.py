@@ -43,15 +43,21 @@ class Path:
         closed or self-approaching paths, pass the previous projection).
         """
         p = np.asarray(xy, dtype=float)
-        rel = p[..., None, :] - self.points[:-1]  # [..., M-1, 2]
-        t = np.clip(np.einsum("...mi,mi->...m", rel, self.seg_dir), 0.0, self.seg_len)
-        foot = self.points[:-1] + t[..., None] * self.seg_dir
-        d2 = np.sum((p[..., None, :] - foot) ** 2, axis=-1)
+        lo, hi = 0, len(self.seg_len)
         if hint is not None:
-            outside = (self.s[1:] < hint - window) | (self.s[:-1] > hint + window)
-            d2 = np.where(outside, np.inf, d2)
+            # the segments that reach into [hint - window, hint + window]: a contiguous run (s grows),
+            # so only those are projected on (a long route's control step then costs no more)
+            lo = int(np.searchsorted(self.s[1:], hint - window, side="left"))
+            hi = int(np.searchsorted(self.s[:-1], hint + window, side="right"))
+            if lo >= hi:  # none in the window: the first segment's foot point (what masking all gave)
+                lo, hi = 0, 1
+        pts, seg_dir, seg_len = self.points[lo:hi], self.seg_dir[lo:hi], self.seg_len[lo:hi]
+        rel = p[..., None, :] - pts  # [..., M', 2]
+        t = np.clip(np.einsum("...mi,mi->...m", rel, seg_dir), 0.0, seg_len)
+        foot = pts + t[..., None] * seg_dir
+        d2 = np.sum((p[..., None, :] - foot) ** 2, axis=-1)
         idx = np.argmin(d2, axis=-1)
-        s: FloatArray = self.s[idx] + np.take_along_axis(t, idx[..., None], axis=-1)[..., 0]
+        s: FloatArray = self.s[lo + idx] + np.take_along_axis(t, idx[..., None], axis=-1)[..., 0]
         return s
 
     def distance(self, xy: ArrayLike) -> FloatArray:
