@@ -139,6 +139,10 @@ class _Pending:
     mpc_done: float
 
 
+# a camera-path loop callback: (the control step it waits for, or None; the callback; its arguments)
+_Post = tuple[concurrent.futures.Future[_Step] | None, Callable[..., None], tuple[Any, ...]]
+
+
 class FrameDecodeError(ValueError):
     """A camera payload that passed the wire checks but is not a decodable image."""
 
@@ -202,6 +206,9 @@ class Daemon(AsyncService):
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="lvd-perception")
         # camera frames: from the Zenoh thread straight to the perception thread, newest first
         self._frames: LatestWorker[CameraFrame] = LatestWorker(self._perception_pool, self._frame_on_thread, "camera")
+        # the camera path's loop callbacks, in order; one may wait for its control step (`_post`)
+        self._posts: collections.deque[_Post] = collections.deque()
+        self._posts_lock = threading.Lock()
         self._control_pool = ThreadPoolExecutor(1, thread_name_prefix="lvd-control")
         self._pending: _Pending | None = None
         self._vision_done = 0.0  # time.time() when the newest fresh vision output was ready
@@ -394,13 +401,29 @@ class Daemon(AsyncService):
         """Zenoh thread: the newest frame to the perception thread (latest wins, no loop hop)."""
         self._frames.put(frame)
 
-    def _post(self, callback: Callable[..., None], *args: Any) -> None:
-        """Perception thread -> the loop, in order (a closed loop: the daemon is gone, drop it)."""
+    def _post(
+        self, callback: Callable[..., None], *args: Any, after: concurrent.futures.Future[_Step] | None = None
+    ) -> None:
+        """Perception thread -> the loop, strictly in the order posted; `after`: not before that
+        control step is done (and nothing posted later goes before it). A closed loop drops it."""
+        with self._posts_lock:
+            self._posts.append((after, callback, args))
+            self._flush_posts_locked()
+
+    def _flush_posts(self, _done: object = None) -> None:
+        with self._posts_lock:
+            self._flush_posts_locked()
+
+    def _flush_posts_locked(self) -> None:
         loop = self._loop
-        if loop is None:
-            return
-        with contextlib.suppress(RuntimeError):
-            loop.call_soon_threadsafe(self._guarded, callback, *args)
+        while self._posts:
+            after, callback, args = self._posts[0]
+            if after is not None and not after.done():
+                return  # the step's done callback flushes again
+            self._posts.popleft()
+            if loop is not None:
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(self._guarded, callback, *args)
 
     def _guarded(self, callback: Callable[..., None], *args: Any) -> None:
         """A loop callback of the camera path: a bug in it stops the vehicle, as a crashed task does."""
@@ -426,10 +449,11 @@ class Daemon(AsyncService):
         except Exception as exc:
             self._post(self._frame_failed, frame, exc)
             return
-        if step is None:
-            self._post(self._frame_perceived, frame, state, out, done, step)
-        else:  # the bookkeeping after the step: the loop's work would share the GIL with it
-            step.add_done_callback(lambda _: self._post(self._frame_perceived, frame, state, out, done, step))
+        # the bookkeeping after the step (the loop's work would share the GIL with it); the next
+        # frame's posts queue behind it, so the log keeps the frames' order
+        self._post(self._frame_perceived, frame, state, out, done, step, after=step)
+        if step is not None:
+            step.add_done_callback(self._flush_posts)
 
     def _frame_before_state(self, frame: CameraFrame) -> None:
         self.health["camera"].on_message(time.monotonic())  # arrival rate (perception may skip frames)
