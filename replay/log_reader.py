@@ -528,9 +528,9 @@ class LogPart:
 
 def _messages_of(data: bytes, wanted: set[int]) -> Iterator[McapMessage]:
     """The Message records of the `wanted` channels in a decompressed chunk; every other record is
-    stepped over by its length, unparsed (a re-run's plans without copying its camera frames out
-    of each chunk: the filtered read takes a third of the time). ValueError for a record that
-    runs past the chunk's end."""
+    stepped over by its length, unparsed (a re-run reads its plans without copying the camera
+    frames out of each chunk). ValueError for a record that runs past the chunk's end or a message
+    record shorter than its header: the caller reports the chunk as damage."""
     view = memoryview(data)
     pos, end = 0, len(data)
     while pos < end:
@@ -540,7 +540,9 @@ def _messages_of(data: bytes, wanted: set[int]) -> Iterator[McapMessage]:
         body = pos + _RECORD_HEAD.size
         if body + length > end:
             raise ValueError(f"a record of {length} bytes runs past the chunk's end at byte {pos}")
-        if opcode == Opcode.MESSAGE and length >= _MESSAGE_HEAD.size:
+        if opcode == Opcode.MESSAGE:
+            if length < _MESSAGE_HEAD.size:
+                raise ValueError(f"a message record of {length} bytes, shorter than its header, at byte {pos}")
             channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(view, body)
             if channel_id in wanted:
                 data_start = body + _MESSAGE_HEAD.size

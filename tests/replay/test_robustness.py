@@ -114,6 +114,11 @@ def test_a_corrupt_chunk_in_an_indexed_file_is_skipped_and_reported(
     info = log_info(bad)  # file order: the same chunk, the same offset
     assert info.bad_chunks == 1 and info.messages == len(got)
 
+    # a topic-filtered read (it steps over unwanted records instead of parsing them) alike
+    filtered = read_log(bad, topics=sorted({r.topic for r in read_log(good)}))
+    assert [norm(r) for r in filtered] == got
+    assert [(d.offset, d.length) for d in filtered.damage] == [(offset, length)]
+
 
 def test_garbage_over_a_chunk_boundary_skips_both_chunks(tmp_path: Path) -> None:
     good = make_log(tmp_path / "logs")
