@@ -250,7 +250,7 @@ class Daemon(AsyncService):
                 self._stack.push_async_callback(self.log.aclose)
             self._session = self._stack.enter_context(open_session(s.zenoh))
             self._camera_sub = await self._stack.enter_async_context(
-                LatestSubscriber(self._session, s.vehicle, CameraFrame, on_thread=self._frame_arrived)
+                LatestSubscriber(self._session, s.vehicle, CameraFrame, on_thread=self._frames.put)
             )
             self._odometry_sub = await self._stack.enter_async_context(
                 LatestSubscriber(self._session, s.vehicle, Odometry)
@@ -397,10 +397,6 @@ class Daemon(AsyncService):
 
     # -- perception -------------------------------------------------------------------------
 
-    def _frame_arrived(self, frame: CameraFrame) -> None:
-        """Zenoh thread: the newest frame to the perception thread (latest wins, no loop hop)."""
-        self._frames.put(frame)
-
     def _post(
         self, callback: Callable[..., None], *args: Any, after: concurrent.futures.Future[_Step] | None = None
     ) -> None:
@@ -456,13 +452,11 @@ class Daemon(AsyncService):
             step.add_done_callback(self._flush_posts)
 
     def _frame_before_state(self, frame: CameraFrame) -> None:
-        self.health["camera"].on_message(time.monotonic())  # arrival rate (perception may skip frames)
-        if self.settings.log.camera and self.log is not None:
-            self.log.write(frame)
+        self._frame_started(frame)
         self.counters["camera.before_state"] += 1
 
     def _frame_started(self, frame: CameraFrame) -> None:
-        self.health["camera"].on_message(time.monotonic())
+        self.health["camera"].on_message(time.monotonic())  # arrival rate (perception may skip frames)
         if self.settings.log.camera and self.log is not None:  # while perception runs, off its way
             self.log.write(frame)
 
@@ -497,7 +491,7 @@ class Daemon(AsyncService):
         self.perception = out
         if step is not None:
             self._vision_controlled = True
-            asyncio.wrap_future(step, loop=self._loop).add_done_callback(self._vision_step_done)
+            self._vision_step_done(step)  # done: this callback was posted after it
         self._vision_event.set()
 
     def _perceive_and_control(
@@ -630,7 +624,7 @@ class Daemon(AsyncService):
             self.bridge.sender.kick()
         return step
 
-    def _vision_step_done(self, fut: asyncio.Future[_Step]) -> None:
+    def _vision_step_done(self, fut: concurrent.futures.Future[_Step]) -> None:
         """Loop: the bookkeeping of a vision-triggered step (its command is on CAN already)."""
         if fut.cancelled() or self._closing:
             return

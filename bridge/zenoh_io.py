@@ -117,7 +117,7 @@ class LatestSubscriber(Generic[M]):
         *,
         max_pending: int = DEFAULT_MAX_PENDING,
         reject_log_interval: float = REJECT_LOG_INTERVAL,
-        on_thread: Callable[[M], None] | None = None,
+        on_thread: Callable[[M], object] | None = None,
     ) -> None:
         if max_pending < 1:
             raise ValueError("max_pending must be at least 1")
@@ -230,7 +230,7 @@ class LatestSubscriber(Generic[M]):
         except Exception:  # never raise into Zenoh
             log.exception("subscriber callback on %s failed", self.key)
 
-    def _deliver_on_thread(self, payload: bytes, on_thread: Callable[[M], None]) -> None:
+    def _deliver_on_thread(self, payload: bytes, on_thread: Callable[[M], object]) -> None:
         with self._lock:  # Zenoh may call back on more than one thread: the checks stay in order
             msg = self._accept(payload)
         if msg is not None:

@@ -162,10 +162,13 @@ def _frame(
     odo = log.odometry[-1]
     state = VehicleState(frame.stamp, odo.x, odo.y, odo.heading, odo.speed, odo.yaw_rate, _steer(odo, log.params))
     assert log.route is not None
+    images: dict[int, Any] = {}  # one decode per DCT scale the policies ask for
     for name, policy in policies.items():
         try:  # each policy's own decode (control.policies.decode_frame), as the daemon feeds it
-            image = decode_frame(policy, frame.data, frame.encoding.value, frame.width, frame.height)
-            out = policy.perceive(image, frame.stamp, state, log.route)
+            scale = policy.decode_scale(frame.width, frame.height)
+            if scale not in images:
+                images[scale] = decode_frame(policy, frame.data, frame.encoding.value, frame.width, frame.height)
+            out = policy.perceive(images[scale], frame.stamp, state, log.route)
             ctrl = policy.control(state, log.route, out)
         except Exception:  # a bad frame for this method: counted, skipped
             errors[name] += 1
