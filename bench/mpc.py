@@ -10,9 +10,11 @@ reference, weights and last applied command):
   rti osqp   - the same replay with OSQP's own scaling (re-run on every update) and its duality-gap
                termination test: the settings before the fixed scaling (the ablation peer)
   converged  - control.mpc.Mpc in converged mode (damped SQP until the input step < tol, or a full
-               step whose nonlinear cost matches the QP's prediction to --cost-tol), warm
+               step whose nonlinear cost matches the QP's prediction to --cost-tol), warm; --repeats
+               passes (the same solves), each instance timed by its median over them
   ipopt cold - control.nlp_reference.IpoptReference from a zero initial point
-  ipopt warm - the same from its previous solution shifted by one step, with its multipliers
+  ipopt warm - the same from its previous solution shifted by one step, with its multipliers;
+               --repeats passes, timed like the converged mode
 IPOPT runs at its own default tolerance, 1e-8 (its cost agrees with a 1e-10 solve to ~1e-8; asking
 for 1e-10 only made it slower). Times are the solve calls alone for IPOPT and the whole tick
 (linearize, fill, solve) for the MPC. The cost ratio is J(MPC inputs) / J(IPOPT warm inputs), both
@@ -20,7 +22,7 @@ costed on the nonlinear model. Other jobs share the 2 cores: run it several time
 the same run.
 Targets: RTI p99 <= 0.5 ms at N = 30; converged >= 20x faster than warm IPOPT at cost ratio <= 1.001.
 
-Usage: .venv/bin/python bench/mpc.py [--ticks 80] [--tol 1e-4] [--cost-tol 1e-3] [--ipopt-tol 1e-8]
+Usage: .venv/bin/python bench/mpc.py [--ticks 80] [--tol 1e-4] [--cost-tol 1e-3] [--ipopt-tol 1e-8] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -73,6 +75,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cost-tol", type=float, default=1e-3, help="converged mode: model-error tolerance of J")
     ap.add_argument("--ipopt-tol", type=float, default=1e-8, help="IPOPT's tol (its default)")
     ap.add_argument("--warmup", type=int, default=3, help="ticks per scenario left out of the statistics")
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="passes of the converged mode and of warm IPOPT over the instances; each instance's time is "
+        "its median over them (a burst of another job on the host then moves no median)",
+    )
     args = ap.parse_args(argv)
     missing = casadi_available()
     if missing is not None:
@@ -126,27 +135,39 @@ def main(argv: list[str] | None = None) -> int:
         conv_settings = MpcSettings(
             horizon_steps=n_h, dt=dt, mode="converged", sqp_step_tol=args.tol, sqp_cost_tol=args.cost_tol
         )
-        conv = Mpc(params, conv_settings)
-        conv.reset(instances[0][2])
-        problems = []
-        conv_results = []
-        for z, zd, u_prev, _ in instances:
-            c = conv.step(z, zd, w=0.5, u_prev=u_prev)
-            fallbacks += int(c.fallback)
-            pd = conv.last_problem
-            assert pd is not None
-            problems.append(pd)
-            conv_results.append(c)
-        # passes 3 and 4: IPOPT cold, then warm (shifted previous solution and multipliers)
+        # (--repeats passes of a fresh controller: the same solves, each instance timed by its median)
+        conv_times: list[list[float]] = [[] for _ in instances]
+        for rep in range(args.repeats):
+            conv = Mpc(params, conv_settings)
+            conv.reset(instances[0][2])
+            problems = []
+            conv_results = []
+            for k, (z, zd, u_prev, _) in enumerate(instances):
+                c = conv.step(z, zd, w=0.5, u_prev=u_prev)
+                conv_times[k].append(c.stats.solve_time_s)
+                pd = conv.last_problem
+                assert pd is not None
+                problems.append(pd)
+                conv_results.append(c)
+            if rep == 0:
+                first_inputs = [c.inputs for c in conv_results]
+            elif any(not np.array_equal(a, c.inputs) for a, c in zip(first_inputs, conv_results, strict=True)):
+                raise AssertionError("converged mode: a repeated pass gave other inputs (not deterministic)")
+        fallbacks += sum(int(c.fallback) for c in conv_results)
+        # passes 3 and 4: IPOPT cold (once: it is the slow one), then warm (shifted previous solution
+        # and multipliers; --repeats passes like the converged mode)
         nlp = IpoptReference(n_h, dt, params.cg_to_rear, tol=args.ipopt_tol)
         colds = [nlp.solve(pd, guess=None, warm=False) for pd in problems]
-        nlp = IpoptReference(n_h, dt, params.cg_to_rear, tol=args.ipopt_tol)
-        warms: list[NlpSolution] = []
-        guess = (conv_results[0].states, conv_results[0].inputs)
-        for pd in problems:
-            w_sol = nlp.solve(pd, guess=guess, warm=bool(warms))
-            warms.append(w_sol)
-            guess = _shift(w_sol.states, w_sol.inputs)
+        warm_times: list[list[float]] = [[] for _ in instances]
+        for _rep in range(args.repeats):
+            nlp = IpoptReference(n_h, dt, params.cg_to_rear, tol=args.ipopt_tol)
+            warms: list[NlpSolution] = []
+            guess = (conv_results[0].states, conv_results[0].inputs)
+            for k, pd in enumerate(problems):
+                w_sol = nlp.solve(pd, guess=guess, warm=bool(warms))
+                warm_times[k].append(w_sol.solve_time_s)
+                warms.append(w_sol)
+                guess = _shift(w_sol.states, w_sol.inputs)
         for k, ((_, _, _, r), rp, po, c, pd, cold, warm) in enumerate(
             zip(instances, replays, peers, conv_results, problems, colds, warms, strict=True)
         ):
@@ -160,9 +181,9 @@ def main(argv: list[str] | None = None) -> int:
             ratios["rti replay"].append(pd.cost(rp.inputs) / pd.cost(warm.inputs))
             times["rti osqp"].append(po.stats.solve_time_s)
             ratios["rti osqp"].append(pd.cost(po.inputs) / pd.cost(warm.inputs))
-            times["converged"].append(c.stats.solve_time_s)
+            times["converged"].append(float(np.median(conv_times[k])))
             times["ipopt cold"].append(cold.solve_time_s)
-            times["ipopt warm"].append(warm.solve_time_s)
+            times["ipopt warm"].append(float(np.median(warm_times[k])))
             j_ref = pd.cost(warm.inputs)
             ratios["converged"].append(pd.cost(c.inputs) / j_ref)
             ratios["rti"].append(pd.cost(r.inputs) / j_ref)

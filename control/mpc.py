@@ -19,12 +19,14 @@ the step is halved until the nonlinear cost (states from a rollout, so the itera
 feasible) does not increase; without such globalization the full-step SQP oscillated on
 passenger-car instances.
 
-Speed (a tick is a few hundred microseconds, and every numpy call costs ~2 us here whatever its
-size): the QP is scaled once at set-up (`QpScaling`, Ruiz as OSQP does it) and OSQP's own scaling is
-off, because OSQP re-equilibrates on every matrix update, about half of the tick; the fill uses few,
-fused numpy calls on preallocated arrays; OSQP starts from the shifted primal and dual; rho adapts on
-a fixed iteration interval (OSQP's default rule is time-based, so not reproducible); OSQP 1.x's
-duality-gap termination test is off (see `osqp_check_dualgap`).
+Speed (a tick is ~0.1-0.2 ms; every numpy call or Python line costs ~1-2 us on this host whatever
+its size, so the work between OSQP's calls is compiled): the QP is scaled once at set-up
+(`QpScaling`, Ruiz as OSQP does it) and OSQP's own scaling is off, because OSQP re-equilibrates on
+every matrix update, about half of the tick; the linearization, the fill of the QP's data, the
+rollouts and the costs are compiled loops (`control.mpc_kernels`, numba), a few calls per tick on
+preallocated arrays; OSQP starts from the shifted primal and dual; rho adapts on a fixed iteration
+interval (OSQP's default rule is time-based, so not reproducible); OSQP 1.x's duality-gap
+termination test is off (see `osqp_check_dualgap`); converged mode relaxes ADMM less (`osqp_alpha`).
 
 The desired states are (x, y, rho) with rho the body heading; on a curve the path tangent is the
 course rho + omega, so build z_d with `Path.desired_trajectory(..., cg_to_rear=l_r)` (it subtracts
@@ -68,6 +70,7 @@ import osqp
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from control import mpc_kernels as kern
 from control.mpc_problem import QpScaling, QpStructure, build_structure, ruiz_scaling
 from control.reference import align_heading
 from vehicle.model import max_slip, slip_to_steer
@@ -158,14 +161,26 @@ class MpcSettings(BaseModel):
         description="Ruiz passes of the fixed scaling (2 already equilibrate this QP; 15 gave the same iterations)",
     )
     osqp_rho: float = Field(default=0.1, gt=0, description="OSQP's initial ADMM step")
+    # converged mode: every QP starts from the previous tick's solution (shifted) or the previous
+    # QP's, and is solved to tolerance. Over-relaxing such a close start overshoots: on bench/mpc.py's
+    # instances 1.4 takes 5 iterations at the median against 10 at 1.6 (mean 11.4 against 13.8), at
+    # the same cost (ratio to IPOPT 1.00035 max; 1.2 was as fast but 1.00098 max)
+    osqp_alpha: float | None = Field(
+        default=None,
+        gt=0,
+        lt=2,
+        description="OSQP's ADMM relaxation; None: OSQP's 1.6 in RTI mode, 1.4 in converged mode",
+    )
     osqp_adaptive_rho_interval: int = Field(
         default=25, ge=0, description="iterations between rho updates (each refactors); 0: OSQP's time-based rule"
     )
 
 
-@dataclass(frozen=True)
+# The two per-tick records are read-only by convention, not frozen: a frozen dataclass sets each field
+# through object.__setattr__, 2.2 us a tick for these two against 0.8 here (a converged tick is ~0.12 ms)
+@dataclass(slots=True)
 class MpcStats:
-    """Per-tick statistics."""
+    """Per-tick statistics (read-only)."""
 
     solve_time_s: float  # whole tick: linearize, fill, solve(s)
     qp_iterations: int  # OSQP iterations, summed over the linearizations
@@ -180,9 +195,9 @@ class MpcStats:
     stop_requested: bool
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class MpcResult:
-    """The first input to apply, the plan and the stats."""
+    """The first input to apply, the plan and the stats (read-only)."""
 
     speed: float  # v, m/s
     slip: float  # omega, rad
@@ -311,10 +326,6 @@ class Mpc:
         # views into the QP vectors, filled in place each tick
         self._px_z = self._px[st.iz : st.iu].reshape(n_h, 3)
         self._px_u = self._px[st.iu : st.isl].reshape(n_h, 2)
-        self._q_z = self._q[st.iz : st.iu].reshape(n_h, 3)
-        self._q_u = self._q[st.iu : st.isl].reshape(n_h, 2)
-        self._u_trk = self._u[st.r_trk : st.r_slk : 2]
-        self._l_trk = self._l[st.r_trk + 1 : st.r_slk : 2]
         # the scaled copies OSQP sees (see QpScaling), and the rows whose bounds are infinite
         self._scaling: QpScaling | None = None
         self._ax_s = np.empty_like(self._ax)
@@ -332,42 +343,46 @@ class Mpc:
             k_next = np.minimum(np.arange(n_h) + 1, n_h - 1)
             shift.append((r0 + size * k_next[:, None] + np.arange(size)).ravel())
         self._dual_shift = np.concatenate(shift)
-        self._y_prev: FloatArray | None = None  # the last solution's dual, physical rows
-        # the linearization's gather maps (see _linearize): varying entries of A and the affine term
-        self._trig_arg = np.empty((4, n_h))
-        self._lin_terms = np.empty((8, n_h))
-        self._trig_fac = np.array([s.dt, s.dt, s.dt / self._lr, s.dt / self._lr])[:, None]
-        k_all = np.arange(n_h)
-        # B_k in B_ROWS/B_COLS order: dt cc, -dt v sc, dt sc, dt v cc, dt so / lr, dt v co / lr
-        b_src = np.array([0, 5, 1, 4, 2, 7])[None, :] * n_h + k_all[:, None]
-        b_sign = np.tile([1.0, -1.0, 1.0, 1.0, 1.0, 1.0], n_h)
-        # A_k (k >= 1), entries (0, 2) = -dt v sc and (1, 2) = dt v cc (the diagonal ones are constant)
-        a_src = np.array([5, 4])[None, :] * n_h + k_all[1:, None]
-        a_sign = np.tile([-1.0, 1.0], n_h - 1)
+        # the next warm start's dual: the last solution's, shifted, in OSQP's scaled rows (valid when
+        # _have_dual); y_next_i = y_shift(i) E_shift(i) / E_i (set with the scaling)
+        self._y_next = np.zeros(st.m)
+        self._have_dual = False
+        self._dual_fac = np.ones(st.m)
+        self._x_start = np.zeros(st.n)  # the warm start's primal, scaled
+        self._d_inv = np.ones(st.n)
+        self._d = np.ones(st.n)
+        one_n = np.ones(st.n)
+        self._no_scaling = QpScaling(
+            d=one_n, e=np.ones(st.m), c=1.0, a_fac=np.ones(self._ax.size), p_fac=one_n, q_fac=one_n
+        )  # the fill's factors before set-up (unused: it fills the physical data only then)
+        self._no_states = np.empty((0, 3))  # "no previous plan" for tick_setup
+        self._no_inputs = np.empty((0, 2))
+        self._zero_steps = np.zeros(2 * n_h)  # a trial step of length 0: the rollout of the guess itself
+        self._cap = self._iteration_cap()  # OSQP's max_iter per solve
+        # the applied input's bounds as floats: rate of the first step (against the last command), range
+        self._first_bounds = tuple(np.concatenate((self._du0_min, self._du0_max, self._u_min, self._u_max)).tolist())
+        self._qd = self._q_unit
+        self._rd = self._r_unit
+        # the fill kernel's maps (see mpc_kernels.fill_qp): positions in A's data of B_k's entries and
+        # of A_k's varying entries (0, 2) and (1, 2), k = 1..N-1
         a_pos = st.a_pos_a.reshape(n_h - 1, 5)[:, 3:]
-        self._var_src = np.concatenate((b_src.ravel(), a_src.ravel()))
-        self._var_sign = np.concatenate((b_sign, a_sign))
         self._var_pos = np.concatenate((st.a_pos_b, a_pos.ravel()))
-        # the normals' entries of A in a_pos_n order (k, side, x|y): (-sin, cos) twice per step
-        self._head_arg = np.empty((2, n_h))
-        self._nrm_src = (np.array([0, 1, 0, 1])[None, :] * n_h + k_all[:, None]).ravel()
-        self._nrm_sign = np.tile([-1.0, 1.0, -1.0, 1.0], n_h)
-        self._q2_z = np.zeros(3)  # 2 Q and 2 R of the weights OSQP holds
-        self._q2_u = np.zeros(2)
+        self._rows = np.array([st.r_dyn, st.r_inp, st.r_rate, st.r_trk, st.isl], dtype=np.intp)
+        self._lin = np.array([s.dt, s.dt / self._lr, float(n_h)])
+        self._q2 = np.zeros(5)  # 2 Q and 2 R of the weights OSQP holds
         self._e_max = 0.0
-        self._err: tuple[FloatArray, FloatArray] = (np.zeros((n_h, 3)), np.zeros((n_h, 2)))
-        # the bounds as steps from the guess: constant templates minus the guess, into views of l and u
-        self._u_min_t = np.tile(self._u_min, (n_h, 1))
-        self._u_max_t = np.tile(self._u_max, (n_h, 1))
-        self._rate_lo_t = np.tile(self._rate_min * s.dt, (n_h, 1))
-        self._rate_hi_t = np.tile(self._rate_max * s.dt, (n_h, 1))
-        self._rate_lo_t[0] = self._du0_min
-        self._rate_hi_t[0] = self._du0_max
-        self._l_inp = self._l[st.r_inp : st.r_rate].reshape(n_h, 2)
-        self._u_inp = self._u[st.r_inp : st.r_rate].reshape(n_h, 2)
-        self._l_rate = self._l[st.r_rate : st.r_trk].reshape(n_h, 2)
-        self._u_rate = self._u[st.r_rate : st.r_trk].reshape(n_h, 2)
-        self._dub = np.empty((n_h, 2))
+        self._const = 0.0  # what the QP's objective leaves out (see fill_qp)
+        # per-step bounds of the inputs and their rates (step 0's against the last applied command)
+        lo_t = np.empty((n_h, 4))
+        hi_t = np.empty((n_h, 4))
+        lo_t[:, :2] = self._u_min
+        hi_t[:, :2] = self._u_max
+        lo_t[:, 2:] = self._rate_min * s.dt
+        hi_t[:, 2:] = self._rate_max * s.dt
+        lo_t[0, 2:] = self._du0_min
+        hi_t[0, 2:] = self._du0_max
+        self._bound_lo = lo_t
+        self._bound_hi = hi_t
         self._zero3 = np.zeros(3)  # h when none is given (never written)
         self._x_ws = np.zeros(st.n)
         self._w_pushed = math.nan  # the w whose weights OSQP holds
@@ -383,7 +398,7 @@ class Mpc:
         """Forget the previous plan and set the last applied command."""
         self._prev_states = None
         self._prev_inputs = None
-        self._y_prev = None
+        self._have_dual = False
         self._u_last = np.asarray(u_prev, dtype=float).reshape(2).copy()
         self._failures = 0
 
@@ -407,7 +422,7 @@ class Mpc:
         try:
             if u_prev is not None:
                 up = np.asarray(u_prev, dtype=float).reshape(2)
-                if np.all(np.isfinite(up)):
+                if kern.all_finite(up):
                     self._u_last = up.copy()
             # copies: the tick keeps them (last_problem) and must not alias the caller's arrays
             z0 = np.array(state, dtype=float).reshape(3)
@@ -417,36 +432,20 @@ class Mpc:
             hv = self._zero3 if h is None else np.array(h, dtype=float).reshape(3)
             wf = float(w)
             ud_in = None if u_desired is None else np.array(u_desired, dtype=float).reshape(self.n_h, 2)
-            # a sum is NaN or inf whenever an element is
             finite = (
-                math.isfinite(float(z0.sum()))
-                and math.isfinite(float(zd.sum()))
-                and math.isfinite(float(hv.sum()))
+                kern.all_finite(z0)
+                and kern.all_finite(zd)
+                and kern.all_finite(hv)
                 and math.isfinite(wf)
-                and (ud_in is None or math.isfinite(float(ud_in.sum())))
+                and (ud_in is None or kern.all_finite(ud_in))
             )
             if not finite:
-                return self._fallback(t0, "non-finite input", z0 if math.isfinite(float(z0.sum())) else None)
+                return self._fallback(t0, "non-finite input", z0 if kern.all_finite(z0) else None)
             return self._solve(t0, z0, zd, min(max(wf, 0.0), 1.0), hv, ud_in)
         except Exception as exc:  # never raise into the control loop
             return self._fallback(t0, f"error: {exc!r}", None)
 
     # ------------------------------------------------------------------ internals
-
-    def _feed_forward(self, zd: FloatArray) -> FloatArray:
-        """u_d from the desired trajectory: speed from point spacing, slip from heading change."""
-        dt = self.settings.dt
-        d = zd[1:] - zd[:-1]
-        ud = np.empty((self.n_h, 2))
-        v = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) / dt
-        ratio = (self._lr / dt) * d[:, 2] / np.maximum(v, 1e-6)
-        ud[1:, 0] = v
-        ud[1:, 1] = np.arcsin(np.minimum(np.maximum(ratio, -1.0), 1.0))
-        ud[0] = ud[1]
-        # np.clip costs several times more than these two (Python-level argument handling)
-        np.maximum(ud, self._u_min, out=ud)
-        np.minimum(ud, self._u_max, out=ud)
-        return ud
 
     def _setup(self) -> osqp.OSQP:
         s = self.settings
@@ -458,6 +457,9 @@ class Mpc:
             self._scaling = QpScaling(d=one, e=np.ones(st.m), c=1.0, a_fac=np.ones(self._ax.size), p_fac=one, q_fac=one)
         self._e_inv = 1.0 / self._scaling.e
         self._e_min_inv = float(self._e_inv.max())
+        self._d_inv = 1.0 / self._scaling.d
+        self._d = self._scaling.d
+        self._dual_fac = self._scaling.e[self._dual_shift] * self._e_inv
         self._scale(weights=True)
         solver = osqp.OSQP()
         extra = {"time_limit": s.deadline_s} if s.deadline_s else {}
@@ -472,11 +474,12 @@ class Mpc:
             polishing=s.osqp_polishing,
             eps_abs=s.osqp_eps_abs,
             eps_rel=s.osqp_eps_rel,
-            max_iter=self._iteration_cap(),
+            max_iter=self._cap,
             check_termination=s.osqp_check_termination,
             check_dualgap=s.osqp_check_dualgap,
             scaling=10 if s.qp_scaling == "osqp" else 0,
             rho=s.osqp_rho,
+            alpha=s.osqp_alpha if s.osqp_alpha is not None else (1.6 if s.mode == "rti" else 1.4),
             adaptive_rho_interval=s.osqp_adaptive_rho_interval,
             **extra,
         )
@@ -484,7 +487,7 @@ class Mpc:
 
     def _cut_short(self, info: Any) -> bool:
         """The solve stopped at RTI's iteration cap (not at osqp_max_iter itself)."""
-        return bool(info.status_val == _OSQP_MAX_ITER_REACHED and self._iteration_cap() < self.settings.osqp_max_iter)
+        return bool(info.status_val == _OSQP_MAX_ITER_REACHED and self._cap < self.settings.osqp_max_iter)
 
     def _iteration_cap(self) -> int:
         """OSQP's max_iter per solve: RTI's cap when set (never above osqp_max_iter), else osqp_max_iter."""
@@ -497,96 +500,38 @@ class Mpc:
         """Fill the scaled copies OSQP sees from the physical QP data (P's diagonal only when asked)."""
         sc = self._scaling
         assert sc is not None
-        np.multiply(self._ax, sc.a_fac, out=self._ax_s)
-        # the infinite bounds keep the -inf / +inf written at set-up
-        np.multiply(self._l, sc.e, out=self._l_s, where=self._l_fin)
-        np.multiply(self._u, sc.e, out=self._u_s, where=self._u_fin)
-        np.multiply(self._q, sc.q_fac, out=self._q_s)
+        kern.scale_qp(
+            self._ax, self._l, self._u, self._q, sc.a_fac, sc.e, sc.q_fac, self._l_fin, self._u_fin,
+            self._ax_s, self._l_s, self._u_s, self._q_s,
+        )  # fmt: skip
         if weights:
             np.multiply(self._px, sc.p_fac, out=self._px_s)
 
-    def _linearize(self, zbar: FloatArray, ubar: FloatArray, hv: FloatArray) -> None:
-        """Fill the dynamics entries of A and the dynamics bounds about the guess (zbar_0 = z_0).
+    def _fill(
+        self, zbar: FloatArray, ubar: FloatArray, hv: FloatArray, zd: FloatArray, ud: FloatArray, sin_cos: FloatArray
+    ) -> None:
+        """Linearize about the guess (zbar_0 = z_0) and fill the cost's linear term and every bound.
 
         The QP's variables are the steps dz, du from the guess: A_k dz_k + B_k du_k - dz_k+1 = -d_k,
-        d_k = f(zbar_k, ubar_k) + h - zbar_k+1 the guess's defect (dz_0 = 0). Few, fused numpy calls
-        (each costs microseconds here, whatever its size): one sine call gives every trigonometric
-        term, one gather every varying entry of A.
+        d_k = f(zbar_k, ubar_k) + h - zbar_k+1 the guess's defect (dz_0 = 0); the input, rate and
+        tracking bounds are shifted by the guess, and OSQP's scaled copies refilled (mpc_kernels.fill_qp,
+        one call).
         """
-        st = self.structure
-        om = ubar[:, 1]
-        arg = self._trig_arg  # rows: course + pi/2, course, omega, omega + pi/2
-        np.add(zbar[:-1, 2], om, out=arg[1])
-        arg[2] = om
-        arg[0] = arg[1]
-        arg[3] = om
-        arg[0::3] += 0.5 * math.pi
-        m8 = self._lin_terms  # rows: dt cc, dt sc, dt so / lr, dt co / lr, then the same times v
-        np.multiply(np.sin(arg), self._trig_fac, out=m8[:4])
-        np.multiply(m8[:4], ubar[:, 0], out=m8[4:])
-        vals = m8.ravel()[self._var_src]
-        vals *= self._var_sign
-        self._ax[self._var_pos] = vals
-        # -d_k = zbar_k+1 - zbar_k - h - dt (v cc, v sc, v so / lr)
-        rhs = zbar[1:] - zbar[:-1]
-        rhs -= hv
-        rhs -= m8[4:7].T
-        flat = rhs.ravel()
-        self._l[st.r_dyn : st.r_inp] = flat
-        self._u[st.r_dyn : st.r_inp] = flat
-
-    def _bounds(self, zbar: FloatArray, ubar: FloatArray, zd: FloatArray, ud: FloatArray, sin_cos: FloatArray) -> None:
-        """The cost's linear term and the input, rate and tracking bounds, shifted to steps from the guess."""
-        st = self.structure
-        ez = zbar[1:] - zd  # the guess's state error
-        eu = ubar - ud
-        np.multiply(ez, self._q2_z, out=self._q_z)
-        np.multiply(eu, self._q2_u, out=self._q_u)
-        self._err = (ez, eu)
-        np.subtract(self._u_min_t, ubar, out=self._l_inp)
-        np.subtract(self._u_max_t, ubar, out=self._u_inp)
-        # rates: du_min <= (ubar_k + du_k) - (ubar_k-1 + du_k-1); k = 0 against the last applied command
-        dub = self._dub
-        dub[0] = ubar[0]
-        dub[0] -= self._u_last
-        np.subtract(ubar[1:], ubar[:-1], out=dub[1:])
-        np.subtract(self._rate_lo_t, dub, out=self._l_rate)
-        np.subtract(self._rate_hi_t, dub, out=self._u_rate)
-        # tracking: n . (zbar_k + dz_k - p_d,k) within +-(e_max + s_k)
-        npd = sin_cos[0] * ez[:, 0]
-        npd -= sin_cos[1] * ez[:, 1]  # n . (p_d - pbar) with n = (-sin, cos)
-        np.add(npd, self._e_max, out=self._u_trk)
-        np.subtract(npd, self._e_max, out=self._l_trk)
-        # the warm start's slack: the guess's excess over the bound (zero steps leave it there)
-        np.subtract(np.abs(npd), self._e_max, out=self._x_ws[st.isl :])
-        np.maximum(self._x_ws[st.isl :], 0.0, out=self._x_ws[st.isl :])
-
-    def _guess(self, z0: FloatArray, ud: FloatArray, hv: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """The linearization trajectory (world frame): the shifted previous plan, else a rollout of u_d."""
-        if self._prev_states is not None and self._prev_inputs is not None:
-            zbar, ubar = self._shifted()
-            turns = round((float(z0[2]) - float(zbar[0, 2])) / (2.0 * math.pi))
-            if turns:
-                zbar[:, 2] += 2.0 * math.pi * turns
-            zbar[0] = z0
-            return zbar, ubar
-        ubar = ud.copy()
-        return self._rollout(z0, ubar, hv), ubar
+        sc = self._scaling
+        scaled = sc is not None  # before OSQP's set-up there is no scaling yet (_setup scales then)
+        if sc is None:
+            sc = self._no_scaling
+        self._const = kern.fill_qp(
+            zbar, ubar, hv, zd, ud, sin_cos, self._u_last, self._e_max, self._q2, self._lin, self._var_pos,
+            self._rows, self._bound_lo, self._bound_hi, self._ax, self._l, self._u, self._q, self._x_ws,
+            scaled, sc.a_fac, sc.e, sc.q_fac, self._l_fin, self._u_fin, self._ax_s, self._l_s, self._u_s, self._q_s,
+            self._d_inv, self._x_start,
+        )  # fmt: skip
 
     def _shifted(self) -> tuple[FloatArray, FloatArray]:
         """The previous plan one step on; its last input is held for one more step."""
         assert self._prev_states is not None and self._prev_inputs is not None
-        zp, up = self._prev_states, self._prev_inputs
-        dt, lr = self.settings.dt, self._lr
-        ubar = np.empty_like(up)
-        ubar[:-1] = up[1:]
-        ubar[-1] = up[-1]
-        zbar = np.empty_like(zp)
-        zbar[:-1] = zp[1:]
-        v, om = up[-1].tolist()
-        x, y, rho = zp[-1].tolist()
-        course = rho + om
-        zbar[-1] = (x + dt * v * math.cos(course), y + dt * v * math.sin(course), rho + dt * v * math.sin(om) / lr)
+        zbar, ubar = kern.shift_plan(self._prev_states, self._prev_inputs, self.settings.dt, self._lr)
         return zbar, ubar
 
     def _solve(
@@ -594,68 +539,53 @@ class Mpc:
     ) -> MpcResult:
         s = self.settings
         st = self.structure
-        n_h = self.n_h
-        z0r = float(z0[2])
         zd = zd_world.copy()
-        head = zd[:, 2]
-        if float(head.max() - head.min()) > math.pi and float(np.abs(head[1:] - head[:-1]).max()) > math.pi:
-            zd[:, 2] = align_heading(head, z0r)
-        else:  # already unwrapped (the usual case): shift by 2 pi k only
-            turns = round((z0r - float(head[0])) / (2.0 * math.pi))
-            if turns:
-                head += 2.0 * math.pi * turns
-        ud = self._feed_forward(zd) if ud_in is None else ud_in
-        zbar, ubar = self._guess(z0, ud, hv)
+        aligned = kern.needs_alignment(zd[:, 2])
+        if aligned:
+            zd[:, 2] = align_heading(zd[:, 2], float(z0[2]))
+        # else already unwrapped (the usual case): tick_setup shifts it by 2 pi k only
+        prev_z, prev_u = self._prev_states, self._prev_inputs
+        if prev_z is None or prev_u is None:
+            prev_z, prev_u = self._no_states, self._no_inputs
+        # the guess (the shifted previous plan, else a rollout of u_d), u_d, the heading normals into A
+        zbar, ubar, ud, sin_cos = kern.tick_setup(
+            z0, zd, not aligned, self._no_inputs if ud_in is None else ud_in, prev_z, prev_u, hv,
+            s.dt, self._lr, self._u_min, self._u_max, st.a_pos_n, self._ax,
+        )  # fmt: skip
 
         # cost: P = 2 diag(Q, R, l2) (refilled only when w changes), q = 2 Q (zbar - z_d), 2 R (ubar - u_d), l1
-        qd = max(w, s.weight_floor) * self._q_unit
-        rd = max(1.0 - w, s.weight_floor) * self._r_unit
         new_weights = w != self._w_pushed
+        if new_weights:  # fresh arrays: an earlier tick's last_problem keeps its own
+            self._qd = max(w, s.weight_floor) * self._q_unit
+            self._rd = max(1.0 - w, s.weight_floor) * self._r_unit
+        qd, rd = self._qd, self._rd
         if new_weights:
             self._px_z[:] = 2.0 * qd
             self._px_u[:] = 2.0 * rd
-            self._q2_z = 2.0 * qd
-            self._q2_u = 2.0 * rd
-        # tracking bounds: normal n = (-sin, cos) of the desired heading at each point
-        arg = self._head_arg
-        arg[0] = head
-        np.add(head, 0.5 * math.pi, out=arg[1])
-        sin_cos = np.sin(arg)  # rows: sin, cos of the desired heading
-        self._ax[st.a_pos_n] = sin_cos.ravel()[self._nrm_src] * self._nrm_sign
+            self._q2[:3] = 2.0 * qd
+            self._q2[3:] = 2.0 * rd
         e_max = s.tracking_bound_min + w * (s.tracking_bound_max - s.tracking_bound_min)
         self._e_max = e_max
         u_last = self._u_last
         self._problem_args = (z0, zd, ud, qd, rd, sin_cos, e_max, hv, u_last)
 
-        x = self._x_ws  # zero steps from the guess; _bounds sets the slack
+        x = self._x_ws  # zero steps from the guess; _fill sets the slack
         if s.mode == "rti":
-            self._linearize(zbar, ubar, hv)
-            self._bounds(zbar, ubar, zd, ud, sin_cos)
+            self._fill(zbar, ubar, hv, zd, ud, sin_cos)
             x_new = self._qp(x, first=True, new_weights=new_weights)
             if x_new is None:
                 return self._fallback(t0, self._qp_failure, z0, self._qp_iters, 1)
             qp_iters, n_sqp = self._qp_iters, 1
             sc = self._scaling
             assert sc is not None
-            cost = float(self._info.obj_val) / sc.c + self._quadratic_constant()
-            zbar[1:] += x_new[st.iz : st.iu].reshape(n_h, 3)
-            ubar += x_new[st.iu : st.isl].reshape(n_h, 2)
-            slack = x_new[st.isl :]
+            cost = float(self._info.obj_val) / sc.c + self._const
+            max_slack = float(kern.apply_step(zbar, ubar, x_new, st.iu, st.isl))
         else:
-            nrm = np.stack((-sin_cos[0], sin_cos[1]), axis=1)
-            zbar, ubar, slack, qp_iters, n_sqp, failure = self._sqp(
-                x, zbar, ubar, hv, zd, ud, qd, rd, nrm, e_max, new_weights, sin_cos
+            zbar, ubar, max_slack, cost, qp_iters, n_sqp, failure = self._sqp(
+                x, zbar, ubar, hv, zd, ud, qd, rd, e_max, new_weights, sin_cos
             )
             if failure is not None:
                 return self._fallback(t0, failure, z0, qp_iters, n_sqp)
-            dz = zbar[1:] - zd
-            du = ubar - ud
-            cost = float(
-                (dz * dz * qd).sum()
-                + (du * du * rd).sum()
-                + s.slack_l1 * slack.sum()
-                + s.slack_l2 * (slack * slack).sum()
-            )
         info = self._info
         self._w_pushed = w
         status = str(info.status)
@@ -675,9 +605,9 @@ class Mpc:
         # OSQP meets the bounds to its tolerance: project the applied input exactly onto them
         v0, o0 = inputs[0].tolist()
         ul_v, ul_o = u_last.tolist()
-        lo, hi = self._du0_min, self._du0_max
-        v0 = min(max(v0, ul_v + lo[0], self._u_min[0]), ul_v + hi[0], self._u_max[0])
-        o0 = min(max(o0, ul_o + lo[1], self._u_min[1]), ul_o + hi[1], self._u_max[1])
+        lo_v, lo_o, hi_v, hi_o, min_v, min_o, max_v, max_o = self._first_bounds
+        v0 = min(max(v0, ul_v + lo_v, min_v), ul_v + hi_v, max_v)
+        o0 = min(max(o0, ul_o + lo_o, min_o), ul_o + hi_o, max_o)
         inputs[0] = (v0, o0)
         self._prev_states = states
         self._prev_inputs = inputs
@@ -690,7 +620,7 @@ class Mpc:
             status=status,
             cost=cost,
             max_violation=prim_res,
-            max_slack=max(float(slack.max()), 0.0),
+            max_slack=max_slack,
             fallback=False,
             fallback_reason=None,
             consecutive_failures=0,
@@ -713,25 +643,29 @@ class Mpc:
         s = self.settings
         if self._solver is None:
             self._solver = self._setup()
+            # the fill ran before the scaling existed: the warm start's scaled copy is made here once
+            np.multiply(x, self._d_inv, out=self._x_start)
         else:
-            # q moves with the guess in every QP (steps from it); P only with w
+            # q moves with the guess in every QP (steps from it); P only with w. _fill scaled the rest.
             push_p = first and new_weights
-            self._scale(weights=push_p)
+            if push_p:
+                sc = self._scaling
+                assert sc is not None
+                np.multiply(self._px, sc.p_fac, out=self._px_s)
             ext = self._solver._solver
             ext.update_data_vec(q=self._q_s, l=self._l_s, u=self._u_s)
             ext.update_data_mat(P_x=self._px_s if push_p else None, P_i=None, A_x=self._ax_s, A_i=None)
         ext = self._solver._solver
-        sc = self._scaling
-        assert sc is not None
-        if first and s.warm_start_dual and self._y_prev is not None:
-            ext.warm_start(x / sc.d, self._y_prev[self._dual_shift] * self._e_inv)
+        if first and s.warm_start_dual and self._have_dual:
+            ext.warm_start(self._x_start, self._y_next)
         else:
-            ext.warm_start(x / sc.d, None)
+            ext.warm_start(self._x_start, None)
         ext.solve()
         info = ext.info
         iters = int(info.iter)
-        cap = self._iteration_cap()
-        if self._cut_short(info) and float(info.prim_res) * self._e_min_inv > s.rti_max_residual:
+        cap = self._cap
+        cut_short = self._cut_short(info)
+        if cut_short and float(info.prim_res) * self._e_min_inv > s.rti_max_residual:
             # RTI's cap cut a solve that is still far from feasible (a jump of the reference, a start
             # far off the path): go on from its iterate (OSQP warm-starts from it) to osqp_max_iter
             self._solver.update_settings(max_iter=s.osqp_max_iter - cap)
@@ -739,22 +673,27 @@ class Mpc:
             self._solver.update_settings(max_iter=cap)
             info = ext.info
             iters += int(info.iter)
+            cut_short = self._cut_short(info)
         self._info = info
         self._qp_iters = iters
-        sol = ext.solution
-        x_new: FloatArray = sol.x * sc.d
-        if info.status_val == _OSQP_SIGINT:
+        status_val = info.status_val
+        if status_val == _OSQP_SIGINT:
             signal.raise_signal(signal.SIGINT)
-        accepted = self._cut_short(info) and float(info.prim_res) * self._e_min_inv <= s.rti_max_residual
-        if info.status_val not in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE) and not accepted:
+        solved = status_val in (_OSQP_SOLVED, _OSQP_SOLVED_INACCURATE)
+        if not solved and not (cut_short and float(info.prim_res) * self._e_min_inv <= s.rti_max_residual):
             self._qp_failure = f"osqp status {info.status}"
             return None
-        if not math.isfinite(float(x_new.sum())):
+        sol = ext.solution
+        # physical units, and the next warm start's shifted dual
+        x_new, finite = kern.take_solution(
+            sol.x, sol.y, self._d, self._dual_shift, self._dual_fac, self._y_next, s.warm_start_dual
+        )
+        if not finite:
             self._qp_failure = "non-finite solution"
             return None
-        if s.warm_start_dual:
-            self._y_prev = sol.y * sc.e
-        return x_new
+        self._have_dual = s.warm_start_dual
+        out: FloatArray = x_new
+        return out
 
     def _sqp(
         self,
@@ -766,108 +705,48 @@ class Mpc:
         ud: FloatArray,
         qd: FloatArray,
         rd: FloatArray,
-        nrm: FloatArray,
         e_max: float,
         new_weights: bool,
         sin_cos: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray, int, int, str | None]:
+    ) -> tuple[FloatArray, FloatArray, float, float, int, int, str | None]:
         """Converged mode: damped SQP on the inputs from a rollout of the guess.
 
         Each QP gives a step on the inputs; it is halved until the nonlinear cost (states from a
         rollout, so the iterate stays dynamically feasible) does not increase.
-        Returns (states, inputs, slack, QP iterations, QPs, failure reason or None).
+        Returns (states, inputs, largest slack, cost, QP iterations, QPs, failure reason or None).
         """
         s = self.settings
         st = self.structure
-        n_h = self.n_h
-        zbar = self._rollout(zbar[0], ubar, hv)
-        merit = self._merit(zbar, ubar, zd, ud, qd, rd, nrm, e_max)
+        l1, l2, dt, lr = s.slack_l1, s.slack_l2, s.dt, self._lr
+        z0 = zbar[0]
+        # start from a rollout of the guess's inputs (dynamically feasible, its J the merit)
+        ubar, zbar, merit, _ = kern.trial_step(
+            z0, ubar, self._zero_steps, 0.0, hv, zd, ud, qd, rd, sin_cos, e_max, l1, l2, dt, lr
+        )
         qp_iters = 0
         n_sqp = 0
-        slack = np.zeros(n_h)
         for it in range(s.sqp_max_iter):
-            self._linearize(zbar, ubar, hv)
-            self._bounds(zbar, ubar, zd, ud, sin_cos)
+            self._fill(zbar, ubar, hv, zd, ud, sin_cos)
             x_new = self._qp(x, first=it == 0, new_weights=new_weights)
             n_sqp += 1
             qp_iters += self._qp_iters
             if x_new is None:
-                return zbar, ubar, slack, qp_iters, n_sqp, self._qp_failure
-            direction = x_new[st.iu : st.isl].reshape(n_h, 2)
+                return zbar, ubar, 0.0, math.nan, qp_iters, n_sqp, self._qp_failure
+            direction = x_new[st.iu : st.isl]
             sc = self._scaling
             assert sc is not None
-            j_model = float(self._info.obj_val) / sc.c + self._quadratic_constant()  # the QP's J of its step
-            alpha = 1.0
-            for _ in range(10):
-                u_try = ubar + alpha * direction
-                z_try = self._rollout(zbar[0], u_try, hv)
-                c_try = self._merit(z_try, u_try, zd, ud, qd, rd, nrm, e_max)
-                if c_try <= merit + 1e-12 * abs(merit):
-                    break
-                alpha *= 0.5
-            else:
+            j_model = float(self._info.obj_val) / sc.c + self._const  # the QP's J of its step
+            # halve the step (at most 10 times) until the nonlinear cost does not increase
+            u_try, z_try, c_try, alpha, d_max, found = kern.line_search(
+                z0, ubar, direction, merit, hv, zd, ud, qd, rd, sin_cos, e_max, l1, l2, dt, lr, 10
+            )
+            if not found:
                 break  # no descent along the QP direction: the guess is already optimal to tolerance
-            step_size = alpha * float(np.abs(direction).max())
             zbar, ubar, merit = z_try, u_try, c_try
-            e = np.abs(nrm[:, 0] * (zbar[1:, 0] - zd[:, 0]) + nrm[:, 1] * (zbar[1:, 1] - zd[:, 1]))
-            slack = np.maximum(e - e_max, 0.0)
             # the full step landed where the QP predicted: the linearization is exact to tolerance there
-            if step_size < s.sqp_step_tol or (alpha == 1.0 and abs(merit - j_model) <= s.sqp_cost_tol * merit):
+            if alpha * d_max < s.sqp_step_tol or (alpha == 1.0 and abs(merit - j_model) <= s.sqp_cost_tol * merit):
                 break
-        return zbar, ubar, slack, qp_iters, n_sqp, None
-
-    def _quadratic_constant(self) -> float:
-        """What the QP's objective leaves out: sum Q ez^2 + R eu^2 of the guess (= q' e / 2)."""
-        st = self.structure
-        ez, eu = self._err
-        return 0.5 * (
-            float(np.dot(self._q[st.iz : st.iu], ez.ravel())) + float(np.dot(self._q[st.iu : st.isl], eu.ravel()))
-        )
-
-    def _rollout(self, z0: FloatArray, u: FloatArray, hv: FloatArray) -> FloatArray:
-        """z_0 .. z_N of the nominal model plus h under inputs u [N, 2].
-
-        Vectorized: the heading rate does not depend on the state, so the headings are a cumulative
-        sum, and then so are the positions (the same explicit Euler steps as vehicle.model.step).
-        """
-        dt = self.settings.dt
-        n = u.shape[0]
-        out = np.empty((n + 1, 3))
-        out[0] = z0
-        v = u[:, 0]
-        om = u[:, 1]
-        # rows: dt v sin(om) / lr + h_rho, then dt v cos(course) + h_x, dt v sin(course) + h_y
-        np.cumsum(v * np.sin(om) * (dt / self._lr) + hv[2], out=out[1:, 2])
-        out[1:, 2] += z0[2]
-        ang = np.empty((2, n))
-        np.add(out[:-1, 2], om, out=ang[0])
-        np.add(ang[0], 0.5 * math.pi, out=ang[1])
-        sc = np.sin(ang)  # sin, cos of the course
-        sc *= dt * v
-        np.cumsum(sc[1] + hv[0], out=out[1:, 0])
-        np.cumsum(sc[0] + hv[1], out=out[1:, 1])
-        out[1:, 0] += z0[0]
-        out[1:, 1] += z0[1]
-        return out
-
-    def _merit(
-        self,
-        z: FloatArray,
-        u: FloatArray,
-        zd: FloatArray,
-        ud: FloatArray,
-        qd: FloatArray,
-        rd: FloatArray,
-        nrm: FloatArray,
-        e_max: float,
-    ) -> float:
-        """J of a dynamically feasible trajectory, slacks at their optimal values."""
-        s = self.settings
-        dz = z[1:] - zd
-        du = u - ud
-        e = np.abs(nrm[:, 0] * dz[:, 0] + nrm[:, 1] * dz[:, 1])
-        sl = np.maximum(e - e_max, 0.0)
-        return float((dz * dz * qd).sum() + (du * du * rd).sum() + s.slack_l1 * sl.sum() + s.slack_l2 * (sl * sl).sum())
+        return zbar, ubar, max(float(kern.max_slack(zbar, zd, sin_cos, e_max)), 0.0), merit, qp_iters, n_sqp, None
 
     @property
     def last_problem(self) -> ProblemData | None:
@@ -918,7 +797,7 @@ class Mpc:
         inputs[0] = u0
         self._prev_states = states
         self._prev_inputs = inputs
-        self._y_prev = None
+        self._have_dual = False
         self._u_last = u0.copy()
         stop = self._failures >= self.settings.failure_limit
         stats = MpcStats(

@@ -49,7 +49,11 @@ class DynamicInt8Linear(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() == 1:  # the kernel wants a batch dimension; nn.Linear takes a single vector too
             return self.forward(x.unsqueeze(0)).squeeze(0)
-        out: Tensor = torch.ops.quantized.linear_dynamic(x, self._packed)
+        # reduce_range: activations in 7 bits. AVX2 kernels (no VNNI) add pairs of u8 x s8 products in
+        # int16 and saturate with 8-bit activations (measured on an AMD EPYC: error 17 % of the output
+        # range, against 1.4 % with it); torch's own dynamic Linear does the same on x86. Always on, so
+        # every x86 CPU computes the same outputs (replays match across machines).
+        out: Tensor = torch.ops.quantized.linear_dynamic(x, self._packed, True)
         return out
 
     def extra_repr(self) -> str:

@@ -20,8 +20,12 @@ GOLDEN = Path(__file__).resolve().parent.parent / "data" / "golden-demo"
 GOLDEN_ROUTE = "straight"
 GOLDEN_SEED = 1_000_001
 GOLDEN_SECONDS = 3.0  # s of simulated driving after the daemon started: ~3 MB in the repository
-# the re-run is deterministic; the float tolerance only absorbs JSON's shortest round-trip repr
-TOLERANCES = Tolerances(atol=1e-9, rtol=1e-9)
+# The re-run is deterministic on one machine (1e-9 passes), not across CPUs: torch's float32 kernels
+# are chosen per instruction set (ATen's SIMD level, oneDNN's ISA) and sum in other orders. Forcing
+# other levels here (ATEN_CPU_CAPABILITY=default, ONEDNN_MAX_CPU_ISA=SSE41) moved the plans by up to
+# 1e-5 (curvature by 3e-9 1/m, the solver's cost by 1e-5 relative), so 1e-4 holds across x86 CPUs
+# with margin; a change to the controller or the network moves them by far more.
+TOLERANCES = Tolerances(atol=1e-4, rtol=1e-4)
 
 
 async def _regenerate(tmp_path: Path) -> None:
