@@ -12,8 +12,8 @@ at most 2 min):
 Measured per drive: camera publish -> first CAN command frame carrying the control step that used
 that frame (p50/p99), the per-stage latencies (frame stamp -> vision out -> MPC out -> CAN), the
 100 Hz CAN tick jitter (p99 of |interval - 10 ms| over the intervals that end in a cyclic tick)
-and missed ticks, the event-triggered sends, the process CPU %, and RSS
-growth after a warm-up (a soak: the route is driven again from the start whenever it ends).
+and missed ticks, the event-triggered sends, the process CPU %, the host's steal time (CPU the
+hypervisor gave to other guests: a slow spell that is not ours), and RSS growth after a warm-up (a soak: the route is driven again from the start whenever it ends).
 Targets (DESIGN.md): e2e p99 <= 15 ms, tick jitter p99 <= 2 ms with no missed ticks, RSS growth
 < 20 MB over a 10-minute soak.
 
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import resource
 import sys
@@ -65,6 +66,18 @@ class Row:
     event_sends: int  # commands sent at once (can.event_send) rather than at the next tick
     missed_total: int  # missed ticks including the warm-up
     stops: int  # minimum-risk stops the daemon made (a stop during the soak is a finding, not noise)
+    steal_pct: float  # % of the host's CPU time its hypervisor gave to others during the drive (/proc/stat)
+
+
+def _cpu_counters() -> tuple[float, float]:
+    """(steal, total) jiffies of all CPUs from /proc/stat; (nan, nan) where there is none (not Linux)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return math.nan, math.nan
+    values = [float(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    return values[7], sum(values)
 
 
 def _pct(a: np.ndarray, q: float) -> float:
@@ -119,6 +132,7 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
         daemon.bridge.sender.on_tick = on_tick  # after start(), which installs the daemon's own
         t0 = time.monotonic()
         cpu0 = proc.cpu_times()
+        steal0 = _cpu_counters()
         last_report = t0
         while (now := time.monotonic()) - t0 < seconds:
             await asyncio.sleep(0.5)
@@ -142,6 +156,7 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
                 )
         wall = time.monotonic() - t0
         cpu1 = proc.cpu_times()
+        steal1 = _cpu_counters()
         rss_end = proc.memory_info().rss
         # the cadence after the warm-up (start-up: the child's torch import, first inferences)
         seen = list(ticks_seen)
@@ -172,6 +187,7 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
         event_sends=event_sends,
         missed_total=int(missed_total),
         stops=stops,
+        steal_pct=100.0 * (steal1[0] - steal0[0]) / max(steal1[1] - steal0[1], 1.0),
     )
 
 
@@ -199,14 +215,16 @@ async def _main(args: argparse.Namespace) -> int:
     print()
     print(f"policy {args.policy}, route {args.route}, camera 20 Hz, logging on, {os.cpu_count()} CPUs")
     head = f"{'peer':18s} {'e2e p50':>8s} {'e2e p99':>8s} {'vision p99':>10s} {'MPC cpu p99':>11s} "
-    head += f"{'jitter p99':>10s} {'missed':>6s} {'events':>6s} {'CPU %':>6s} {'RSS +MB':>8s} {'frames':>6s}"
+    head += f"{'jitter p99':>10s} {'missed':>6s} {'events':>6s} {'CPU %':>6s} {'steal %':>7s} "
+    head += f"{'RSS +MB':>8s} {'frames':>6s}"
     print(head)
     for r in rows:
         print(
             f"{r.name:18s} {_pct(r.e2e, 50):8.2f} {_pct(r.e2e, 99):8.2f} "
             f"{r.stages.get('vision', (0, float('nan')))[1]:10.2f} "
             f"{r.stages.get('control_compute', (0, float('nan')))[1]:11.2f} "
-            f"{r.jitter_p99_ms:10.3f} {r.missed:6d} {r.event_sends:6d} {r.cpu_pct:6.0f} {r.rss_growth_mb:8.1f} "
+            f"{r.jitter_p99_ms:10.3f} {r.missed:6d} {r.event_sends:6d} {r.cpu_pct:6.0f} {r.steal_pct:7.2f} "
+            f"{r.rss_growth_mb:8.1f} "
             f"{r.frames:6d}"
         )
     print()
