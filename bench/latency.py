@@ -13,7 +13,8 @@ Measured per drive: camera publish -> first CAN command frame carrying the contr
 that frame (p50/p99), the per-stage latencies (frame stamp -> vision out -> MPC out -> CAN), the
 100 Hz CAN tick jitter (p99 of |interval - 10 ms| over the intervals that end in a cyclic tick)
 and missed ticks, the event-triggered sends, the process CPU %, the host's steal time (CPU the
-hypervisor gave to other guests: a slow spell that is not ours), and RSS growth after a warm-up (a soak: the route is driven again from the start whenever it ends).
+hypervisor gave to other guests: a slow spell that is not ours), and RSS growth after a warm-up
+(a soak: the route is driven again from the start whenever it ends).
 Targets (DESIGN.md): e2e p99 <= 15 ms, tick jitter p99 <= 2 ms with no missed ticks, RSS growth
 < 20 MB over a 10-minute soak.
 

@@ -4,8 +4,9 @@ At batch 1 the network's fully connected layers are matrix-vector products that 
 of float32 weights per frame; the daemon runs the network 10 times a second, so between two frames
 the weights leave the caches and each frame reads them from memory again: measured here, 3.3 ms
 for the three largest layers on a cold cache against 1.3 ms with int8 weights (one scale per
-output row, as `perception.weights` stores them; the activations quantized per call). The
-outputs move by at most 1e-3 in w and 1e-4 1/m in c on a drive's frames.
+output row, as `perception.weights` stores them; the activations quantized per call, in 7 bits:
+see `forward`). The outputs move by at most 1.2e-3 in w and 8e-5 1/m in c against float32 on 60
+rendered s-bend frames (2026-12-18; with 8-bit activations on a VNNI CPU it was 4e-4 and 3.4e-5).
 The training code and its reports keep float32; only inference uses this.
 
 torch's eager int8 kernels (`torch.ops.quantized`) are CPU only and deprecated in favour of
