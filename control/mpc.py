@@ -391,6 +391,7 @@ class Mpc:
         self._qp_iters = 0
         self._qp_failure = ""
         self._info: Any = None
+        load_kernels(params)
 
     # ------------------------------------------------------------------ public
 
@@ -821,3 +822,34 @@ class Mpc:
             inputs=inputs,
             stats=stats,
         )
+
+
+_kernels_loaded = False  # this process has run every kernel of the tick once (see load_kernels)
+
+
+def load_kernels(params: VehicleParams) -> None:
+    """Compile the tick's kernels, or load them from numba's cache, before the first real tick.
+
+    Numba compiles a kernel on its first call: ~6 s for all of them on a machine without the cache
+    (a fresh checkout: the first `lvd demo` lost its first 7 s of driving to it), ~0.4 s from the
+    cache. Done here, when a process makes its first Mpc, a daemon pays it while it starts (before
+    systemd's READY), not in its first control tick, which would miss its deadline. Runs throwaway
+    ticks in both modes, fallbacks included, so every argument type a tick passes is compiled.
+    Later calls return at once.
+    """
+    global _kernels_loaded
+    if _kernels_loaded:
+        return
+    _kernels_loaded = True  # first: the throwaway controllers below call this too
+    n_h, dt, v = 8, 0.1, 1.0
+    desired = np.zeros((n_h, 3))
+    desired[:, 0] = v * dt * np.arange(1, n_h + 1)
+    bad = desired.copy()
+    bad[0, 0] = math.nan
+    for mode in ("rti", "converged"):
+        mpc = Mpc(params, MpcSettings(horizon_steps=n_h, dt=dt, mode=mode, deadline_s=None))
+        mpc.reset((v, 0.0))
+        mpc.step((0.0, 0.0, 0.0), desired, w=0.5)  # from a rollout of u_d, then OSQP's set-up
+        mpc.step((0.1, 0.0, 0.0), desired, w=0.6, u_prev=(v, 0.0))  # from the shifted plan
+        mpc.step((0.1, 0.0, 0.0), bad, w=0.6)  # the fallback: the shifted plan
+        mpc.step((math.nan, 0.0, 0.0), desired, w=0.6)  # the fallback without a state

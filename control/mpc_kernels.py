@@ -7,7 +7,8 @@ does one of those jobs in one call (~1 us), with the same arithmetic as the nump
 `vehicle.model.step`).
 
 Compiled on first use (~5 s for all of them) and cached next to this file (`cache=True`: later
-processes load the machine code in ~0.4 s). Plain loops over the horizon: they run as machine code,
+processes load the machine code in ~0.4 s); `control.mpc.load_kernels` does it when a process makes
+its first Mpc, so no control tick pays it. Plain loops over the horizon: they run as machine code,
 not Python. The code is compiled for the generic x86-64 (or other architecture's) CPU unless
 NUMBA_CPU_NAME says otherwise, so the cache is portable: the vcan VM (another CPU model, emulated)
 and any other machine sharing the checkout load it instead of compiling again (these scalar loops

@@ -140,3 +140,30 @@ def test_take_solution_unscales_and_gathers_the_shifted_dual() -> None:
     y_next[:] = -1.0
     _, finite = kern.take_solution(np.array([1.0, math.nan, 0.0]), sy, d, shift, fac, y_next, True)
     assert not finite and np.all(y_next == -1.0)  # a non-finite solution leaves the warm start alone
+
+
+def _compiled() -> dict[str, int]:
+    """Compiled signatures per kernel (numba adds one for each new argument type it sees)."""
+    return {name: len(f.signatures) for name, f in vars(kern).items() if hasattr(f, "signatures")}
+
+
+def test_the_first_mpc_compiles_every_kernel_a_tick_uses() -> None:
+    """Making an Mpc compiles (or loads) the kernels; real ticks afterwards compile nothing new."""
+    Mpc(PASSENGER_CAR, MpcSettings())  # this process's first Mpc, or a later one: loaded either way
+    before = _compiled()
+    used = ("tick_setup", "fill_qp", "take_solution", "apply_step", "trial_step", "line_search", "max_slack")
+    assert all(before[name] >= 1 for name in used), before
+    path = arc(80.0, 2.0)
+    for mode in ("rti", "converged"):
+        mpc = Mpc(PASSENGER_CAR, MpcSettings(mode=mode))
+        mpc.reset((10.0, 0.0))
+        z = path.sample(0.0)
+        for k in range(3):
+            zd = path.desired_trajectory(z, 10.0, mpc.n_h, 0.1)
+            r = mpc.step(z, zd, w=0.4 + 0.1 * k, u_prev=(10.0, 0.0))
+            assert not r.fallback
+            z = r.states[1]
+        assert mpc.step(z, np.full_like(zd, math.nan), w=0.5).fallback
+        ud = np.tile([10.0, 0.0], (mpc.n_h, 1))
+        assert not mpc.step(z, path.desired_trajectory(z, 10.0, mpc.n_h, 0.1), w=0.5, u_desired=ud).fallback
+    assert _compiled() == before
