@@ -354,7 +354,7 @@ class Mpc:
         one_n = np.ones(st.n)
         self._no_scaling = QpScaling(
             d=one_n, e=np.ones(st.m), c=1.0, a_fac=np.ones(self._ax.size), p_fac=one_n, q_fac=one_n
-        )  # the fill's factors before set-up (unused: it fills the physical data only then)
+        )  # the identity: OSQP's own scaling mode, and the fill's (unused) factors before set-up
         self._no_states = np.empty((0, 3))  # "no previous plan" for tick_setup
         self._no_inputs = np.empty((0, 2))
         self._zero_steps = np.zeros(2 * n_h)  # a trial step of length 0: the rollout of the guess itself
@@ -368,7 +368,7 @@ class Mpc:
         a_pos = st.a_pos_a.reshape(n_h - 1, 5)[:, 3:]
         self._var_pos = np.concatenate((st.a_pos_b, a_pos.ravel()))
         self._rows = np.array([st.r_dyn, st.r_inp, st.r_rate, st.r_trk, st.isl], dtype=np.intp)
-        self._lin = np.array([s.dt, s.dt / self._lr, float(n_h)])
+        self._lin = np.array([s.dt, s.dt / self._lr])
         self._q2 = np.zeros(5)  # 2 Q and 2 R of the weights OSQP holds
         self._e_max = 0.0
         self._const = 0.0  # what the QP's objective leaves out (see fill_qp)
@@ -454,14 +454,13 @@ class Mpc:
         if s.qp_scaling == "fixed":
             self._scaling = ruiz_scaling(st, self._px, self._ax, self._q, s.qp_scaling_iterations)
         else:
-            one = np.ones(st.n)
-            self._scaling = QpScaling(d=one, e=np.ones(st.m), c=1.0, a_fac=np.ones(self._ax.size), p_fac=one, q_fac=one)
+            self._scaling = self._no_scaling
         self._e_inv = 1.0 / self._scaling.e
         self._e_min_inv = float(self._e_inv.max())
         self._d_inv = 1.0 / self._scaling.d
         self._d = self._scaling.d
         self._dual_fac = self._scaling.e[self._dual_shift] * self._e_inv
-        self._scale(weights=True)
+        self._scale()
         solver = osqp.OSQP()
         extra = {"time_limit": s.deadline_s} if s.deadline_s else {}
         solver.setup(
@@ -497,16 +496,21 @@ class Mpc:
             return min(s.rti_max_iter, s.osqp_max_iter)
         return s.osqp_max_iter
 
-    def _scale(self, weights: bool) -> None:
-        """Fill the scaled copies OSQP sees from the physical QP data (P's diagonal only when asked)."""
+    def _scale(self) -> None:
+        """Fill the scaled copies OSQP sees from the physical QP data (at set-up; _fill does it later)."""
         sc = self._scaling
         assert sc is not None
         kern.scale_qp(
             self._ax, self._l, self._u, self._q, sc.a_fac, sc.e, sc.q_fac, self._l_fin, self._u_fin,
             self._ax_s, self._l_s, self._u_s, self._q_s,
         )  # fmt: skip
-        if weights:
-            np.multiply(self._px, sc.p_fac, out=self._px_s)
+        self._scale_weights()
+
+    def _scale_weights(self) -> None:
+        """P's diagonal into OSQP's scaled copy (when w changed)."""
+        sc = self._scaling
+        assert sc is not None
+        np.multiply(self._px, sc.p_fac, out=self._px_s)
 
     def _fill(
         self, zbar: FloatArray, ubar: FloatArray, hv: FloatArray, zd: FloatArray, ud: FloatArray, sin_cos: FloatArray
@@ -650,9 +654,7 @@ class Mpc:
             # q moves with the guess in every QP (steps from it); P only with w. _fill scaled the rest.
             push_p = first and new_weights
             if push_p:
-                sc = self._scaling
-                assert sc is not None
-                np.multiply(self._px, sc.p_fac, out=self._px_s)
+                self._scale_weights()
             ext = self._solver._solver
             ext.update_data_vec(q=self._q_s, l=self._l_s, u=self._u_s)
             ext.update_data_mat(P_x=self._px_s if push_p else None, P_i=None, A_x=self._ax_s, A_i=None)
@@ -786,7 +788,7 @@ class Mpc:
         if self._prev_states is not None and self._prev_inputs is not None:
             states, inputs = self._shifted()
             if z0 is not None:
-                states[:, 2] += 2.0 * math.pi * round((z0[2] - states[0, 2]) / (2.0 * math.pi))
+                kern.shift_turns(states, float(z0[2]))
                 states[0] = z0
         else:
             inputs = np.tile(self._u_last, (self.n_h, 1))

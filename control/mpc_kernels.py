@@ -42,6 +42,22 @@ def all_finite(a: FloatArray) -> bool:
 
 
 @njit(cache=True, nogil=True)
+def cross_track(ex: float, ey: float, sin_cos: FloatArray, k: int) -> float:
+    """n . (p - p_d) at step k, n = (-sin, cos) of the desired heading; (ex, ey) = p - p_d."""
+    e: float = sin_cos[1, k] * ey - sin_cos[0, k] * ex
+    return e
+
+
+@njit(cache=True, nogil=True)
+def shift_turns(a: FloatArray, heading: float) -> None:
+    """Move the headings a[:, 2] by the whole turns between `heading` and a[0, 2] (in place)."""
+    turns = round((heading - a[0, 2]) / (2.0 * math.pi))
+    if turns != 0:
+        for k in range(a.shape[0]):
+            a[k, 2] += 2.0 * math.pi * turns
+
+
+@njit(cache=True, nogil=True)
 def needs_alignment(head: FloatArray) -> bool:
     """The headings span more than pi and jump by more than pi somewhere (wrapped, not unwrapped)."""
     lo = head[0]
@@ -131,7 +147,7 @@ def fill_qp(
 
     zbar [N + 1, 3], ubar [N, 2]: the guess (zbar_0 = z_0); hv [3]: the correction h per step;
     zd [N, 3], ud [N, 2]: desired states and inputs; sin_cos [2, N]: of the desired headings;
-    q2 [5]: 2 Q (x, y, rho), 2 R (v, omega); lin [3]: dt, dt / l_r, N;
+    q2 [5]: 2 Q (x, y, rho), 2 R (v, omega); lin [2]: dt, dt / l_r;
     pos: positions in A's data of B_k (k-major, B_ROWS/B_COLS order, 6 per step) then of A_k's
     entries (0, 2) and (1, 2) for k = 1..N-1; rows [5]: the first rows of the dynamics, input, rate
     and tracking blocks and the first slack variable; bound_lo/hi [N, 4]: u_min, u_max per step
@@ -197,7 +213,7 @@ def fill_qp(
             lo[r_rate + 2 * k + i] = bound_lo[k, 2 + i] - dub
             hi[r_rate + 2 * k + i] = bound_hi[k, 2 + i] - dub
         # tracking: n . (zbar_k + dz_k - p_d,k) within +-(e_max + s_k), n = (-sin, cos)
-        npd = sin_cos[0, k] * (zbar[k + 1, 0] - zd[k, 0]) - sin_cos[1, k] * (zbar[k + 1, 1] - zd[k, 1])
+        npd = -cross_track(zbar[k + 1, 0] - zd[k, 0], zbar[k + 1, 1] - zd[k, 1], sin_cos, k)
         hi[r_trk + 2 * k] = npd + e_max
         lo[r_trk + 2 * k + 1] = npd - e_max
         # the warm start's slack: the guess's excess over the bound (zero steps leave it there)
@@ -283,20 +299,9 @@ def merit(
         ev = u[k, 0] - ud[k, 0]
         eo = u[k, 1] - ud[k, 1]
         j += ev * ev * rd[0] + eo * eo * rd[1]
-        sl = max(abs(sin_cos[1, k] * ey - sin_cos[0, k] * ex) - e_max, 0.0)
+        sl = max(abs(cross_track(ex, ey, sin_cos, k)) - e_max, 0.0)
         j += l1 * sl + l2 * sl * sl
     return j
-
-
-@njit(cache=True, nogil=True)
-def slack_of(z: FloatArray, zd: FloatArray, sin_cos: FloatArray, e_max: float) -> FloatArray:
-    """The cross-track slack [N] of states z [N + 1, 3]: the excess of |n . (p - p_d)| over e_max."""
-    n = zd.shape[0]
-    out = np.empty(n)
-    for k in range(n):
-        e = sin_cos[1, k] * (z[k + 1, 1] - zd[k, 1]) - sin_cos[0, k] * (z[k + 1, 0] - zd[k, 0])
-        out[k] = max(abs(e) - e_max, 0.0)
-    return out
 
 
 @njit(cache=True, nogil=True)
@@ -326,10 +331,7 @@ def shift_plan(zp: FloatArray, up: FloatArray, dt: float, lr: float) -> tuple[Fl
 @njit(cache=True, nogil=True)
 def rebase(zbar: FloatArray, z0: FloatArray) -> None:
     """Start the plan at z0: its headings moved by the whole turns between them, zbar_0 = z0 (in place)."""
-    turns = round((z0[2] - zbar[0, 2]) / (2.0 * math.pi))
-    if turns != 0:
-        for k in range(zbar.shape[0]):
-            zbar[k, 2] += 2.0 * math.pi * turns
+    shift_turns(zbar, z0[2])
     for i in range(3):
         zbar[0, i] = z0[i]
 
@@ -404,11 +406,10 @@ def line_search(
 
 @njit(cache=True, nogil=True)
 def max_slack(z: FloatArray, zd: FloatArray, sin_cos: FloatArray, e_max: float) -> float:
-    """The largest cross-track slack of states z [N + 1, 3] (see slack_of)."""
+    """The largest cross-track slack of states z [N + 1, 3]: the excess of |n . (p - p_d)| over e_max."""
     out = 0.0
     for k in range(zd.shape[0]):
-        e = sin_cos[1, k] * (z[k + 1, 1] - zd[k, 1]) - sin_cos[0, k] * (z[k + 1, 0] - zd[k, 0])
-        out = max(out, abs(e) - e_max)
+        out = max(out, abs(cross_track(z[k + 1, 0] - zd[k, 0], z[k + 1, 1] - zd[k, 1], sin_cos, k)) - e_max)
     return out
 
 
@@ -416,7 +417,7 @@ def max_slack(z: FloatArray, zd: FloatArray, sin_cos: FloatArray, e_max: float) 
 def tick_setup(
     z0: FloatArray,
     zd: FloatArray,
-    shift_turns: bool,
+    turn_zd: bool,
     ud_in: FloatArray,
     prev_states: FloatArray,
     prev_inputs: FloatArray,
@@ -430,16 +431,14 @@ def tick_setup(
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """A tick's start, in one call: (guess states, guess inputs, u_d, sin and cos of the headings).
 
-    zd [N, 3]: the desired states (the tick's own copy; with `shift_turns` its headings are moved
+    zd [N, 3]: the desired states (the tick's own copy; with `turn_zd` its headings are moved
     by the whole turns between its first one and z0's, in place); ud_in: the caller's u_d, or
     [0, 2] to derive it (feed_forward); prev_states/inputs: the previous plan, or [0, 3]/[0, 2]
     when there is none (the guess is then a rollout of u_d); the normals of the desired headings
     go into A (heading_normals).
     """
-    turns = round((z0[2] - zd[0, 2]) / (2.0 * math.pi)) if shift_turns else 0.0
-    if turns != 0.0:
-        for k in range(zd.shape[0]):
-            zd[k, 2] += 2.0 * math.pi * turns
+    if turn_zd:
+        shift_turns(zd, z0[2])
     ud = feed_forward(zd, dt, lr, u_min, u_max) if ud_in.shape[0] == 0 else ud_in
     if prev_inputs.shape[0] == 0:
         ubar = ud.copy()
@@ -480,15 +479,6 @@ def apply_step(zbar: FloatArray, ubar: FloatArray, x: FloatArray, iu: int, isl: 
     for k in range(n):
         s_max = max(s_max, x[isl + k])
     return s_max
-
-
-@njit(cache=True, nogil=True)
-def abs_max(a: FloatArray) -> float:
-    """max |a| over every element (0 for an empty array)."""
-    m = 0.0
-    for x in a.flat:
-        m = max(m, abs(x))
-    return m
 
 
 @njit(cache=True, nogil=True)

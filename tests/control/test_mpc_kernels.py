@@ -48,10 +48,8 @@ def test_merit_and_slack_agree_with_the_problems_cost() -> None:
         j = kern.merit(zs, u, zd, ud, pd.q_diag, pd.r_diag, sin_cos, pd.e_max, pd.slack_l1, pd.slack_l2)
         assert j == pytest.approx(pd.cost(u), rel=1e-12)
         e = np.abs(np.sum(pd.normals * (zs[1:, :2] - pd.z_desired[:, :2]), axis=1))
-        np.testing.assert_allclose(kern.slack_of(zs, pd.z_desired, sin_cos, pd.e_max), np.maximum(e - pd.e_max, 0.0))
-    slack = kern.slack_of(zs, pd.z_desired, sin_cos, pd.e_max)
-    assert slack.max() > 0.0  # the bound was exercised
-    assert kern.max_slack(zs, pd.z_desired, sin_cos, pd.e_max) == slack.max()
+        assert kern.max_slack(zs, pd.z_desired, sin_cos, pd.e_max) == pytest.approx((e - pd.e_max).max(), rel=1e-12)
+    assert kern.max_slack(zs, pd.z_desired, sin_cos, pd.e_max) > 0.0  # the bound was exercised
 
 
 def test_line_search_halves_the_step_until_the_cost_does_not_increase() -> None:
@@ -115,14 +113,13 @@ def test_shift_plan_and_rebase() -> None:
     np.testing.assert_allclose(zb[1:, 2], before + 4 * math.pi)
 
 
-def test_all_finite_abs_max_and_alignment() -> None:
+def test_all_finite_and_alignment() -> None:
     a = np.arange(6.0).reshape(2, 3)
     assert kern.all_finite(a) and kern.all_finite(a[:, ::2])  # any layout
     for bad in (math.nan, math.inf, -math.inf):
         b = a.copy()
         b[1, 2] = bad
         assert not kern.all_finite(b)
-    assert kern.abs_max(np.array([1.0, -3.0, 2.0])) == 3.0 and kern.abs_max(np.zeros(0)) == 0.0
     unwrapped = np.linspace(3.0, 3.5, 10)
     wrapped = np.where(unwrapped > math.pi, unwrapped - 2 * math.pi, unwrapped)
     assert not kern.needs_alignment(unwrapped) and kern.needs_alignment(wrapped)
