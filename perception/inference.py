@@ -3,7 +3,7 @@
 `LvdPerception.on_frame`: preprocess the frame, encode it once with the CNN, push the features
 and the vehicle state into the augmented memory, run the LSTMs and heads on the cached sequence
 under torch.inference_mode() and return (c, w) with the stage latency. `PilotNetPerception` is
-the end-to-end baseline (one frame -> steering angle).
+the end-to-end baseline (one frame -> steering angle and speed).
 
 Threads: torch's intra-op pool is process-wide. The default `num_threads=1` leaves the second of
 the two cores to the MPC and the event loop. At batch 1 a second intra-op thread buys little even
@@ -22,6 +22,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -183,8 +184,13 @@ class LvdPerception:
         return CandidateScores(cands, q, int(np.argmax(q)))
 
 
+class PilotNetOutput(NamedTuple):
+    steer: float  # rad, the front-wheel angle
+    speed: float | None  # fraction of the top speed; None from a steering-only file
+
+
 class PilotNetPerception:
-    """PilotNet on one frame -> front-wheel steering angle (rad)."""
+    """PilotNet on one frame -> front-wheel steering angle (rad) and the speed to drive."""
 
     def __init__(
         self, net: PilotNet, device: str | torch.device = "cpu", *, num_threads: int | None = DEFAULT_THREADS
@@ -195,7 +201,7 @@ class PilotNetPerception:
         self.errors: Counter[str] = Counter()
         self.last_latency_s = 0.0
 
-    def on_frame(self, image_rgb: NDArray[np.uint8], stamp: float) -> float:
+    def on_frame(self, image_rgb: NDArray[np.uint8], stamp: float) -> PilotNetOutput:
         t0 = time.perf_counter()
         if not math.isfinite(stamp):
             self.errors["bad_stamp"] += 1
@@ -206,9 +212,9 @@ class PilotNetPerception:
             self.errors["bad_input"] += 1
             raise PerceptionError(str(exc)) from exc
         with torch.inference_mode():
-            steer = float(self.net(x.unsqueeze(0).to(self.device))[0])
-        if not math.isfinite(steer):
+            out = [float(v) for v in self.net(x.unsqueeze(0).to(self.device))[0]]
+        if not all(math.isfinite(v) for v in out):
             self.errors["non_finite"] += 1
             raise NonFiniteOutputError(f"non-finite PilotNet output at stamp {stamp}")
         self.last_latency_s = time.perf_counter() - t0
-        return steer
+        return PilotNetOutput(out[0], out[1] if len(out) > 1 else None)

@@ -1,9 +1,12 @@
 """NVIDIA's PilotNet (Bojarski et al. 2016, "End to End Learning for Self-Driving Cars"), the
-paper's end-to-end baseline: one frame -> the front-wheel steering angle.
+paper's end-to-end baseline: one frame -> the front-wheel steering angle and the speed to drive.
 
 Input 66 x 200 YUV (the sky cropped like NVIDIA's, resized), an in-network normalisation layer
-(x / 127.5 - 1), five convs (24, 36, 48 5x5 stride 2; 64, 64 3x3), FC 100 / 50 / 10 and one
-output: steer = steer_scale * tanh(.) in rad, so it stays within the actuator range.
+(x / 127.5 - 1), five convs (24, 36, 48 5x5 stride 2; 64, 64 3x3), FC 100 / 50 / 10 and two
+outputs: steer = steer_scale * tanh(.) in rad, so it stays within the actuator range, and the
+speed as a fraction of the vehicle's top speed, sigmoid(.) in [0, 1] (NVIDIA's net steers only;
+with a speed output it can slow for a curve and stop for a blocked road). A file written before
+the speed output (`speed` missing from its config) loads as steering only.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ PILOTNET_WIDTH = 200  # px
 class PilotNetConfig:
     steer_scale: float = 0.5  # rad, |steer| < steer_scale (use the vehicle's max_steer)
     yuv: bool = True  # NVIDIA's colour space; False feeds RGB
+    speed: bool = True  # a second output: the speed to drive, fraction of the top speed
 
     def __post_init__(self) -> None:
         if not self.steer_scale > 0.0:
@@ -42,7 +46,7 @@ class PilotNetConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown PilotNetConfig fields {unknown}")
-        return cls(**d)
+        return cls(**{"speed": False, **d})  # no `speed` key: a file from before the speed output
 
 
 def pilotnet_preprocess(
@@ -59,7 +63,8 @@ def pilotnet_preprocess(
 
 
 class PilotNet(nn.Module):
-    """[B, 3, 66, 200] frames (0..255) -> [B] steering angle, rad."""
+    """[B, 3, 66, 200] frames (0..255) -> [B, K]: column 0 the steering angle (rad), column 1 (with
+    `config.speed`, K = 2) the speed as a fraction of the top speed."""
 
     def __init__(self, config: PilotNetConfig | None = None) -> None:
         super().__init__()
@@ -84,12 +89,13 @@ class PilotNet(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(50, 10),
             nn.ReLU(inplace=True),
-            nn.Linear(10, 1),
+            nn.Linear(10, 2 if self.config.speed else 1),
         )
 
     def forward(self, frames: Tensor) -> Tensor:
         if frames.dim() != 4 or tuple(frames.shape[1:]) != (3, PILOTNET_HEIGHT, PILOTNET_WIDTH):
             raise ValueError(f"PilotNet expects [B, 3, 66, 200], got {tuple(frames.shape)}")
         x = frames * (1.0 / 127.5) - 1.0  # the normalisation layer
-        z = self.regressor(self.features(x)).squeeze(-1)
-        return self.config.steer_scale * torch.tanh(z)
+        z = self.regressor(self.features(x))
+        steer = self.config.steer_scale * torch.tanh(z[:, :1])
+        return torch.cat((steer, torch.sigmoid(z[:, 1:])), dim=1)

@@ -214,7 +214,7 @@ async def run_demo(
         seed=seed,
         outcome=outcome,
         duration_s=driven,
-        distance_m=sim.s,
+        distance_m=sim.s if sim.outcome_s is None else sim.outcome_s,  # where it ended, not after the settling
         route_length_m=sim.road.length,
         avg_speed=sim.s / driven if driven > 0 else 0.0,
         e_xy=e_xy,

@@ -39,8 +39,9 @@ from bridge.zenoh.session import ZenohSettings, open_session
 from vehicle.params import VehicleParams
 from vehicle.sim.plant import Odometry as PlantOdometry
 from vehicle.sim.routes import params_for, road
+from vehicle.sim.standstill import StandstillJudge
 from vehicle.sim.step import SimDrive, actuate
-from vehicle.sim.world import Outcome, make_world
+from vehicle.sim.world import Cause, Outcome, make_world
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +100,10 @@ class SimService(AsyncService):
         self.physics_ticks = TickStats()
         self.camera_ticks = TickStats()
         self.outcome = Outcome.RUNNING  # first terminal event seen (the simulation goes on)
+        self._standstill = StandstillJudge(self.world)
+        self._moved = False  # the car has been above standing speed once
         self.s = 0.0  # arc length along the route, m
+        self.outcome_s: float | None = None  # m, the arc length at the first terminal event
         self._stack = contextlib.ExitStack()
         self._session: zenoh.Session | None = None
         self._camera_pub: Publisher[CameraFrame] | None = None
@@ -165,12 +169,21 @@ class SimService(AsyncService):
             self._last = now
             odo = actuate(self.plant, self.ecu_service.ecus, steering, powertrain, now, dt)
             self._publish_odometry(odo)
-            self._check_world()
+            self._check_world(dt)
 
-    def _check_world(self) -> None:
+    def _check_world(self, dt: float) -> None:
         self.s, outcome = self.world.judge(*self.plant.pose, self.plant.t, s_hint=self.s)
+        # the fast trial's standstill rules: standing before a block is STOPPED; a stall after the car
+        # has moved (not the wait for the daemon to start and engage) ends the drive as a TIMEOUT
+        ended = self._standstill.update(self.plant.speed, self.s, dt)
+        self._moved = self._moved or self._standstill.still_s == 0.0
+        if outcome is Outcome.RUNNING and ended is Cause.STOPPED_BEFORE_BLOCK:
+            outcome = Outcome.STOPPED
+        elif outcome is Outcome.RUNNING and ended is Cause.STALL and self._moved:
+            outcome = Outcome.TIMEOUT
         if self.outcome is Outcome.RUNNING and outcome is not Outcome.RUNNING:
             self.outcome = outcome
+            self.outcome_s = self.s
             log.info("sim: %s at t = %.1f s, s = %.1f m", outcome.name, self.plant.t, self.s)
 
     async def _camera_loop(self) -> None:

@@ -1,4 +1,4 @@
-"""PilotNet: one frame to a steering angle (NVIDIA's end-to-end baseline), at a set speed."""
+"""PilotNet: one frame to a steering angle and a speed (NVIDIA's end-to-end baseline)."""
 
 from __future__ import annotations
 
@@ -20,13 +20,20 @@ from vehicle.params import VehicleParams
 
 
 class PilotNetLike(Protocol):
-    def on_frame(self, image_rgb: Image, stamp: float) -> float: ...
+    def on_frame(self, image_rgb: Image, stamp: float) -> tuple[float, float | None]:
+        """(steering angle, rad; speed as a fraction of the top speed, None if the net has none)."""
+        ...
+
+
+STOP_FRACTION = 0.02  # of the top speed (0.6 m/s on the passenger car): below it the net means "stop"
 
 
 class PilotNetPolicy:
-    """PilotNet (Bojarski et al.): the image maps straight to a steering angle. As in the paper's
-    comparison, the steering command moves towards the network's output in fixed increments and
-    the speed follows a proportional feedback law with gain K = 1.6 towards the cruise speed."""
+    """PilotNet (Bojarski et al.): the image maps straight to a steering angle and a speed. As in the
+    paper's comparison, the steering command moves towards the network's output in fixed increments
+    and the speed follows a proportional feedback law with gain K = 1.6 towards the speed the
+    network asks for (below `STOP_FRACTION` of the top speed: a stop). A steering-only network
+    (weights from before the speed output) drives at `cruise_fraction` of the top speed."""
 
     name: ClassVar[str] = "pilotnet"
 
@@ -62,16 +69,18 @@ class PilotNetPolicy:
 
     def perceive(self, image: Image, frame_stamp: float, state: VehicleState, route: RouteView) -> PerceptionOutput:
         t0 = time.perf_counter()
-        steer = float(self.net.on_frame(image, frame_stamp))
+        steer, speed = self.net.on_frame(image, frame_stamp)
+        steer = float(steer)
         p = self.params
         c = math.sin(float(steer_to_slip(steer, p))) / p.cg_to_rear if math.isfinite(steer) else math.nan
-        return PerceptionOutput(frame_stamp, c, self.cruise_fraction, time.perf_counter() - t0, steer=steer)
+        w = self.cruise_fraction if speed is None else float(speed)
+        return PerceptionOutput(frame_stamp, c, w, time.perf_counter() - t0, steer=steer)
 
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
         t0 = time.perf_counter()
         if perception is None or perception.steer is None:
             return stop_output(state, perception, t0, "no network output yet")
-        if not math.isfinite(perception.steer):
+        if not (math.isfinite(perception.steer) and math.isfinite(perception.w)):
             return stop_output(state, perception, t0, "non-finite network output")
         p = self.params
         target = min(p.max_steer, max(-p.max_steer, perception.steer))
@@ -79,7 +88,8 @@ class PilotNetPolicy:
         self._steer += math.copysign(step, target - self._steer)
         # the P law gives an acceleration from the measured speed; it is integrated into the speed
         # setpoint the powertrain follows (integrating from the measured speed would stall on its lag)
-        cruise = self.cruise_fraction * p.max_speed
+        fraction = min(1.0, max(0.0, perception.w))
+        cruise = 0.0 if fraction < STOP_FRACTION else fraction * p.max_speed
         accel = min(p.max_accel, max(-p.max_decel, self.speed_gain * (cruise - state.speed)))
         speed = min(cruise, max(0.0, self._speed + accel * self.control_period))  # no wind-up past cruise
         self._speed = speed

@@ -11,8 +11,8 @@ per episode holds, per camera frame:
 - `states`  float32 [N, 5]: world-frame (x, y, heading, speed, steer) of the vehicle (m, rad, m/s),
 - `reference` float32 [N, ref_points, 2]: the route window in the vehicle frame, built with the
   same `perception.memory.reference_window` call as the live path,
-- `c`, `w`, `steer` float32 [N]: the paper's labels (1/m, fraction of max speed) and the expert's
-  front-wheel angle (rad, PilotNet's label),
+- `c`, `w`, `steer`, `speed` float32 [N]: the paper's labels (1/m, fraction of max speed), the
+  expert's front-wheel angle (rad) and speed command (fraction of max speed): PilotNet's labels,
 - `t` float32 [N] s, plus scalars `route`, `seed`, `vehicle`, `outcome`.
 
 `meta.json` beside the shards records the generation settings. `LvdDataset` loads every shard into
@@ -187,6 +187,7 @@ def render_episode(
         "w": w_all[rows].astype(np.float32),
         "w_now": w_now[rows].astype(np.float32),
         "steer": steer_label[rows].astype(np.float32),
+        "speed": (ep.speed_cmd[rows] / params.max_speed).astype(np.float32),
         "t": ep.t[rows].astype(np.float32),
         "route": np.array(route),
         "seed": np.array(seed),
@@ -287,6 +288,7 @@ class Episode:
     c: F32
     w: F32
     steer: F32
+    speed: F32 | None = None  # the expert's speed command / top speed; None in shards made before it
 
     def __len__(self) -> int:
         return len(self.c)
@@ -328,6 +330,7 @@ class LvdDataset:
                     z["c"],
                     z["w"],
                     z["steer"],
+                    z["speed"] if "speed" in z.files else None,
                 )
             if ep.reference.shape[1] != config.ref_points:
                 raise ValueError(

@@ -75,7 +75,7 @@ def write_plots(summary: TrainingSummary, out_dir: Path) -> list[str]:
         _loss_curve(axes[1], q.losses, 50, "Q-learning TD loss (Huber)", "update")
     pn = summary.pilotnet
     if pn is not None and pn.step_losses:
-        _loss_curve(axes[2], pn.step_losses, 25, "PilotNet loss (MSE, steer / max_steer)", "step")
+        _loss_curve(axes[2], pn.step_losses, 25, "PilotNet loss (MSE / label variance, steer + speed)", "step")
     fig.tight_layout()
     fig.savefig(out_dir / "losses.png", dpi=80)
     plt.close(fig)
@@ -206,6 +206,15 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
             f"predicting the mean: {pn.mean_mae:.4f}.",
             "",
         ]
+        if pn.best_epoch:
+            lines += [f"Shipped: the network of epoch {pn.best_epoch}, the lowest validation loss.", ""]
+        if pn.val_speed_mae:
+            lines += [
+                "Validation MAE of the speed (fraction of the top speed; label: the expert's speed command) "
+                f"per epoch: {', '.join(f'{v:.4f}' for v in pn.val_speed_mae)}; "
+                f"predicting the mean: {pn.mean_speed_mae:.4f}.",
+                "",
+            ]
     if summary.ablation:
         lines += [
             "## Ablation: imitation only vs imitation + Q-learning (closed loop, evaluation seeds, MPC tracker)",

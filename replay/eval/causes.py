@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from replay.eval.trial_setup import STALL_S
+from vehicle.sim.standstill import STALL_S, STILL_FRACTION
 from vehicle.sim.world import Cause, Collision, Outcome, World, default_cause
 
 SEARCH_S = 1.0  # s of samples before the end searched for the overlap (the sample rate is 20 Hz)
@@ -36,7 +36,7 @@ def transport_cause(
     if outcome is Outcome.TIMEOUT and len(rows) > 1:
         t = rows[:, 0]
         tail = rows[t >= t[-1] - STALL_S]
-        standing = bool(np.all(tail[:, 4] < 0.01 * world.params.max_speed)) and t[-1] - t[0] >= STALL_S
+        standing = bool(np.all(tail[:, 4] < STILL_FRACTION * world.params.max_speed)) and t[-1] - t[0] >= STALL_S
         if standing:
             return (Cause.SAFE_STOP if stops else Cause.STALL), None
     return default_cause(outcome), None

@@ -1,7 +1,7 @@
 """`lvd eval`: closed-loop trials (the paper's Table I, experiment I, in our simulator) and
 `lvd eval offline LOGS...` (experiment III's protocol on recorded drives).
 
-    lvd eval --policies lvd-nmpc,dwa-nmpc,pilotnet --routes all --trials 10 --seed 1000000 \\
+    lvd eval --policies lvd-nmpc,dwa-nmpc,pilotnet --routes all --trials 20 --seed 1000000 \\
              --out DIR [--fast] [--workers N]
     lvd eval offline LOGS... [--policies ...] [--out DIR]
     lvd eval audit [--routes all] [--trials 20] [--seed 1000000] [--out DIR]
@@ -56,7 +56,7 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     ev.add_argument("--fresh", action="store_true",
                     help="run every trial again (default: reuse the finished trials kept in OUT/trials)")  # fmt: skip
     ev.add_argument("--routes", default="all", help="comma-separated route names, or all (the 10-route set)")
-    ev.add_argument("--trials", type=int, default=10, help="trials (worlds) per route")
+    ev.add_argument("--trials", type=int, default=20, help="trials (worlds) per route (20 x 10 routes: 200)")
     ev.add_argument(
         "--seed", type=int, default=EVAL_SEED_START, help=f"first evaluation seed (>= {EVAL_SEED_START}); trial i: +i"
     )

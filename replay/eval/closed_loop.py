@@ -20,9 +20,9 @@ route to its goal, a crash, a stop or a time limit. Two ways to run it, the same
   daemon's log (plans) and the demo's trajectory samples (20 Hz). Real time: slow.
 
 Outcomes: GOAL, COLLISION and OFF_ROAD from `World.judge`; STOPPED when the vehicle has stood
-still for `STILL_S` (before a blocking obstacle, after a minimum-risk stop, or stalled); TIMEOUT at
-`max_time`. Each policy drives the same worlds: trial i uses evaluation seed `base + i`
-(`trial_seeds`), for every route and every policy.
+still for `STILL_S` before a blocking obstacle; TIMEOUT at `max_time`, after a stall or after the
+minimum-risk stop (`vehicle.sim.standstill`: the same rules in both modes). Each policy drives the
+same worlds: trial i uses evaluation seed `base + i` (`trial_seeds`), for every route and policy.
 
 Processing time of a control step: the compute of the perception output it used (the network or
 the detector on that frame) plus its own control compute (MPC, DWA, PilotNet's law), i.e. the time

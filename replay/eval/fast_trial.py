@@ -15,26 +15,15 @@ from control.policies.interface import DrivingPolicy, Image, PerceptionOutput, V
 from replay.eval.trial_setup import (
     CONTROL_PERIOD,
     PERCEPTION_FAILURES,
-    STALL_S,
-    STILL_S,
     FrameHook,
     Steps,
     implied_desired,
     route_view,
 )
+from vehicle.sim.standstill import STALL_S, STILL_S, StandstillJudge
 from vehicle.sim.step import CommandedEcus, SimDrive
 from vehicle.sim.trial_record import TrialRecord
-from vehicle.sim.world import Cause, Collision, Outcome, StaticObstacle, World, default_cause
-
-
-def blocked_ahead(world: World, s: float) -> bool:
-    """A blocking obstacle's near end lies within a few vehicle lengths ahead of arc length s."""
-    reach = 5.0 * world.params.length
-    return any(ob.blocking and 0.0 <= _near_end(world, ob) - s <= reach for ob in world.static)
-
-
-def _near_end(world: World, ob: StaticObstacle) -> float:
-    return ob.s - 0.5 * max(ob.box.length, ob.box.width)
+from vehicle.sim.world import Cause, Collision, Outcome, World, default_cause
 
 
 def fast_trial(
@@ -74,7 +63,8 @@ def fast_trial(
     # same frame times, a third of the trial's work less
     looks = bool(getattr(policy, "uses_camera_image", True))
     image: Image = np.zeros((1, 1, 3), dtype=np.uint8)
-    s, still, t = 0.0, 0.0, 0.0
+    standstill = StandstillJudge(world)  # the end rules shared with the real-time simulator
+    s, t = 0.0, 0.0
     n_steps = math.ceil(max_time / dt)
     for k in range(n_steps + 1):
         t = k * dt
@@ -85,17 +75,17 @@ def fast_trial(
             hit = world.collision(*pose, t) if judged is Outcome.COLLISION else None
             cause = hit.cause if hit is not None else default_cause(judged)
             break
-        still = still + dt if powertrain.speed < 0.01 * p.max_speed else 0.0
-        if still >= STILL_S and blocked_ahead(world, s):
-            outcome, cause = Outcome.STOPPED, Cause.STOPPED_BEFORE_BLOCK  # the right answer before a block
+        ended = standstill.update(powertrain.speed, s, dt)
+        if ended is Cause.STOPPED_BEFORE_BLOCK:
+            outcome, cause = Outcome.STOPPED, ended  # the right answer before a block
             break
-        if still >= STILL_S and envelope.state is EngagementState.SAFE_STOP:
+        if standstill.still_s >= STILL_S and envelope.state is EngagementState.SAFE_STOP:
             notes.append(f"t {t:.2f} s: standstill after the minimum-risk stop")
             cause = Cause.SAFE_STOP
             break
-        if still >= STALL_S:
+        if ended is Cause.STALL:
             notes.append(f"t {t:.2f} s: stalled ({STALL_S:.0f} s standing, nothing blocking)")
-            cause = Cause.STALL
+            cause = ended
             break
         if k == n_steps:
             break

@@ -47,8 +47,6 @@ EVAL_ROUTES: tuple[str, ...] = (
 CAMERA_HZ = 20.0  # Hz, the daemon's expected camera rate (`rates.camera_hz`) and the demo's
 CONTROL_PERIOD = 0.02  # s, the daemon's 50 Hz control rate
 PERCEPTION_FAILURES = 5  # consecutive perception errors before the minimum-risk stop (the daemon's)
-STILL_S = 3.0  # s standing still (below 1 % of max speed) before a blocking obstacle: STOPPED
-STALL_S = 10.0  # s standing still with nothing blocking: stalled, the trial ends (TIMEOUT)
 DESIRED_DT = 0.1  # s between the points of a desired trajectory (the MPC's prediction step)
 
 # sees every perception output of a fast trial (the plots): policy, time s, state, output

@@ -119,8 +119,9 @@ def test_pilotnet_perception(drive: tuple[list[Frame], np.ndarray]) -> None:
     frames, _ = drive
     torch.manual_seed(0)
     p = PilotNetPerception(PilotNet(PilotNetConfig(steer_scale=MODEL_CAR.max_steer)), num_threads=None)
-    steer = p.on_frame(frames[0][0], 0.0)
+    steer, speed = p.on_frame(frames[0][0], 0.0)
     assert np.isfinite(steer) and abs(steer) <= MODEL_CAR.max_steer
+    assert speed is not None and 0.0 <= speed <= 1.0
     with pytest.raises(PerceptionError):
         p.on_frame(np.zeros((4, 4), np.uint8), 0.1)
 

@@ -60,12 +60,13 @@ def test_lvd_weights_load_with_the_hash_check(lvd: tuple[LvdNet, dict[str, objec
         load_lvd(MODELS / "lvd.pt", expected_sha256="0" * 64)
 
 
-def test_pilotnet_weights_load_and_steer_within_range() -> None:
+def test_pilotnet_weights_load_steer_within_range_and_give_a_speed() -> None:
     net, meta = load_pilotnet(MODELS / "pilotnet.pt")
-    assert meta["vehicle"] == "passenger-car"
+    assert meta["vehicle"] == "passenger-car" and net.config.speed
     with torch.inference_mode():
         out = net(torch.full((2, 3, 66, 200), 128.0))
-    assert torch.all(torch.isfinite(out)) and torch.all(out.abs() <= net.config.steer_scale)
+    assert out.shape == (2, 2) and torch.all(torch.isfinite(out))
+    assert torch.all(out[:, 0].abs() <= net.config.steer_scale) and torch.all((out[:, 1] >= 0) & (out[:, 1] <= 1))
 
 
 @pytest.mark.timeout(300)

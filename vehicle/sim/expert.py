@@ -225,6 +225,7 @@ class Episode:
     speed: FloatArray
     steer: FloatArray
     s: FloatArray
+    speed_cmd: FloatArray  # m/s, the expert's speed command at each sample (the last: the speed held)
 
     def labels(self, max_speed: float, horizon: float = 3.0) -> tuple[FloatArray, FloatArray]:
         """The (c, w) labels of every sample of this episode (see `path_labels`)."""
@@ -262,6 +263,7 @@ def run_episode(
     if max_time is None:
         max_time = default_max_time(road, p)
     rows: list[tuple[float, float, float, float, float, float, float]] = []
+    speed_cmds: list[float] = []
     s = 0.0
     still = 0.0
     outcome = Outcome.TIMEOUT
@@ -274,6 +276,7 @@ def run_episode(
             outcome = judged
             break
         steer_cmd, speed_cmd = expert.act(pose, lag.speed, t, s)
+        speed_cmds.append(speed_cmd)
         if steer_hook is not None:
             steer_cmd = steer_hook(t, steer_cmd)
         still = still + dt if (expert.blocked and lag.speed < 0.01 * p.max_speed) else 0.0
@@ -284,7 +287,9 @@ def run_episode(
         plant.step(steer, speed, dt)
         t += dt
     arr = np.array(rows, dtype=float)
-    return Episode(outcome, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4], arr[:, 5], arr[:, 6])
+    # a drive ended by the world (goal, crash) has no command at its last sample: the speed there
+    cmds = np.array(speed_cmds + [float(arr[-1, 4])] * (len(arr) - len(speed_cmds)), dtype=float)
+    return Episode(outcome, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4], arr[:, 5], arr[:, 6], cmds)
 
 
 def path_labels(

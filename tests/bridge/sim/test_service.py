@@ -21,6 +21,8 @@ from bridge.zenoh.session import ZenohSettings, free_loopback_port, open_session
 from tests.waiting import wait_until_async
 from vehicle.can_db import EcuState
 from vehicle.sim.routes import road
+from vehicle.sim.standstill import STILL_S
+from vehicle.sim.world import Box, Outcome, StaticObstacle
 
 pytestmark = pytest.mark.realtime
 
@@ -101,3 +103,28 @@ async def test_sim_service_streams_and_is_driven_through_the_ecus() -> None:
     # closed cleanly: nothing left running
     assert all(t.done() for t in asyncio.all_tasks() if t.get_name().startswith("sim:"))
     assert not service.ecu_service.link.connected
+
+
+async def test_standing_before_a_wall_ends_the_drive_as_stopped() -> None:
+    """The fast trial's standstill rule in the real-time simulator: a car standing still within
+    five lengths of a blocking wall has STOPPED (the transport trial and `lvd demo` end on it)."""
+    service = SimService(
+        ZenohSettings(listen=[f"tcp/127.0.0.1:{free_loopback_port()}"]),
+        CanSettings(interface="virtual", channel=f"lvd-sim-{uuid.uuid4().hex[:8]}"),
+        "straight",
+        seed=2,
+        vehicle=f"sim{uuid.uuid4().hex[:8]}",
+        camera_hz=5.0,
+    )
+    service.world.static[:] = [StaticObstacle(Box(15.0, 0.0, 0.0, 1.0, 8.0, 1.0), 15.0, 0.0, True)]
+    service.world.dynamic.clear()
+    async with asyncio.timeout(30):
+        await service.start()
+        try:
+            await asyncio.sleep(STILL_S - 1.0)
+            early = service.outcome  # nobody drives the car: it stands at the start, 11 m before the wall
+            await wait_until_async(lambda: service.outcome is not Outcome.RUNNING, what="the outcome")
+        finally:
+            await service.close()
+    assert early is Outcome.RUNNING
+    assert service.outcome is Outcome.STOPPED and service.outcome_s == pytest.approx(0.0, abs=0.5)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -80,12 +81,18 @@ def test_pilotnet_trains_and_resumes(tiny: Path, tmp_path: Path) -> None:
     cfg = PilotNetConfig(steer_scale=0.55)
     _, first = train_pilotnet(tiny, out, cfg, settings, lvd_config=tiny_config())
     assert len(first.val_mae) == 1 and first.mean_mae >= 0
+    assert len(first.val_speed_mae) == 1 and 0.0 <= first.val_speed_mae[0] <= 1.0 and first.mean_speed_mae > 0
     _, second = train_pilotnet(
         tiny, out, cfg, PilotNetSettings(**{**settings.__dict__, "epochs": 2}), lvd_config=tiny_config(), resume=True
     )
-    assert len(second.val_mae) == 2 and len(second.step_losses) == 10
+    assert len(second.val_mae) == 2 and len(second.val_speed_mae) == 2 and len(second.step_losses) == 10
+    assert second.best_epoch == 1 + int(np.argmin(second.val_loss)) and len(second.val_loss) == 2
     raw = torch.load(out, weights_only=False)
     assert raw["epoch"] == 2
+    with pytest.raises(ValueError, match="network config differs"):  # a steering-only checkpoint
+        train_pilotnet(
+            tiny, out, PilotNetConfig(steer_scale=0.55, speed=False), settings, lvd_config=tiny_config(), resume=True
+        )
 
 
 def test_lvd_train_subcommands_parse_and_run(tmp_path: Path) -> None:
