@@ -31,8 +31,9 @@ from numpy.typing import ArrayLike, NDArray
 from perception.frames import preprocess
 from perception.geometry import candidate_set
 from perception.lvd_net import LvdNet, LvdNetConfig
-from perception.memory import AugmentedMemory, check_route
+from perception.memory import AugmentedMemory
 from perception.pilotnet import PilotNet, pilotnet_preprocess
+from perception.route_line import check_route
 from vehicle.params import VehicleParams
 
 FloatArray = NDArray[np.float64]

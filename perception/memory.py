@@ -28,84 +28,10 @@ from torch import Tensor
 
 from perception.geometry import Pose, to_vehicle
 from perception.lvd_net import LvdNetConfig
+from perception.route_line import polyline, project, sample
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
-
-
-@dataclass(frozen=True)
-class _Polyline:
-    xy: FloatArray  # [K, 2], no zero-length segments
-    cum: FloatArray  # [K] arc length at each point, m
-    closed: bool  # a loop: arc length wraps with period cum[-1]
-    seg: FloatArray  # [K - 1, 2] segment vectors
-    len2: FloatArray  # [K - 1] squared segment lengths
-
-
-_last_route: tuple[bytes, _Polyline] | None = None  # the route changes rarely: keep the last one built
-
-
-def _polyline(route_xy: ArrayLike) -> _Polyline:
-    """The route prepared for projection and sampling (cached for the last route seen)."""
-    global _last_route
-    pts = np.ascontiguousarray(route_xy, dtype=float)
-    key = repr(pts.shape).encode() + pts.tobytes()
-    if _last_route is not None and _last_route[0] == key:
-        return _last_route[1]
-    line = _build_polyline(pts)
-    _last_route = (key, line)
-    return line
-
-
-def check_route(route_xy: ArrayLike) -> None:
-    """ValueError unless `route_xy` is a usable route ([K >= 2, 2] finite world-frame points)."""
-    _polyline(route_xy)
-
-
-def _build_polyline(pts: FloatArray) -> _Polyline:
-    if pts.ndim != 2 or pts.shape[1] < 2 or len(pts) < 2:
-        raise ValueError(f"a route is [K >= 2, 2] world-frame points, got shape {pts.shape}")
-    pts = pts[:, :2]
-    if not np.all(np.isfinite(pts)):
-        raise ValueError("the route has non-finite points")
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    keep = np.concatenate(([True], seg > 1e-9))
-    pts = pts[keep]
-    if len(pts) < 2:
-        raise ValueError("the route has fewer than 2 distinct points")
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    gap = float(np.hypot(*(pts[-1] - pts[0])))
-    closed = len(pts) > 3 and gap <= 1.5 * float(np.max(seg))
-    if closed and gap > 1e-9:  # close the loop with its last segment
-        pts = np.vstack((pts, pts[:1]))
-        seg = np.append(seg, gap)
-    cum = np.concatenate(([0.0], np.cumsum(seg)))
-    vec = np.diff(pts, axis=0)
-    return _Polyline(pts, cum, closed, vec, np.einsum("ij,ij->i", vec, vec))
-
-
-def _project(line: _Polyline, x: float, y: float) -> float:
-    """Arc length of the point of the polyline nearest to (x, y)."""
-    a, e = line.xy[:-1], line.seg
-    t = np.clip(((x - a[:, 0]) * e[:, 0] + (y - a[:, 1]) * e[:, 1]) / line.len2, 0.0, 1.0)
-    d2 = (a[:, 0] + t * e[:, 0] - x) ** 2 + (a[:, 1] + t * e[:, 1] - y) ** 2
-    j = int(np.argmin(d2))
-    return float(line.cum[j] + t[j] * (line.cum[j + 1] - line.cum[j]))
-
-
-def _sample(line: _Polyline, s: FloatArray) -> FloatArray:
-    """[n, 2] points at arc lengths s: wrapped on loops, extended along the end segments otherwise."""
-    length = float(line.cum[-1])
-    if line.closed:
-        s = np.mod(s, length)
-    sc = np.clip(s, 0.0, length)
-    out = np.stack((np.interp(sc, line.cum, line.xy[:, 0]), np.interp(sc, line.cum, line.xy[:, 1])), axis=-1)
-    if not line.closed:
-        head = (line.xy[1] - line.xy[0]) / (line.cum[1] - line.cum[0])
-        tail = (line.xy[-1] - line.xy[-2]) / (line.cum[-1] - line.cum[-2])
-        before, after = np.minimum(s, 0.0), np.maximum(s - length, 0.0)
-        out += before[:, None] * head + after[:, None] * tail
-    return out
 
 
 def reference_window(route_xy: ArrayLike, pose: Pose, back_m: float, ahead_m: float, n: int) -> FloatArray:
@@ -117,10 +43,10 @@ def reference_window(route_xy: ArrayLike, pose: Pose, back_m: float, ahead_m: fl
         raise ValueError(f"reference_window needs n >= 2, got {n}")
     if back_m < 0.0 or ahead_m <= 0.0:
         raise ValueError(f"need back_m >= 0 and ahead_m > 0, got {back_m}, {ahead_m}")
-    line = _polyline(route_xy)
+    line = polyline(route_xy)
     p = np.asarray(pose, dtype=float).reshape(-1)
-    s0 = _project(line, float(p[0]), float(p[1]))
-    pts = _sample(line, np.linspace(s0 - back_m, s0 + ahead_m, n))
+    s0 = project(line, float(p[0]), float(p[1]))
+    pts = sample(line, np.linspace(s0 - back_m, s0 + ahead_m, n))
     return to_vehicle(pts, p)
 
 

@@ -118,7 +118,9 @@ def _add_subcommands(sub: Any) -> None:
     ql.add_argument("--episode-seeds", type=int, default=2, help="world seeds (training) cycled with the routes")
     ql.add_argument("--routes", nargs="*", default=None)
 
-    pn = sub.add_parser("pilotnet", help="PilotNet on the same frames (labels: the expert's steering and speed commands)")
+    pn = sub.add_parser(
+        "pilotnet", help="PilotNet on the same frames (labels: the expert's steering and speed commands)"
+    )
     pn.add_argument("--data", required=True)
     pn.add_argument("--out", required=True)
     pn.add_argument("--epochs", type=int, default=4)

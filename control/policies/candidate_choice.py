@@ -1,0 +1,60 @@
+"""Which candidate trajectory to drive, given the learned scores (the paper's Q(s, z_d)) of the
+route-relative candidates (`perception.candidates`): the best, with hysteresis, so that a pair of
+near-equal scores on either side of an obstacle does not flip the car from one side to the other.
+
+The candidate kept from the last choice stays chosen unless another scores `switch_margin` more;
+a candidate on the other side of the centreline from the kept one must beat it by
+`side_margin` (a side change mid-manoeuvre is what puts the car into the obstacle). A kept
+candidate whose score falls below `give_up` (it now predicts a hit) is dropped at once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+
+@dataclass(frozen=True)
+class ChoiceSettings:
+    switch_margin: float = 0.05  # score units: a new candidate must beat the kept one by this much
+    side_margin: float = 0.3  # ... and by this much if it lies on the other side of the centreline
+    give_up: float = -0.5  # a kept candidate scored below this is dropped
+
+
+class CandidateChooser:
+    """The choice among K candidates with fixed meanings (offset, speed level), tick by tick."""
+
+    def __init__(self, offsets: ArrayLike, settings: ChoiceSettings | None = None) -> None:
+        self.offsets = np.asarray(offsets, dtype=float)
+        self.settings = settings or ChoiceSettings()
+        self.kept: int | None = None
+
+    def reset(self) -> None:
+        self.kept = None
+
+    def choose(self, scores: ArrayLike) -> int:
+        """The index to drive now; ValueError for scores of the wrong length or none finite."""
+        q = np.asarray(scores, dtype=float)
+        if q.shape != self.offsets.shape:
+            raise ValueError(f"{q.size} scores for {self.offsets.size} candidates")
+        finite = np.isfinite(q)
+        if not finite.any():
+            raise ValueError("no finite candidate score")
+        q = np.where(finite, q, -math.inf)
+        best = int(np.argmax(q))
+        kept = self.kept
+        cfg = self.settings
+        if kept is None or not finite[kept] or q[kept] < cfg.give_up or best == kept:
+            self.kept = best
+            return best
+        other_side = self.offsets[best] * self.offsets[kept] < 0.0
+        margin = cfg.side_margin if other_side else cfg.switch_margin
+        if q[best] > q[kept] + margin:
+            kept = self.kept = best
+        return kept
+
+
+__all__ = ["CandidateChooser", "ChoiceSettings"]

@@ -1,0 +1,121 @@
+"""The teacher's scores of the route-relative candidates (`perception.candidates`), from the
+simulator's truth: what the network's Q head learns to rank.
+
+Each candidate is followed point by point (t + dt .. t + n dt) in the road's Frenet frame against
+the obstacles where they will be then (static boxes; the other cars moving as the world moves
+them), and scored
+
+    score = progress - COLLISION * hit - OFF_ROAD * off - CLEARANCE * exp(-gap / CLEARANCE_SCALE)
+            - DEVIATION * |offset| / max |offset|
+
+with progress the arc length gained over what the allowed speed gains in the horizon (0..1);
+hit / off between 0.5 and 1 where the candidate meets an obstacle or leaves the road (1 at its
+first point, 0.5 at its last: the earlier, the heavier, and any hit costs more than all
+progress); gap the smallest lateral clearance to an obstacle alongside (m); the small deviation
+term keeps the lane centre first where nothing is in the way. A candidate that cannot stop, from
+its last point at the planning deceleration, short of a static obstacle on its line counts as
+hitting it at its last point: where the road is blocked every moving candidate hits, and the
+stops that halt short of the block score best. `soft_targets` turns the scores into a
+distribution over the candidates (a softmax at `TEMPERATURE`), so the network learns a ranking,
+not an average of left and right.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from perception.candidates import Candidates
+from vehicle.sim.world import World
+
+FloatArray = NDArray[np.float64]
+
+COLLISION = 2.0  # score lost by a candidate that hits an obstacle at its first point
+OFF_ROAD = 1.5  # lost by one that leaves the road at its first point
+CLEARANCE = 0.3  # lost at zero lateral clearance alongside an obstacle
+CLEARANCE_SCALE = 0.5  # m: the clearance penalty falls by 1/e per half metre
+DEVIATION = 0.05  # lost at the widest offset: the lane centre wins ties
+TEMPERATURE = 0.1  # of the softmax over scores
+
+
+@dataclass(frozen=True)
+class _Span:
+    """An obstacle in the road's Frenet frame at one time: arc-length and lateral extent, m."""
+
+    s_lo: float
+    s_hi: float
+    d_lo: float
+    d_hi: float
+
+
+def _spans(world: World, t: float, s_near: float, reach: float, moving: bool = True) -> list[_Span]:
+    """The obstacles (with `moving`, the other cars too) whose arc length lies within
+    [s_near - reach, s_near + 2 reach] at time t."""
+    road = world.road
+    out = []
+    boxes = world.boxes(t) if moving else [o.box for o in world.static]
+    for box in boxes:
+        corners = box.corners()
+        proj = road.project(corners[:, 0], corners[:, 1], s_hint=s_near, window=4.0 * reach)
+        s_lo, s_hi = float(proj.s.min()), float(proj.s.max())
+        if s_hi < s_near - reach or s_lo > s_near + 2.0 * reach:
+            continue
+        out.append(_Span(s_lo, s_hi, float(proj.lateral.min()), float(proj.lateral.max())))
+    return out
+
+
+def score_candidates(
+    world: World, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float
+) -> FloatArray:
+    """[K] scores of the candidates built at time t (s) on `world` (module docstring); `dt` the
+    candidates' point spacing (s), `allowed_speed` (m/s) their level 1, `brake` (m/s^2) the
+    planning deceleration of the stop after the horizon."""
+    p = world.params
+    k_count, n = cand.s.shape
+    half_l, half_w = 0.5 * p.length, 0.5 * p.width
+    tail = cand.speed[:, -1] ** 2 / (2.0 * brake)  # m, the stop after the last point
+    reach = max(float(np.max(cand.s[:, -1] + tail) - cand.s0), p.length) + p.length
+    hit = np.full(k_count, np.inf)  # index of the first colliding point
+    off = np.full(k_count, np.inf)
+    gap = np.full(k_count, np.inf)  # m, smallest lateral clearance alongside an obstacle
+    half_road = 0.5 * world.road.width_at(cand.s)  # [K, n]
+    beyond = np.abs(cand.lateral) + half_w > half_road
+    for i in range(n):
+        off = np.where(beyond[:, i] & ~np.isfinite(off), i, off)
+        for sp in _spans(world, t + (i + 1) * dt, cand.s0, reach):
+            s_i, d_i = cand.s[:, i], cand.lateral[:, i]
+            alongside = (s_i + half_l >= sp.s_lo) & (s_i - half_l <= sp.s_hi)
+            clearance = np.maximum(sp.d_lo - (d_i + half_w), (d_i - half_w) - sp.d_hi)  # < 0: overlap
+            overlap = alongside & (clearance < 0.0)
+            hit = np.where(overlap & ~np.isfinite(hit), i, hit)
+            gap = np.where(alongside & (clearance >= 0.0), np.minimum(gap, clearance), gap)
+    for sp in _spans(world, t + n * dt, cand.s0, reach, moving=False):  # the stop after the horizon
+        s_end, d_end = cand.s[:, -1], cand.lateral[:, -1]
+        ahead = (s_end + tail + half_l >= sp.s_lo) & (s_end - half_l <= sp.s_hi)
+        on_line = np.maximum(sp.d_lo - (d_end + half_w), (d_end - half_w) - sp.d_hi) < 0.0
+        hit = np.where(ahead & on_line & ~np.isfinite(hit), n - 1, hit)
+    ideal = max(allowed_speed * n * dt, 1e-6)
+    # progress counts only up to the first hit (standing short of a block beats driving into it)
+    last = np.where(np.isfinite(hit), np.maximum(hit - 1, -1), n - 1).astype(int)
+    gained = np.where(last >= 0, cand.s[np.arange(k_count), np.maximum(last, 0)] - cand.s0, 0.0)
+    progress = np.clip(gained / ideal, 0.0, 1.0)
+    weight_hit = np.where(np.isfinite(hit), 1.0 - 0.5 * np.nan_to_num(hit, posinf=n) / n, 0.0)
+    weight_off = np.where(np.isfinite(off), 1.0 - 0.5 * np.nan_to_num(off, posinf=n) / n, 0.0)
+    near = np.where(np.isfinite(gap), np.exp(-np.nan_to_num(gap, posinf=0.0) / CLEARANCE_SCALE), 0.0)
+    widest = max(float(np.max(np.abs(cand.offset))), 1e-6)
+    deviation = DEVIATION * np.abs(cand.offset) / widest
+    out: FloatArray = progress - COLLISION * weight_hit - OFF_ROAD * weight_off - CLEARANCE * near - deviation
+    return out
+
+
+def soft_targets(scores: FloatArray, temperature: float = TEMPERATURE) -> FloatArray:
+    """[K] softmax of the scores at `temperature`: the teacher's distribution over the candidates."""
+    z = (np.asarray(scores, dtype=float) - np.max(scores)) / temperature
+    e = np.exp(z)
+    out: FloatArray = e / e.sum()
+    return out
+
+
+__all__ = ["score_candidates", "soft_targets"]

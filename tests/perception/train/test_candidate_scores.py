@@ -1,0 +1,77 @@
+"""The teacher's candidate scores from the simulator's truth: round a passable box, a stop before a
+wall, nothing off the road, and behind a slower car."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from perception.candidates import Candidates, CandidateSettings, build_candidates
+from perception.train.candidate_scores import score_candidates, soft_targets
+from vehicle.params import PASSENGER_CAR
+from vehicle.sim.routes import road
+from vehicle.sim.world import EVAL_SEED_START, Box, DynamicObstacle, StaticObstacle, World
+
+P = PASSENGER_CAR
+CFG = CandidateSettings()
+ALLOWED = 20.0  # m/s
+
+
+def _world(route: str = "straight") -> World:
+    return World(road(route), P, EVAL_SEED_START)  # no obstacles until a test adds them
+
+
+def _scores(world: World, s: float, speed: float, d: float = 0.0) -> tuple[np.ndarray, Candidates]:
+    route_xy = world.road.pose_at(np.linspace(0.0, world.road.length, 301))[:, :2]
+    pose = world.road.pose_at(s, d)
+    cand = build_candidates(route_xy, pose, speed, ALLOWED, P, CFG)
+    return score_candidates(world, cand, 0.0, ALLOWED, CFG.dt, CFG.brake_fraction * P.max_decel), cand
+
+
+def test_an_empty_road_ranks_full_speed_in_the_lane_first() -> None:
+    scores, cand = _scores(_world(), 20.0, 15.0)
+    best = int(np.argmax(scores))
+    assert cand.level[best] == 1.0 and cand.offset[best] == 0.0
+    # slower is worse, and so is a needless sidestep
+    assert scores[cand.index(1.0, 1.0)] < scores[best]
+    assert scores[cand.index(0.0, 0.33)] < scores[best]
+
+
+def test_a_box_in_the_lane_is_passed_on_either_side_not_hit() -> None:
+    w = _world()
+    w.static.append(StaticObstacle(Box(50.0, 0.0, 0.0, 1.0, 1.0, 1.0), 50.0, 0.0, False))  # 1 m box, lane centre
+    scores, cand = _scores(w, 20.0, 12.0)
+    centre = cand.index(0.0, 1.0)
+    best = int(np.argmax(scores))
+    assert abs(cand.offset[best]) >= 1.75 and cand.level[best] > 0.0
+    assert scores[centre] < scores[best] - 1.0  # the hit costs more than all progress
+    target = soft_targets(scores)
+    assert abs(target.sum() - 1.0) < 1e-12 and target[centre] < 1e-3
+    hits = scores < scores.max() - 1.0
+    assert hits.sum() >= 4 and target[hits].sum() < 1e-3  # nothing on the candidates that hit it
+
+
+def test_before_a_wall_the_stop_that_halts_short_scores_best() -> None:
+    w = _world()
+    w.static.append(StaticObstacle(Box(50.0, 0.0, 0.0, 1.0, 7.0, 1.0), 50.0, 0.0, True))  # edge to edge
+    scores, cand = _scores(w, 25.0, 8.0)  # 22 m to its face; 8 m/s stops in 14 m at 2.25 m/s^2
+    best = int(np.argmax(scores))
+    assert cand.level[best] == 0.0
+    moving = cand.level == 1.0
+    assert np.all(scores[moving] < scores[best] - 1.0)
+
+
+def test_offsets_beyond_the_road_edge_are_penalised() -> None:
+    w = _world("narrowing")  # 3.6 m wide near its end: half 1.8 m, the car's half width 0.92 m
+    scores, cand = _scores(w, 240.0, 8.0)
+    inside = cand.index(0.0, 1.0)
+    outside = cand.index(2.5, 1.0)
+    assert scores[outside] < scores[inside] - 0.75
+
+
+def test_a_slower_car_ahead_in_the_lane_is_not_driven_into() -> None:
+    w = _world()
+    w.dynamic.append(DynamicObstacle(s0=45.0, lateral=0.0, speed_mps=5.0, length=4.5, width=1.8, height=1.4))
+    scores, cand = _scores(w, 20.0, 15.0)
+    best = int(np.argmax(scores))
+    centre_fast = cand.index(0.0, 1.0)
+    assert scores[centre_fast] < scores[best] - 1.0  # 15 m/s closes 25 m on a 5 m/s car within 3 s
