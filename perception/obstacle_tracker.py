@@ -9,7 +9,10 @@ reaches the planner. It is dropped after `max_misses` frames in a row unseen whi
 see it (a static track seen `established_hits` times is exempt: the detector misses a box for
 seconds at a time, 2 s on a wall 40 m ahead on arc-right-r300/1777002), or `out_of_view_s` after it
 was last seen (an obstacle the vehicle passes leaves the view beside it: it is kept while the
-vehicle goes by).
+vehicle goes by). An established static track still ahead that the camera cannot see (outside the
+view) or the detector cannot (within `keep_near` of the camera: a box that fills the bottom of the
+frame is not detected) is kept however long unseen, until the vehicle passes it: a car standing
+before a wall it has seen must not forget the wall and drive on (sinusoid/2000005, 2000007).
 
 Its velocity is reported only once it is clearly moving (`moving_speed`), has a history
 (`velocity_hits`) and has gone `moving_distance` from where it was first seen, and is learnt within
@@ -69,6 +72,9 @@ class TrackerSettings(BaseModel):
     max_range: float = Field(default=0.0, ge=0, description="view range, m; 0: 90 camera heights (the detector's)")
     max_union_radius: float = Field(default=2.0, gt=0, description="a static track's union at most, m")
     clip_margin: float = Field(default=0.08, ge=0, lt=0.5, description="border of a cut-off box, image fraction")
+    keep_near: float = Field(
+        default=12.0, ge=0, description="an established static track this near (m, from the camera) is kept unseen"
+    )
 
 
 @dataclass
@@ -158,7 +164,11 @@ class ObstacleTracker:
                 matched.add(i)
                 used[j] = True
                 self._correct(self.tracks[i], det[j], stamp, move=bool(whole[j]), eye=self._eye(pose))
-        visible = self.in_view(np.array([[t.x, t.y] for t in self.tracks]).reshape(-1, 2), pose)
+        xy = np.array([[t.x, t.y] for t in self.tracks]).reshape(-1, 2)
+        visible = self.in_view(xy, pose)
+        veh = self.camera.world_to_vehicle(xy, pose)
+        ahead = veh[:, 0] > 0.0  # not passed yet
+        near = np.hypot(veh[:, 0] - self.camera.mount.forward, veh[:, 1]) < s.keep_near
         kept: list[Track] = []
         for i, tr in enumerate(self.tracks):
             if i not in matched:
@@ -169,7 +179,10 @@ class ObstacleTracker:
             established = tr.hits >= s.established_hits and not self._moving(tr)
             if tr.misses > (s.max_misses if tr.confirmed else 1) and not established:
                 continue
-            if stamp - tr.last_seen > s.out_of_view_s:
+            # unseen for out_of_view_s: dropped, unless it is a static box still ahead that the camera
+            # cannot see (beyond the view's edge) or the detector cannot (so near it fills the frame)
+            hidden = ahead[i] and (near[i] or not visible[i])
+            if stamp - tr.last_seen > s.out_of_view_s and not (established and hidden):
                 continue
             kept.append(tr)
         for j in np.nonzero(~used & whole)[0].tolist():  # a cut-off box's circle starts no track

@@ -121,3 +121,16 @@ def test_a_far_walls_range_error_is_not_motion() -> None:
         out = tr.update(0.05 * k, (0.0, 0.0, 0.0), np.array([[60.0 + 1.0 * k, 0.0, 3.0]]))
     assert out.shape == (1, 5)
     assert np.allclose(out[0, 3:], 0.0)
+
+
+def test_an_established_box_the_car_stands_close_before_is_kept_unseen() -> None:
+    """The detector loses a box that fills the bottom of the frame: a car standing before a wall it
+    has seen (within `keep_near` of the camera) keeps it, however long; farther off it is dropped."""
+    for ahead, kept in ((8.0, True), (30.0, False)):
+        tr = _tracker()
+        assert ahead < tr.settings.keep_near + tr.camera.mount.forward or not kept
+        for k in range(12):  # seen often enough to be established
+            tr.update(0.05 * k, (0.0, 0.0, 0.0), np.array([[ahead, 0.0, 2.0]]))
+        for k in range(12, 200):  # 9.4 s unseen, standing still
+            out = tr.update(0.05 * k, (0.0, 0.0, 0.0), np.zeros((0, 3)))
+        assert (out.shape[0] == 1) is kept, ahead

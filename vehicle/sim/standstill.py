@@ -2,13 +2,17 @@
 (`replay.eval.fast_trial`) and the real-time simulator (`bridge.sim.service`, the transport trial and
 `lvd demo`), so that both modes give a drive the same outcome.
 
-- Standing `STILL_S` before a blocking obstacle (its near end within `BLOCK_REACH` vehicle lengths
-  ahead): STOPPED, the right answer where the road is blocked.
+- Standing `STILL_S` before a blocking obstacle (its near face within `BLOCK_REACH` vehicle lengths
+  ahead of the centre of mass): STOPPED, the right answer where the road is blocked.
 - Standing `STALL_S` with nothing blocking: a stall (the trial ends as a TIMEOUT, cause STALL).
 Standing means below `STILL_FRACTION` of the vehicle's top speed.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
 
 from vehicle.sim.world import Cause, StaticObstacle, World
 
@@ -18,15 +22,20 @@ STILL_FRACTION = 0.01  # of the top speed (0.3 m/s on the passenger car): standi
 BLOCK_REACH = 5.0  # vehicle lengths ahead in which a blocking obstacle explains a stop
 
 
-def near_end(ob: StaticObstacle) -> float:
-    """Arc length of the obstacle's near end, m (its box's larger side taken either way)."""
-    return ob.s - 0.5 * max(ob.box.length, ob.box.width)
+def near_end(world: World, ob: StaticObstacle) -> float:
+    """Arc length of the obstacle's near face, m: the nearest of its box's corners projected onto
+    the road (a wall across the road is as deep as its box's length, not its width)."""
+    corners = ob.box.corners()
+    proj = world.road.project(corners[:, 0], corners[:, 1], s_hint=ob.s, window=4.0 * world.params.length)
+    return float(np.min(proj.s))
 
 
-def blocked_ahead(world: World, s: float) -> bool:
-    """A blocking obstacle's near end lies within `BLOCK_REACH` vehicle lengths ahead of arc length s."""
+def blocked_ahead(world: World, s: float, near_ends: Sequence[float] | None = None) -> bool:
+    """A blocking obstacle's near face lies within `BLOCK_REACH` vehicle lengths ahead of arc length
+    s (`near_ends`: those of the blocking obstacles, if known)."""
     reach = BLOCK_REACH * world.params.length
-    return any(ob.blocking and 0.0 <= near_end(ob) - s <= reach for ob in world.static)
+    ends = near_ends if near_ends is not None else [near_end(world, ob) for ob in world.static if ob.blocking]
+    return any(0.0 <= end - s <= reach for end in ends)
 
 
 class StandstillJudge:
@@ -35,13 +44,16 @@ class StandstillJudge:
     def __init__(self, world: World) -> None:
         self.world = world
         self.still_s = 0.0  # s standing so far, without a break
+        self._ends: list[float] | None = None  # m, the blocking obstacles' near faces, at the first tick
 
     def update(self, speed: float, s: float, dt: float) -> Cause | None:
         """After a tick of `dt` s at `speed` (m/s) and arc length `s` (m): STOPPED_BEFORE_BLOCK,
         STALL, or None while the trial goes on."""
         standing = speed < STILL_FRACTION * self.world.params.max_speed
         self.still_s = self.still_s + dt if standing else 0.0
-        if self.still_s >= STILL_S and blocked_ahead(self.world, s):
+        if self._ends is None:  # static obstacles do not move: projected once
+            self._ends = [near_end(self.world, ob) for ob in self.world.static if ob.blocking]
+        if self.still_s >= STILL_S and blocked_ahead(self.world, s, self._ends):
             return Cause.STOPPED_BEFORE_BLOCK
         if self.still_s >= STALL_S:
             return Cause.STALL

@@ -31,7 +31,7 @@ def _stand(judge: StandstillJudge, s: float, seconds: float, speed: float = 0.0)
 
 def test_standing_before_a_wall_is_stopped_after_still_s() -> None:
     w = _world()
-    near = 100.0 - 4.0  # the wall's near end: its 8 m side taken either way
+    near = 100.0 - 0.5  # the wall's near face: 1 m deep along the road (8 m across it)
     assert blocked_ahead(w, near - 10.0) and not blocked_ahead(w, near - 5.0 * P.length - 0.1)
     assert not blocked_ahead(w, near + 0.1)  # past the near end: not ahead any more
     cause, t = _stand(StandstillJudge(w), near - 10.0, 20.0)
