@@ -50,20 +50,48 @@ class _Span:
     d_hi: float
 
 
-def _spans(world: World, t: float, s_near: float, reach: float, moving: bool = True) -> list[_Span]:
-    """The obstacles (with `moving`, the other cars too) whose arc length lies within
-    [s_near - reach, s_near + 2 reach] at time t."""
-    road = world.road
-    out = []
-    boxes = world.boxes(t) if moving else [o.box for o in world.static]
-    for box in boxes:
-        corners = box.corners()
-        proj = road.project(corners[:, 0], corners[:, 1], s_hint=s_near, window=4.0 * reach)
-        s_lo, s_hi = float(proj.s.min()), float(proj.s.max())
-        if s_hi < s_near - reach or s_lo > s_near + 2.0 * reach:
-            continue
-        out.append(_Span(s_lo, s_hi, float(proj.lateral.min()), float(proj.lateral.max())))
-    return out
+class _Obstacles:
+    """A world's obstacles in the road's Frenet frame: the static boxes projected once, the other
+    cars from their own arc length and lateral offset at the time asked."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        road = world.road
+        self.static: list[_Span] = []
+        for ob in world.static:
+            corners = ob.box.corners()
+            proj = road.project(corners[:, 0], corners[:, 1], s_hint=ob.s, window=4.0 * world.params.length)
+            self.static.append(
+                _Span(float(proj.s.min()), float(proj.s.max()), float(proj.lateral.min()), float(proj.lateral.max()))
+            )
+
+    def spans(self, t: float, s_near: float, reach: float, moving: bool = True) -> list[_Span]:
+        """The obstacles (with `moving`, the other cars too) within [s_near - reach, s_near + 2 reach] at t."""
+        lo, hi = s_near - reach, s_near + 2.0 * reach
+        out = [sp for sp in self.static if sp.s_hi >= lo and sp.s_lo <= hi]
+        if moving:
+            road = self.world.road
+            for car in self.world.dynamic:
+                if not car.active(road, t):
+                    continue
+                s_c = car.s_at(t)
+                d_c = car.lateral_at(s_c)
+                sp = _Span(s_c - 0.5 * car.length, s_c + 0.5 * car.length, d_c - 0.5 * car.width, d_c + 0.5 * car.width)
+                if sp.s_hi >= lo and sp.s_lo <= hi:
+                    out.append(sp)
+        return out
+
+
+class CandidateScorer:
+    """`score_candidates` for one world, its static obstacles projected once (a dataset scores every
+    frame of an episode on the same world)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self._obstacles = _Obstacles(world)
+
+    def score(self, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float) -> FloatArray:
+        return _score(self.world, self._obstacles, cand, t, allowed_speed, dt, brake)
 
 
 def score_candidates(
@@ -72,6 +100,12 @@ def score_candidates(
     """[K] scores of the candidates built at time t (s) on `world` (module docstring); `dt` the
     candidates' point spacing (s), `allowed_speed` (m/s) their level 1, `brake` (m/s^2) the
     planning deceleration of the stop after the horizon."""
+    return _score(world, _Obstacles(world), cand, t, allowed_speed, dt, brake)
+
+
+def _score(
+    world: World, obstacles: _Obstacles, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float
+) -> FloatArray:
     p = world.params
     k_count, n = cand.s.shape
     half_l, half_w = 0.5 * p.length, 0.5 * p.width
@@ -84,14 +118,14 @@ def score_candidates(
     beyond = np.abs(cand.lateral) + half_w > half_road
     for i in range(n):
         off = np.where(beyond[:, i] & ~np.isfinite(off), i, off)
-        for sp in _spans(world, t + (i + 1) * dt, cand.s0, reach):
+        for sp in obstacles.spans(t + (i + 1) * dt, cand.s0, reach):
             s_i, d_i = cand.s[:, i], cand.lateral[:, i]
             alongside = (s_i + half_l >= sp.s_lo) & (s_i - half_l <= sp.s_hi)
             clearance = np.maximum(sp.d_lo - (d_i + half_w), (d_i - half_w) - sp.d_hi)  # < 0: overlap
             overlap = alongside & (clearance < 0.0)
             hit = np.where(overlap & ~np.isfinite(hit), i, hit)
             gap = np.where(alongside & (clearance >= 0.0), np.minimum(gap, clearance), gap)
-    for sp in _spans(world, t + n * dt, cand.s0, reach, moving=False):  # the stop after the horizon
+    for sp in obstacles.spans(t + n * dt, cand.s0, reach, moving=False):  # the stop after the horizon
         s_end, d_end = cand.s[:, -1], cand.lateral[:, -1]
         ahead = (s_end + tail + half_l >= sp.s_lo) & (s_end - half_l <= sp.s_hi)
         on_line = np.maximum(sp.d_lo - (d_end + half_w), (d_end - half_w) - sp.d_hi) < 0.0
@@ -118,4 +152,4 @@ def soft_targets(scores: FloatArray, temperature: float = TEMPERATURE) -> FloatA
     return out
 
 
-__all__ = ["score_candidates", "soft_targets"]
+__all__ = ["CandidateScorer", "score_candidates", "soft_targets"]

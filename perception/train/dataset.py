@@ -13,6 +13,10 @@ per episode holds, per camera frame:
   same `perception.memory.reference_window` call as the live path,
 - `c`, `w`, `steer`, `speed` float32 [N]: the paper's labels (1/m, fraction of max speed), the
   expert's front-wheel angle (rad) and speed command (fraction of max speed): PilotNet's labels,
+- `scores` float32 [N, K]: the teacher's score of each route-relative candidate trajectory from
+  that frame's pose and speed (`perception.candidates`, default `CandidateSettings`, level 1 the
+  route's speed limit or the car's top speed; `perception.train.candidate_scores`, from the
+  simulator's truth): what the network's candidate head learns to rank,
 - `t` float32 [N] s, plus scalars `route`, `seed`, `vehicle`, `outcome`.
 
 `meta.json` beside the shards records the generation settings. `LvdDataset` loads every shard into
@@ -35,10 +39,12 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from perception.candidates import CandidateSettings, build_candidates
 from perception.frames import INPUT_HEIGHT, INPUT_WIDTH, check_image, crop_sky
 from perception.lvd_net import LvdNetConfig
 from perception.memory import history_indices, reference_extent, reference_window, states_in_frame
 from perception.pilotnet import PILOTNET_HEIGHT, PILOTNET_WIDTH, pilotnet_preprocess
+from perception.train.candidate_scores import CandidateScorer
 from vehicle.params import VehicleParams
 from vehicle.sim.expert import Episode as DrivenEpisode
 from vehicle.sim.expert import run_episode
@@ -171,12 +177,19 @@ def render_episode(
     frames = np.empty((n_frames, INPUT_HEIGHT, INPUT_WIDTH, 3), np.uint8)
     pilot = np.empty((n_frames, 3, PILOTNET_HEIGHT, PILOTNET_WIDTH), np.uint8)
     reference = np.empty((n_frames, config.ref_points, 2), np.float32)
+    cand_cfg = CandidateSettings()
+    scores = np.empty((n_frames, cand_cfg.count), np.float32)
+    scorer = CandidateScorer(world)
+    allowed = min(params.max_speed, rd.speed_limit)  # m/s, the candidates' level 1: what the route says
+    brake = cand_cfg.brake_fraction * params.max_decel
     for k, i in enumerate(rows):
         pose = (float(ep.x[i]), float(ep.y[i]), float(ep.heading[i]))
         rgb = camera.render_world(world, pose, float(ep.t[i]), k)
         frames[k] = resize_frame(rgb)
         pilot[k] = pilotnet_preprocess(rgb)  # integral values 0..255: exact in uint8
         reference[k] = reference_window(route_xy, pose, back, ahead, config.ref_points)
+        cand = build_candidates(route_xy, pose, float(ep.speed[i]), allowed, params, cand_cfg)
+        scores[k] = scorer.score(cand, float(ep.t[i]), allowed, cand_cfg.dt, brake)
     states = np.stack((ep.x[rows], ep.y[rows], ep.heading[rows], ep.speed[rows], ep.steer[rows]), axis=-1)
     return {
         "frames": frames,
@@ -188,6 +201,7 @@ def render_episode(
         "w_now": w_now[rows].astype(np.float32),
         "steer": steer_label[rows].astype(np.float32),
         "speed": (ep.speed_cmd[rows] / params.max_speed).astype(np.float32),
+        "scores": scores,
         "t": ep.t[rows].astype(np.float32),
         "route": np.array(route),
         "seed": np.array(seed),
@@ -265,6 +279,7 @@ def generate_dataset(
         "routes": names,
         "shards": shards,
         "settings": asdict(cfg),
+        "candidates": asdict(CandidateSettings()),  # the `scores` columns: offset-major
         "config": net_cfg.to_dict(),
         "input": [INPUT_HEIGHT, INPUT_WIDTH],
         "wall_s": previous + time.perf_counter() - wall0,
@@ -289,6 +304,7 @@ class Episode:
     w: F32
     steer: F32
     speed: F32 | None = None  # the expert's speed command / top speed; None in shards made before it
+    scores: F32 | None = None  # [N, K] the teacher's candidate scores; None in shards made before them
 
     def __len__(self) -> int:
         return len(self.c)
@@ -331,6 +347,7 @@ class LvdDataset:
                     z["w"],
                     z["steer"],
                     z["speed"] if "speed" in z.files else None,
+                    z["scores"] if "scores" in z.files else None,
                 )
             if ep.reference.shape[1] != config.ref_points:
                 raise ValueError(

@@ -13,6 +13,7 @@ replay.eval.cli ...` runs it stand-alone.
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 import time
@@ -62,7 +63,8 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     )
     ev.add_argument("--out", type=Path, default=Path("eval"), help="report folder")
     ev.add_argument("--fast", action="store_true", help="simulated time, no transport (default: real time)")
-    ev.add_argument("--workers", type=int, default=1, help="worker processes")
+    ev.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default: with --fast one per CPU core; else 1: real time)")  # fmt: skip
     ev.add_argument("--cluster", default=None, metavar="ADDRESS",
                     help="run the trials on this Dask scheduler (tcp://HOST:PORT; the `cluster` extra)")  # fmt: skip
     ev.add_argument("--max-time", type=float, default=None, help="s of simulated time per trial (default: route's)")
@@ -115,6 +117,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
         args.policies = list(default_methods(args.fast))
     try:
         routes = resolve_routes(args.routes)
+        if args.workers is None:
+            args.workers = len(os.sched_getaffinity(0)) if args.fast else 1
         if args.workers < 1:
             raise EvaluationError("--workers must be at least 1")
         jobs = plan_jobs(

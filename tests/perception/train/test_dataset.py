@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from perception.candidates import CandidateSettings
 from perception.frames import preprocess
 from perception.lvd_net import LvdNetConfig
 from perception.memory import AugmentedMemory
@@ -52,6 +53,13 @@ def test_shards_hold_frames_labels_and_inputs(tiny: Path) -> None:
     straight = data.episodes[1].reference[0]
     assert straight[-1, 0] == pytest.approx(90.0, abs=1.0) and abs(straight[-1, 1]) < 0.5
     assert ep.reference[0, -1, 1] > 3.0
+    # the teacher's scores of the route-relative candidates, one row per frame
+    k = CandidateSettings().count
+    assert ep.scores is not None and ep.scores.shape == (n, k) and np.all(np.isfinite(ep.scores))
+    assert data.meta["candidates"]["offsets"] == list(CandidateSettings().offsets)
+    first, cfg_c = data.episodes[1].scores, CandidateSettings()
+    centre_full = cfg_c.offsets.index(0.0) * len(cfg_c.levels)  # offset-major, level 1 first
+    assert first is not None and int(np.argmax(first[0])) == centre_full  # the empty straight's start
 
 
 def test_stored_frames_are_what_the_live_preprocess_gives() -> None:
