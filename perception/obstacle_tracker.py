@@ -9,10 +9,10 @@ reaches the planner. It is dropped after `max_misses` frames in a row unseen whi
 see it (a static track seen `established_hits` times is exempt: the detector misses a box for
 seconds at a time, 2 s on a wall 40 m ahead on arc-right-r300/1777002), or `out_of_view_s` after it
 was last seen (an obstacle the vehicle passes leaves the view beside it: it is kept while the
-vehicle goes by). An established static track still ahead that the camera cannot see (outside the
-view) or the detector cannot (within `keep_near` of the camera: a box that fills the bottom of the
-frame is not detected) is kept however long unseen, until the vehicle passes it: a car standing
-before a wall it has seen must not forget the wall and drive on (sinusoid/2000005, 2000007).
+vehicle goes by). An established static track last seen within `keep_near` of the camera and still
+that near, straight ahead (within `keep_lateral` to either side), is kept however long unseen: the
+detector loses a box that fills the bottom of the frame, and a car standing before a wall it has
+seen must not forget the wall and drive on (sinusoid/2000005, 2000007).
 
 Its velocity is reported only once it is clearly moving (`moving_speed`), has a history
 (`velocity_hits`) and has gone `moving_distance` from where it was first seen, and is learnt within
@@ -73,8 +73,9 @@ class TrackerSettings(BaseModel):
     max_union_radius: float = Field(default=2.0, gt=0, description="a static track's union at most, m")
     clip_margin: float = Field(default=0.08, ge=0, lt=0.5, description="border of a cut-off box, image fraction")
     keep_near: float = Field(
-        default=12.0, ge=0, description="an established static track this near (m, from the camera) is kept unseen"
+        default=12.0, ge=0, description="an established static track seen and still this near (m) is kept unseen"
     )
+    keep_lateral: float = Field(default=2.5, ge=0, description="... if at most this far to either side, m")
 
 
 @dataclass
@@ -86,6 +87,7 @@ class Track:
     vy: float = 0.0
     stamp: float = 0.0  # s, time of the state
     last_seen: float = 0.0  # s
+    last_range: float = math.inf  # m from the camera when last seen
     hits: int = 1
     age: int = 1  # frames since it was started
     misses: int = 0  # frames in a row unseen while in view
@@ -167,7 +169,8 @@ class ObstacleTracker:
         xy = np.array([[t.x, t.y] for t in self.tracks]).reshape(-1, 2)
         visible = self.in_view(xy, pose)
         veh = self.camera.world_to_vehicle(xy, pose)
-        ahead = veh[:, 0] > 0.0  # not passed yet
+        # straight ahead and near: where a box the car stands before fills the frame's bottom
+        in_front = (veh[:, 0] > 0.0) & (np.abs(veh[:, 1]) < s.keep_lateral)
         near = np.hypot(veh[:, 0] - self.camera.mount.forward, veh[:, 1]) < s.keep_near
         kept: list[Track] = []
         for i, tr in enumerate(self.tracks):
@@ -179,9 +182,9 @@ class ObstacleTracker:
             established = tr.hits >= s.established_hits and not self._moving(tr)
             if tr.misses > (s.max_misses if tr.confirmed else 1) and not established:
                 continue
-            # unseen for out_of_view_s: dropped, unless it is a static box still ahead that the camera
-            # cannot see (beyond the view's edge) or the detector cannot (so near it fills the frame)
-            hidden = ahead[i] and (near[i] or not visible[i])
+            # unseen for out_of_view_s: dropped, unless it is a static box the detector saw up close and
+            # lost as it came to fill the frame's bottom, still near and straight ahead
+            hidden = bool(in_front[i] and near[i]) and tr.last_range < s.keep_near
             if stamp - tr.last_seen > s.out_of_view_s and not (established and hidden):
                 continue
             kept.append(tr)
@@ -231,6 +234,8 @@ class ObstacleTracker:
         tr.age += 1
         tr.misses = 0
         tr.last_seen = stamp
+        if eye is not None:
+            tr.last_range = math.hypot(float(z[0]) - eye[0], float(z[1]) - eye[1])
         if tr.hits >= s.confirm_hits:
             tr.confirmed = True
 

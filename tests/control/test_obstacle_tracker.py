@@ -134,3 +134,18 @@ def test_an_established_box_the_car_stands_close_before_is_kept_unseen() -> None
         for k in range(12, 200):  # 9.4 s unseen, standing still
             out = tr.update(0.05 * k, (0.0, 0.0, 0.0), np.zeros((0, 3)))
         assert (out.shape[0] == 1) is kept, ahead
+    # seen only from afar, then unseen as the car closes in: a detector miss, not a box filling the
+    # frame: dropped as before (else a misplaced track would stop the car for good)
+    tr = _tracker()
+    for k in range(12):
+        tr.update(0.05 * k, (0.0, 0.0, 0.0), np.array([[30.0, 0.0, 2.0]]))
+    for k in range(12, 200):
+        out = tr.update(0.05 * k, (22.0, 0.0, 0.0), np.zeros((0, 3)))  # 8 m before it now
+    assert out.shape[0] == 0
+    # and one beside the car's line (a box passed on a curve) is not held either
+    tr = _tracker()
+    for k in range(12):
+        tr.update(0.05 * k, (0.0, 0.0, 0.0), np.array([[8.0, 4.0, 1.0]]))
+    for k in range(12, 200):
+        out = tr.update(0.05 * k, (0.0, 0.0, 0.0), np.zeros((0, 3)))
+    assert out.shape[0] == 0
