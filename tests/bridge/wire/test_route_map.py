@@ -59,12 +59,13 @@ def test_an_old_payload_without_the_fields_decodes_with_none() -> None:
 
 
 def test_the_golden_logs_routes_decode_and_re_encode_byte_for_byte() -> None:
-    # the log's JSON payloads, as the daemon wrote them before the map data existed
+    # the log's JSON payloads as the daemon wrote them (the golden log carries the map data since
+    # its regeneration; a payload without it: test_an_old_payload_without_the_fields_decodes_with_none)
     raws = [bytes(raw.message.data) for _, raw in read_log(GOLDEN, ["/lvd/route"]).raw_messages()]
     assert raws
     for raw in raws:
         route = Route.model_validate_json(raw)
-        assert all(w.width is None and w.speed_limit is None for w in route.waypoints)
+        assert all(w.width is not None and w.speed_limit is not None for w in route.waypoints)
         assert route.model_dump_json().encode() == raw
 
 
