@@ -26,7 +26,15 @@ from bridge.can.can_bridge import CanBridge
 from bridge.can.safety import ActuatorRequest
 from bridge.sim.can_bench import run_bench
 from bridge.sim.ecu_service import EcuService
-from vehicle.can_db import STEERING_COMMAND, EcuState, FaultCode, FrameEncoder, frame_spec
+from vehicle.can_db import (
+    POWERTRAIN_STATUS,
+    STEERING_COMMAND,
+    STEERING_STATUS,
+    EcuState,
+    FaultCode,
+    FrameEncoder,
+    frame_spec,
+)
 from vehicle.e2e import COUNTER_MODULO, E2EStatus
 from vehicle.params import PASSENGER_CAR
 
@@ -43,6 +51,13 @@ async def _wait_for(predicate: Callable[[], bool], timeout: float, what: str) ->
     while not predicate():
         assert loop.time() < end, f"timed out waiting for {what}"
         await asyncio.sleep(0.02)
+
+
+def _reporting(bridge: CanBridge) -> bool:
+    """The bridge hears both ECUs' status now (engage refuses otherwise): in the emulated guest the
+    second ECU's first frames can come a while after the first's."""
+    now = asyncio.get_running_loop().time()
+    return bridge.status.alive(STEERING_STATUS, now) and bridge.status.alive(POWERTRAIN_STATUS, now)
 
 
 def _armed(service: EcuService) -> bool:
@@ -116,11 +131,18 @@ async def test_bench_against_ecu_sim_in_another_process() -> None:
 async def test_ecus_reach_their_safe_state_when_the_controller_process_is_killed(ecus: EcuService) -> None:
     proc = _lvd("bench", "--interface", "socketcan", "--channel", CHANNEL, "--external-ecus", "--duration", "120")
     try:
-        await _wait_for(
-            lambda: ecus.steering.state is EcuState.ACTIVE and ecus.powertrain.state is EcuState.ACTIVE,
-            STARTUP_TIMEOUT,
-            "the bench process to engage the ECUs",
-        )
+        try:
+            await _wait_for(
+                lambda: ecus.steering.state is EcuState.ACTIVE and ecus.powertrain.state is EcuState.ACTIVE,
+                STARTUP_TIMEOUT,
+                "the bench process to engage the ECUs",
+            )
+        except AssertionError as exc:  # say what the ECUs and the bench saw (an emulated-guest flake?)
+            states = {
+                name: (e.state.name, e.fault.name, e.transitions[-5:])
+                for name, e in (("steering", ecus.steering), ("powertrain", ecus.powertrain))
+            }
+            raise AssertionError(f"{exc}; ECUs {states}; bench output:\n{_stop(proc)[1][-3000:]}") from None
         await asyncio.sleep(1.0)  # kept: a second of engaged driving before the kill
         proc.kill()  # SIGKILL: no shutdown path, the frames just stop
         proc.wait(timeout=10)
@@ -193,7 +215,7 @@ async def test_interface_down_then_up_is_survived_and_reconnected(ecus: EcuServi
     await bridge.start()
     try:
         await _wait_for(lambda: bridge.status.steering is not None, 10.0, "ECU status")
-        await _wait_for(lambda: _armed(ecus), 5.0, "the ECUs armed by Enable=0 frames")
+        await _wait_for(lambda: _armed(ecus) and _reporting(bridge), 5.0, "the ECUs armed by Enable=0 frames")
         assert bridge.engage()
         bridge.request(ActuatorRequest(steer_angle=0.02, speed=2.0))
         await _wait_for(lambda: ecus.steering.state is EcuState.ACTIVE, 5.0, "steering engaged")
@@ -213,7 +235,7 @@ async def test_interface_down_then_up_is_survived_and_reconnected(ecus: EcuServi
         # the ECUs timed out meanwhile; an explicit disengage + engage brings them back
         assert ecus.steering.state is EcuState.SAFE_STATE
         bridge.disengage("operator")
-        await _wait_for(lambda: _armed(ecus), 5.0, "the ECUs re-armed by Enable=0 frames")
+        await _wait_for(lambda: _armed(ecus) and _reporting(bridge), 5.0, "the ECUs re-armed by Enable=0 frames")
         assert bridge.engage()
         await _wait_for(lambda: ecus.steering.state is EcuState.ACTIVE, 5.0, "steering re-engaged")
     finally:
