@@ -58,6 +58,7 @@ from control.dwa_geometry import (
     reroute,
     smooth_offsets,
 )
+from control.dwa_kernels import load_kernels, nearest_distance_kernel
 from control.reference import Path
 from vehicle.model import max_slip
 from vehicle.params import VehicleParams
@@ -139,6 +140,7 @@ class Dwa:
         self._slip_rate = params.max_steer_rate * params.cg_to_rear / params.wheelbase
         self.footprint = (params.length, params.width)  # m, the rectangle centred on the pose
         self.last_scores: dict[str, FloatArray] = {}
+        load_kernels()  # compiled now, not in the first control step
 
     def _rollout(self, z0: FloatArray, v: FloatArray, om: FloatArray, steps: int, dt: float) -> FloatArray:
         """States [S, steps + 1, 3] under constant (v, om) per sample (vectorized over samples)."""
@@ -255,9 +257,11 @@ class Dwa:
         near = self._near(obs, z0, v_hi * t_k[-1] + p.length)
         clear_t = footprint_clearance(traj, near, t_k, p.length, p.width)  # [S, T+1]
         now = float(clear_t[0, 0])
-        # already within the safety margin (a tracking controller may cut a corner): the samples that
-        # get no closer are still valid, so the planner can leave instead of braking where it is
-        hit = clear_t < min(margin, max(now, 0.0))
+        # already within the safety margin (a tracking controller may cut a corner) or even overlapping
+        # a track (one the car stands in is misplaced or a false one: a real box there would have
+        # been a collision): the samples that get no closer are still valid, so the planner can
+        # leave instead of braking where it is (and stalling beside a box)
+        hit = clear_t < min(margin, now)
         first = np.where(hit.any(axis=1), hit.argmax(axis=1), long_steps + 1)
         travel = vv * t_k[np.minimum(first, long_steps)]  # m, to the first contact
         need = vv * lag + vv * vv / (2.0 * a_plan) + s.stop_margin * p.length * (vv > 1e-6)
@@ -267,6 +271,7 @@ class Dwa:
             clearance > s.inflation_radius, 0.0, 252.0 * np.exp(-s.cost_scaling_factor * np.maximum(clearance, 0.0))
         )
         edge_cost = np.zeros(vv.size)
+        contact = first.copy()  # rollout step of each sample's first obstacle contact or edge crossing
         if half is not None:
             guess = (s_now - s_win[0] + vv[:, None] * t_k[None, : steps + 1]) / res
             ref_idx = np.clip(np.rint(guess).astype(np.intp), 0, s_win.size - 1)
@@ -274,11 +279,13 @@ class Dwa:
             e = edge_clearance(traj[:, : steps + 1], ref_idx, samples, half, p.length, p.width, search)
             e_min = e.min(axis=1)
             collide |= e_min < min(edge, float(e[0, 0]))
+            off = e < min(edge, float(e[0, 0]))
+            contact = np.minimum(contact, np.where(off.any(axis=1), off.argmax(axis=1), long_steps + 1))
             edge_cost = s.edge_scale * np.exp(-s.edge_scaling_factor * np.maximum(e_min - edge, 0.0))
 
         end = traj[:, steps, :2]
         fp = pts[free]
-        d_path = np.sqrt(((end[:, None, :] - fp[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+        d_path = nearest_distance_kernel(np.ascontiguousarray(end), np.ascontiguousarray(fp))  # m, to the free path
         # the local goal: the first free path point at least `lookahead` ahead (else the last free one)
         s_free = s_win[free]
         nxt = np.nonzero(s_free >= min(s_now + lookahead, path.length) - 1e-9)[0]
@@ -296,9 +303,16 @@ class Dwa:
         self.last_scores = {"v": vv, "omega": oo, "d_path": d_path, "d_goal": d_goal, "occ": occ, "cost": cost}
 
         if n_valid == 0 or at_goal:
-            # brake on the current heading (keep the current slip, within the window)
+            # brake: at the goal on the current heading (the current slip, within the window); when
+            # every sample collides, with the slip whose braking rollout meets an obstacle or the
+            # road's edge last (then the one that keeps most clearance): the current slip in a bend
+            # would carry the car off the road while it brakes
             v_b = v_lo
             o_b = float(np.clip(om0, o_lo, o_hi))
+            if n_valid == 0:
+                slow = np.nonzero(vv <= v_lo + 1e-9)[0]
+                room = np.minimum(clear_t[slow].min(axis=1), e_min[slow] if half is not None else np.inf)
+                o_b = float(oo[slow[np.lexsort((room, contact[slow]))[-1]]])
             best_v, best_o, best_cost = v_b, o_b, float("inf") if n_valid == 0 else 0.0
             chosen = self._rollout(z0, np.array([v_b]), np.array([o_b]), steps, dt)[0]
             desired = self._desired(z0, v_b, o_b, 0.0)

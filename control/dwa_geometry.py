@@ -1,11 +1,14 @@
 """Geometry of the DWA planner (`control.dwa`): the footprint's clearance to obstacle circles, the
 road frame of rollout points, the path re-routed round obstacle clusters (within the road), the
-detour distance round circles, and the circles that cover a box. Pure numpy."""
+detour distance round circles, and the circles that cover a box. Numpy; the two clearance checks
+of every rollout are compiled (`control.dwa_kernels`)."""
 
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from control.dwa_kernels import edge_clearance_kernel, footprint_clearance_kernel
 
 FloatArray = NDArray[np.float64]
 
@@ -132,19 +135,14 @@ def smooth_offsets(s: FloatArray, offset: FloatArray, slope: float) -> FloatArra
 def footprint_clearance(traj: FloatArray, obs: FloatArray, t: FloatArray, length: float, width: float) -> FloatArray:
     """[S, T] distance (m, negative: overlap) of a length x width rectangle centred on each state of
     traj[S, T, 3] to the nearest circle obs[K, 5] (x, y, radius, vx, vy), each circle moved at its
-    constant velocity to the state's time t[T] (s from now)."""
-    if obs.shape[0] == 0:
-        return np.full(traj.shape[:2], np.inf)
-    ox = obs[:, 0] + obs[:, 3] * t[:, None]  # [T, K]
-    oy = obs[:, 1] + obs[:, 4] * t[:, None]
-    dx = ox[None] - traj[:, :, None, 0]  # [S, T, K]
-    dy = oy[None] - traj[:, :, None, 1]
-    c, sn = np.cos(traj[:, :, None, 2]), np.sin(traj[:, :, None, 2])
-    qx = np.abs(c * dx + sn * dy) - 0.5 * length
-    qy = np.abs(c * dy - sn * dx) - 0.5 * width
-    d = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0) - obs[:, 2]
-    out: FloatArray = d.min(axis=2)
-    return out
+    constant velocity to the state's time t[T] (s from now). Compiled: `control.dwa_kernels`."""
+    return footprint_clearance_kernel(
+        np.ascontiguousarray(traj, dtype=float),
+        np.ascontiguousarray(obs, dtype=float).reshape(-1, 5),
+        np.ascontiguousarray(t, dtype=float),
+        float(length),
+        float(width),
+    )
 
 
 def edge_clearance(
@@ -158,17 +156,17 @@ def edge_clearance(
 ) -> FloatArray:
     """[S, T] distance (m, negative: beyond) of the rectangle on each state of traj[S, T, 3] to the
     nearer road edge. ref[M, 3]: the centreline sampled evenly (x, y, heading), half_width[M] there;
-    guess[S, T]: the index of ref near each state (the distance driven), searched +-`search`."""
-    offs = np.arange(-search, search + 1)
-    idx = np.clip(guess[..., None] + offs, 0, ref.shape[0] - 1)  # [S, T, W]
-    d2 = (ref[idx, 0] - traj[..., None, 0]) ** 2 + (ref[idx, 1] - traj[..., None, 1]) ** 2
-    near = np.take_along_axis(idx, d2.argmin(axis=-1)[..., None], axis=-1)[..., 0]  # [S, T]
-    h = ref[near, 2]
-    lateral = -np.sin(h) * (traj[..., 0] - ref[near, 0]) + np.cos(h) * (traj[..., 1] - ref[near, 1])
-    dh = traj[..., 2] - h
-    extent = 0.5 * length * np.abs(np.sin(dh)) + 0.5 * width * np.abs(np.cos(dh))
-    out: FloatArray = half_width[near] - np.abs(lateral) - extent
-    return out
+    guess[S, T]: the index of ref near each state (the distance driven), searched +-`search`.
+    Compiled: `control.dwa_kernels`."""
+    return edge_clearance_kernel(
+        np.ascontiguousarray(traj, dtype=float),
+        np.ascontiguousarray(guess, dtype=np.intp),
+        np.ascontiguousarray(ref, dtype=float),
+        np.ascontiguousarray(half_width, dtype=float),
+        float(length),
+        float(width),
+        int(search),
+    )
 
 
 def box_obstacle(centre: ArrayLike, length: float, width: float, heading: float = 0.0) -> FloatArray:

@@ -269,7 +269,9 @@ class ObstacleDetector:
         found: list[Detection] = []
         for i in range(1, n):
             u0, v0, bw, bh, area = (int(v) for v in stats[i])
-            if area < s.min_area or bw < 2 or bh < 2 or bw > s.max_aspect * bh:
+            # no aspect test here: a far box touching the horizon's seam in the mask makes one wide,
+            # flat blob with it; the split below takes the box apart, and each part is tested
+            if area < s.min_area or bw < 2 or bh < 2:
                 continue
             if (u0 == 0 or u0 + bw == self.w) and bw < 2 * s.close_size:
                 continue  # a sliver at the image's side: the road edge leaving the frame

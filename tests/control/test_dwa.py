@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from control.dwa import Dwa, DwaSettings, RoadLimits, box_obstacle
+from control.dwa_geometry import footprint_clearance
 from control.mpc.solver import Mpc
 from control.reference import straight
 from vehicle.model import step
-from vehicle.params import MODEL_CAR
+from vehicle.params import MODEL_CAR, PASSENGER_CAR
 
 
 def _drive(
@@ -182,3 +183,33 @@ def test_mpc_tracks_the_dwa_plan_to_the_goal() -> None:
         if plan.at_goal and r.speed < 1e-3:
             break
     assert abs(z[0] - 8.0) < 0.25 and abs(z[1]) < 0.05
+
+
+def test_a_track_the_car_stands_in_does_not_stall_it() -> None:
+    # a false (or misplaced) track overlapping the car's left side, as the DWA-NMPC tracker can
+    # hold one beside a box it passes: the car would have hit a real one. Samples that get no
+    # deeper into it stay valid, so the car drives on instead of braking for good beside it.
+    params = PASSENGER_CAR
+    dwa = Dwa(params)
+    ghost = [(0.5, 1.0, 0.3)]  # m: 0.7-1.3 m left of the centreline; the car's side is at 0.915
+    r = dwa.plan([0.0, 0.0, 0.0], [5.0, 0.0], straight(60.0), ghost)
+    assert not r.blocked and r.speed > 4.0
+    circles = np.array([[0.5, 1.0, 0.3, 0.0, 0.0]])
+    t = np.arange(r.rollout.shape[0]) * dwa.settings.sim_time / (r.rollout.shape[0] - 1)
+    clear = footprint_clearance(r.rollout[None], circles, t, params.length, params.width)[0]
+    assert np.all(clear >= clear[0] - 1e-9)  # never deeper into it than where it stands
+
+
+def test_braking_when_every_sample_collides_steers_away_from_the_edge() -> None:
+    # a wall across the road ahead, the car running towards the right edge with its wheels
+    # turned right: keeping that slip while braking would carry it off the road
+    params = PASSENGER_CAR
+    dwa = Dwa(params)
+    wall = [(14.0, y, 0.5) for y in np.linspace(-3.0, 3.0, 13)]
+    road = RoadLimits(lambda s: np.full_like(s, 7.0), 20.0)
+    z0, om0 = [0.0, -1.6, -0.12], -0.08
+    r = dwa.plan(z0, [12.0, om0], straight(60.0), wall, road=road)
+    assert r.blocked
+    # turned away from the right edge, as far as the slip's rate limit lets it this step
+    assert r.slip > om0
+    assert r.slip == pytest.approx(float(dwa.last_scores["omega"].max()))

@@ -107,3 +107,22 @@ def test_truth_matching_and_a_tiny_evaluation() -> None:
     rep = reports["adaptive"]
     assert rep.frames == 3 and len(rep.detect_ms) == 3
     assert rep.found <= rep.truths
+
+
+def test_a_car_ahead_touching_the_horizon_seam_is_found() -> None:
+    # narrowing/2000001: the lead car 22 m ahead reaches above the horizon, where this world's
+    # sky and grass models leave a seam of mask pixels across the frame; the blob of seam and car
+    # together is wide and flat, and used to be dropped whole (the car unseen until 13 m)
+    from vehicle.sim.routes import params_for
+    from vehicle.sim.world import make_world
+
+    params = params_for("narrowing")
+    world = make_world(road("narrowing"), params, 2_000_001)
+    t = 21.0  # s: the lead car at s = 251.5 m
+    pose = tuple(float(v) for v in world.road.pose_at(229.5))
+    camera = make_camera(params, 2_000_001)
+    found = ObstacleDetector(camera).detect(camera.render_world(world, (pose[0], pose[1], pose[2]), t, frame=3))
+    lead = [d for d in found if abs(d.y) < 1.0]
+    assert len(lead) == 1
+    assert lead[0].x == pytest.approx(251.5 - 2.385 - 229.5, abs=2.0)  # its rear face, ~19.6 m ahead
+    assert 1.83 * 0.7 <= lead[0].width <= 1.83 * 1.5
