@@ -30,6 +30,7 @@ class FaultCode(enum.IntEnum):
     WRONG_COUNTER = 2  # repeated, out of sequence
     TIMEOUT = 3
 
+
 DBC_PATH = Path(__file__).with_name("lvd.dbc")
 
 STEERING_COMMAND = "SteeringCommand"
