@@ -78,6 +78,17 @@ class Candidates:
         return int(np.argmin(np.abs(self.offset - offset) + 10.0 * np.abs(self.level - level)))
 
 
+def candidate_descriptors(settings: CandidateSettings | None = None) -> FloatArray:
+    """[K, 2] what the Q-function is told of each candidate, in `build_candidates`' order: the target
+    offset over the largest one and the speed level mapped to [-1, 1] (-1: the stop)."""
+    cfg = settings or CandidateSettings()
+    offsets = np.repeat(np.asarray(cfg.offsets, dtype=float), len(cfg.levels))
+    levels = np.tile(np.asarray(cfg.levels, dtype=float), len(cfg.offsets))
+    reach = max(float(np.max(np.abs(offsets))), 1e-9)
+    out: FloatArray = np.stack((offsets / reach, 2.0 * levels - 1.0), axis=-1)
+    return out
+
+
 def lateral_ramp(u: ArrayLike) -> FloatArray:
     """The raised-cosine blend 0 -> 1 over u in [0, 1] (0 before, 1 after): zero slope at both ends."""
     out: FloatArray = 0.5 - 0.5 * np.cos(np.pi * np.clip(np.asarray(u, dtype=float), 0.0, 1.0))
@@ -129,4 +140,11 @@ def build_candidates(
     return Candidates(offsets, levels, s, lateral, speeds, path, s0, d0)
 
 
-__all__ = ["CandidateSettings", "Candidates", "build_candidates", "lateral_ramp", "speed_profile"]
+__all__ = [
+    "CandidateSettings",
+    "Candidates",
+    "build_candidates",
+    "candidate_descriptors",
+    "lateral_ramp",
+    "speed_profile",
+]

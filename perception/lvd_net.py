@@ -328,6 +328,19 @@ class LvdNet(nn.Module):
         out: Tensor = self.q_out(h).squeeze(-1)
         return out
 
+    def route_values(self, latent: Tensor, descriptors: Tensor) -> Tensor:
+        """Q(s, z_d) of the route-relative candidates (`perception.candidates`): latent [B, T, reduced]
+        (the last step is used) or [B, reduced], descriptors [K, 2] or [B, K, 2] from
+        `candidate_descriptors` (already in [-1, 1]) -> [B, K] scores (the same Q layers as
+        `q_values`, which is told (c, w) instead)."""
+        z = latent[:, -1] if latent.dim() == 3 else latent
+        d = descriptors.unsqueeze(0).expand(z.shape[0], -1, -1) if descriptors.dim() == 2 else descriptors
+        if d.dim() != 3 or d.shape[-1] != 2 or d.shape[0] != z.shape[0]:
+            raise ValueError(f"route_values expects descriptors [K, 2] or [B, K, 2], got {tuple(descriptors.shape)}")
+        h = self.q_latent(z).unsqueeze(1) + self.q_candidate(d.to(z.dtype))
+        out: Tensor = self.q_out(h).squeeze(-1)
+        return out
+
     def _check(self, features: Tensor, states: Tensor, reference: Tensor, width: int) -> None:
         cfg = self.config
         if features.dim() != 3 or features.shape[-1] != width:

@@ -25,7 +25,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
+from torch import Tensor
 
 from perception.candidates import Candidates
 from vehicle.sim.world import World
@@ -152,4 +154,15 @@ def soft_targets(scores: FloatArray, temperature: float = TEMPERATURE) -> FloatA
     return out
 
 
-__all__ = ["CandidateScorer", "score_candidates", "soft_targets"]
+def soft_target_loss(logits: Tensor, targets: Tensor) -> Tensor:
+    """Cross-entropy of the network's candidate scores logits [B, K] against the teacher's
+    distributions targets [B, K] (rows of `soft_targets`): a ranking of the candidates, not an
+    average of left and right. Minimal (the targets' entropy) where softmax(logits) = targets."""
+    if logits.shape != targets.shape or logits.dim() != 2:
+        raise ValueError(
+            f"soft_target_loss needs logits and targets [B, K] alike, got {tuple(logits.shape)}, {tuple(targets.shape)}"
+        )
+    return -(targets * torch.log_softmax(logits, dim=-1)).sum(dim=-1).mean()
+
+
+__all__ = ["CandidateScorer", "score_candidates", "soft_target_loss", "soft_targets"]

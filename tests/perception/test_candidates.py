@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from perception.candidates import CandidateSettings, build_candidates, lateral_ramp
+from perception.candidates import CandidateSettings, build_candidates, candidate_descriptors, lateral_ramp
 from perception.route_line import frenet, frenet_to_world, polyline
 from vehicle.params import PASSENGER_CAR
 
@@ -96,3 +96,13 @@ def test_bad_input_is_refused() -> None:
         build_candidates(STRAIGHT, (0.0, 0.0, 0.0), 10.0, math.inf, P)
     with pytest.raises(ValueError):
         CandidateSettings(levels=(1.2,))
+
+
+def test_descriptors_follow_the_candidates_order() -> None:
+    cfg = CandidateSettings()
+    d = candidate_descriptors(cfg)
+    cands = build_candidates(STRAIGHT, (10.0, 0.0, 0.0), 10.0, 20.0, P, cfg)
+    assert d.shape == (len(cands), 2)
+    assert np.all(np.abs(d) <= 1.0)
+    np.testing.assert_allclose(d[:, 0] * max(abs(o) for o in cfg.offsets), cands.offset)
+    np.testing.assert_allclose(0.5 * (d[:, 1] + 1.0), cands.level)

@@ -4,9 +4,12 @@ wall, nothing off the road, and behind a slower car."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
+import torch
 
-from perception.candidates import Candidates, CandidateSettings, build_candidates
-from perception.train.candidate_scores import score_candidates, soft_targets
+from perception.candidates import Candidates, CandidateSettings, build_candidates, candidate_descriptors
+from perception.lvd_net import LvdNet, LvdNetConfig
+from perception.train.candidate_scores import score_candidates, soft_target_loss, soft_targets
 from vehicle.params import PASSENGER_CAR
 from vehicle.sim.routes import road
 from vehicle.sim.world import EVAL_SEED_START, Box, DynamicObstacle, StaticObstacle, World
@@ -75,3 +78,37 @@ def test_a_slower_car_ahead_in_the_lane_is_not_driven_into() -> None:
     best = int(np.argmax(scores))
     centre_fast = cand.index(0.0, 1.0)
     assert scores[centre_fast] < scores[best] - 1.0  # 15 m/s closes 25 m on a 5 m/s car within 3 s
+
+
+def test_the_q_layers_learn_the_teachers_ranking_from_soft_targets() -> None:
+    # a small network's route-relative Q over fixed latents, fitted to the teacher's distributions:
+    # its best candidate becomes the teacher's best, for states that want different sides
+    torch.manual_seed(0)
+    net = LvdNet(LvdNetConfig(latent=64, reduced=32, head_hidden=16, q_hidden=32, tau_i=3, ref_points=4))
+    desc = torch.as_tensor(candidate_descriptors(), dtype=torch.float32)
+    k = desc.shape[0]
+    rng = np.random.default_rng(0)
+    latents = torch.relu(torch.as_tensor(rng.normal(size=(8, 32)), dtype=torch.float32))
+    best = rng.integers(0, k, size=8)  # each state's right answer
+    scores = np.full((8, k), -5.0)
+    scores[np.arange(8), best] = 0.0
+    targets = torch.as_tensor(np.stack([soft_targets(row) for row in scores]), dtype=torch.float32)
+    opt = torch.optim.Adam([p for n, p in net.named_parameters() if n.startswith("q_")], lr=1e-2)
+    first = float(soft_target_loss(net.route_values(latents, desc), targets).detach())
+    for _ in range(300):
+        opt.zero_grad()
+        loss = soft_target_loss(net.route_values(latents, desc), targets)
+        loss.backward()
+        opt.step()
+    assert float(loss.detach()) < 0.5 * first
+    assert net.route_values(latents, desc).argmax(dim=1).tolist() == best.tolist()
+
+
+def test_soft_target_loss_is_least_at_the_targets() -> None:
+    targets = torch.tensor([[0.7, 0.2, 0.1]])
+    at = soft_target_loss(torch.log(targets), targets)
+    entropy = float(-(targets * torch.log(targets)).sum())
+    assert float(at) == pytest.approx(entropy, abs=1e-6)
+    assert float(soft_target_loss(torch.tensor([[0.0, 1.0, 2.0]]), targets)) > float(at)
+    with pytest.raises(ValueError, match="alike"):
+        soft_target_loss(torch.zeros(1, 3), torch.zeros(1, 4))
