@@ -278,9 +278,10 @@ class Dwa:
             search = max(2, round(2.0 * p.length / res))
             e = edge_clearance(traj[:, : steps + 1], ref_idx, samples, half, p.length, p.width, search)
             e_min = e.min(axis=1)
-            collide |= e_min < min(edge, float(e[0, 0]))
             off = e < min(edge, float(e[0, 0]))
-            contact = np.minimum(contact, np.where(off.any(axis=1), off.argmax(axis=1), long_steps + 1))
+            crosses = off.any(axis=1)
+            collide |= crosses
+            contact = np.minimum(contact, np.where(crosses, off.argmax(axis=1), long_steps + 1))
             edge_cost = s.edge_scale * np.exp(-s.edge_scaling_factor * np.maximum(e_min - edge, 0.0))
 
         end = traj[:, steps, :2]

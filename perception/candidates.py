@@ -78,12 +78,17 @@ class Candidates:
         return int(np.argmin(np.abs(self.offset - offset) + 10.0 * np.abs(self.level - level)))
 
 
+def _grid(cfg: CandidateSettings) -> tuple[FloatArray, FloatArray]:
+    """[K] target offsets and [K] speed levels, offset-major (the candidates' order)."""
+    offsets = np.repeat(np.asarray(cfg.offsets, dtype=float), len(cfg.levels))
+    levels = np.tile(np.asarray(cfg.levels, dtype=float), len(cfg.offsets))
+    return offsets, levels
+
+
 def candidate_descriptors(settings: CandidateSettings | None = None) -> FloatArray:
     """[K, 2] what the Q-function is told of each candidate, in `build_candidates`' order: the target
     offset over the largest one and the speed level mapped to [-1, 1] (-1: the stop)."""
-    cfg = settings or CandidateSettings()
-    offsets = np.repeat(np.asarray(cfg.offsets, dtype=float), len(cfg.levels))
-    levels = np.tile(np.asarray(cfg.levels, dtype=float), len(cfg.offsets))
+    offsets, levels = _grid(settings or CandidateSettings())
     reach = max(float(np.max(np.abs(offsets))), 1e-9)
     out: FloatArray = np.stack((offsets / reach, 2.0 * levels - 1.0), axis=-1)
     return out
@@ -120,8 +125,7 @@ def build_candidates(
     line = polyline(route_xy)
     s0, d0 = frenet(line, float(p[0]), float(p[1]))
     v0, v_top = max(0.0, speed), max(0.0, allowed_speed)
-    offsets = np.repeat(np.asarray(cfg.offsets, dtype=float), len(cfg.levels))
-    levels = np.tile(np.asarray(cfg.levels, dtype=float), len(cfg.offsets))
+    offsets, levels = _grid(cfg)
     n, dt = cfg.steps, cfg.dt
     speeds = np.stack(
         [speed_profile(v0, lv * v_top, n, dt, params.max_accel, cfg.brake_fraction * params.max_decel) for lv in levels]

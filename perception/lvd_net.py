@@ -324,7 +324,11 @@ class LvdNet(nn.Module):
         if candidates.dim() != 3 or candidates.shape[-1] != 2 or candidates.shape[0] != z.shape[0]:
             raise ValueError(f"q_values expects candidates [B, M, 2], got {tuple(candidates.shape)}")
         cand = torch.stack((candidates[..., 0] / self.config.c_scale, 2.0 * candidates[..., 1] - 1.0), dim=-1)
-        h = self.q_latent(z).unsqueeze(1) + self.q_candidate(cand)
+        return self._q(z, cand)
+
+    def _q(self, z: Tensor, descriptors: Tensor) -> Tensor:
+        """The Q layers: latent [B, reduced] and normalized candidate descriptors [B, M, 2] -> [B, M]."""
+        h = self.q_latent(z).unsqueeze(1) + self.q_candidate(descriptors)
         out: Tensor = self.q_out(h).squeeze(-1)
         return out
 
@@ -337,9 +341,7 @@ class LvdNet(nn.Module):
         d = descriptors.unsqueeze(0).expand(z.shape[0], -1, -1) if descriptors.dim() == 2 else descriptors
         if d.dim() != 3 or d.shape[-1] != 2 or d.shape[0] != z.shape[0]:
             raise ValueError(f"route_values expects descriptors [K, 2] or [B, K, 2], got {tuple(descriptors.shape)}")
-        h = self.q_latent(z).unsqueeze(1) + self.q_candidate(d.to(z.dtype))
-        out: Tensor = self.q_out(h).squeeze(-1)
-        return out
+        return self._q(z, d.to(z.dtype))
 
     def _check(self, features: Tensor, states: Tensor, reference: Tensor, width: int) -> None:
         cfg = self.config
