@@ -16,14 +16,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from perception.route_line import frenet, frenet_to_world, polyline
+from perception.route_line import Polyline, frenet, frenet_to_world, polyline, sample
+from vehicle.camera import CameraGeometry, sight_range
 from vehicle.params import VehicleParams
 
 FloatArray = NDArray[np.float64]
+# score units per logit: the network learns the teacher's scores through a softmax at this
+# temperature (`perception.train.candidate_scores.soft_targets`), so its logits are scores / T
+# plus an offset; times T they are differences of scores again (a hit costs >= 1)
+SCORE_TEMPERATURE = 0.1
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,11 @@ class CandidateSettings:
     ramp_time: float = 2.0  # s of driving for the lateral move (the expert's ramp_time)
     min_ramp: float = 4.0  # vehicle lengths: the shortest lateral move (the expert's)
     brake_fraction: float = 0.45  # of max_decel: the planning deceleration (the expert's)
+    # level 1, the allowed speed (`allowed_speed`):
+    lat_accel: float = 2.5  # m/s^2 on the route's curves, at most half of max_decel (the expert's)
+    sight_decel: float = 0.8  # of max_decel: the stop within the seen road (the camera-limited expert's)
+    standoff: float = 1.0  # vehicle lengths left short of the end of the seen road
+    sight: float | None = None  # m the camera is trusted to see; None: `vehicle.camera.sight_range`
 
     def __post_init__(self) -> None:
         if not self.offsets or not self.levels:
@@ -69,6 +80,7 @@ class Candidates:
     path: FloatArray  # [K, n, 3] world-frame (x, y, heading): z_d, one point per dt from t + dt
     s0: float  # m, the car's arc length
     d0: float  # m, the car's lateral offset
+    ramp: FloatArray  # [K] m of arc length over which each moves from d0 to its offset
 
     def __len__(self) -> int:
         return len(self.offset)
@@ -78,7 +90,19 @@ class Candidates:
         return int(np.argmin(np.abs(self.offset - offset) + 10.0 * np.abs(self.level - level)))
 
 
-def _grid(cfg: CandidateSettings) -> tuple[FloatArray, FloatArray]:
+def candidate_settings(saved: object) -> CandidateSettings | None:
+    """The settings a weight file's `route_candidates` metadata records (`dataclasses.asdict` of
+    them), None where it records none (weights that drive the curvature path). TypeError or
+    ValueError for a malformed record."""
+    if saved is None or saved is False:
+        return None
+    if not isinstance(saved, dict):
+        raise TypeError(f"route_candidates must be a mapping of CandidateSettings, got {type(saved).__name__}")
+    fields: dict[str, Any] = {str(k): tuple(v) if isinstance(v, list) else v for k, v in saved.items()}
+    return CandidateSettings(**fields)
+
+
+def candidate_grid(cfg: CandidateSettings) -> tuple[FloatArray, FloatArray]:
     """[K] target offsets and [K] speed levels, offset-major (the candidates' order)."""
     offsets = np.repeat(np.asarray(cfg.offsets, dtype=float), len(cfg.levels))
     levels = np.tile(np.asarray(cfg.levels, dtype=float), len(cfg.offsets))
@@ -88,7 +112,7 @@ def _grid(cfg: CandidateSettings) -> tuple[FloatArray, FloatArray]:
 def candidate_descriptors(settings: CandidateSettings | None = None) -> FloatArray:
     """[K, 2] what the Q-function is told of each candidate, in `build_candidates`' order: the target
     offset over the largest one and the speed level mapped to [-1, 1] (-1: the stop)."""
-    offsets, levels = _grid(settings or CandidateSettings())
+    offsets, levels = candidate_grid(settings or CandidateSettings())
     reach = max(float(np.max(np.abs(offsets))), 1e-9)
     out: FloatArray = np.stack((offsets / reach, 2.0 * levels - 1.0), axis=-1)
     return out
@@ -105,6 +129,81 @@ def speed_profile(v0: float, target: float, n: int, dt: float, accel: float, dec
     k = np.arange(1, n + 1) * dt
     out: FloatArray = np.where(target >= v0, np.minimum(target, v0 + accel * k), np.maximum(target, v0 - decel * k))
     return np.maximum(out, 0.0)
+
+
+def sight_of(settings: CandidateSettings, params: VehicleParams) -> float:
+    """m: the settings' sight, else the vehicle's camera's (`vehicle.camera.sight_range`)."""
+    return settings.sight if settings.sight is not None else sight_range(params)
+
+
+def allowed_speed(
+    route_xy: ArrayLike,
+    pose: ArrayLike,
+    speed: float,
+    speed_limit: float | None,
+    params: VehicleParams,
+    settings: CandidateSettings | None = None,
+    camera: CameraGeometry | None = None,
+) -> float:
+    """m/s: the candidates' level 1 for the car at `pose` (world frame) driving at `speed` (m/s) on
+    the route `route_xy`, the lowest of
+    - the route's speed limit (`speed_limit`; None: none) and the car's top speed,
+    - the curves ahead: sqrt(lat_accel / |curvature|), braked to at the planning deceleration,
+    - the road the camera shows (`camera`, default the vehicle's; `vehicle.camera.sight_range`):
+      a stop at `sight_decel` of max_decel, after the speed loop's lag, `standoff` lengths short of
+      the first point of the route ahead (on the car's current offset) outside the field of view or
+      beyond sight. An open route's end counts as seen (the goal is on the map).
+    Training's labels and the policy use this one function, so that level 1 means the same to both."""
+    cfg = settings or CandidateSettings()
+    p = np.asarray(pose, dtype=float).reshape(-1)
+    line = polyline(route_xy)
+    s0, d0 = frenet(line, float(p[0]), float(p[1]))
+    v_top = min(params.max_speed, speed_limit if speed_limit is not None else math.inf)
+    a_brake = cfg.brake_fraction * params.max_decel
+    a_lat = min(cfg.lat_accel, 0.5 * params.max_decel)
+    sight = sight_of(cfg, params)
+    step = 0.25 * params.length  # m between the samples ahead
+    front = s0 + 0.5 * params.length
+    reach = max(sight, v_top**2 / (2.0 * a_brake)) + step
+    arc = front + np.arange(0.0, reach + step, step)
+    # curvature: of the circle through the route's points a chord either side (the polyline's
+    # segment headings are too coarse on a finely sampled curve)
+    chord = max(step, 0.5 * params.length)
+    p0, p1, p2 = sample(line, arc - chord), sample(line, arc), sample(line, arc + chord)
+    a, b = p1 - p0, p2 - p1
+    cross = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    lengths = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) * np.linalg.norm(p2 - p0, axis=1)
+    kappa = 2.0 * cross / np.maximum(lengths, 1e-12)
+    v_curve = np.sqrt(a_lat / np.maximum(kappa, 1e-9))
+    cap = min(v_top, float(np.min(np.sqrt(v_curve**2 + 2.0 * a_brake * (arc - front)))))
+    cam = camera or CameraGeometry.for_vehicle(params)
+    near = arc <= front + sight + step
+    ahead = arc[near]
+    pts = frenet_to_world(line, ahead, d0)
+    past_end = None if line.closed else ahead > float(line.cum[-1])
+    seen = cam.visible_distance(pts[:, :2], ahead, (float(p[0]), float(p[1]), float(p[2])), sight, past_end)
+    if past_end is None or not (bool(past_end[-1]) and seen >= float(ahead[-1] - ahead[0])):
+        gap = seen - cfg.standoff * params.length - max(0.0, speed) * params.speed_time_constant
+        cap = min(cap, math.sqrt(2.0 * cfg.sight_decel * params.max_decel * max(0.0, gap)))
+    return max(0.0, cap)
+
+
+def manoeuvre(
+    line: Polyline, s: FloatArray, start_s: float, start_d: float, target: ArrayLike, length: ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """The lateral move from offset `start_d` at arc length `start_s` to `target` over `length` m
+    (the raised-cosine ramp; m, left positive) at the arc lengths `s` [..., n]: (lateral offsets
+    [..., n], world-frame path [..., n, 3] whose heading is the route's plus the move's angle).
+    `build_candidates` starts every move at the car; the policy keeps the chosen one's start while
+    its target holds, so the car does not restart the ramp (flat at its start) every tick."""
+    tgt = np.asarray(target, dtype=float)
+    ln = np.asarray(length, dtype=float)
+    u = (s - start_s) / ln
+    lateral: FloatArray = start_d + (tgt - start_d) * lateral_ramp(u)
+    path = frenet_to_world(line, s.ravel(), lateral.ravel()).reshape(*s.shape, 3)
+    slope = (tgt - start_d) * 0.5 * np.pi * np.sin(np.pi * np.clip(u, 0.0, 1.0)) / ln  # d lateral / d s
+    path[..., 2] += np.where((u > 0.0) & (u < 1.0), np.arctan(slope), 0.0)
+    return lateral, path
 
 
 def build_candidates(
@@ -125,7 +224,7 @@ def build_candidates(
     line = polyline(route_xy)
     s0, d0 = frenet(line, float(p[0]), float(p[1]))
     v0, v_top = max(0.0, speed), max(0.0, allowed_speed)
-    offsets, levels = _grid(cfg)
+    offsets, levels = candidate_grid(cfg)
     n, dt = cfg.steps, cfg.dt
     speeds = np.stack(
         [speed_profile(v0, lv * v_top, n, dt, params.max_accel, cfg.brake_fraction * params.max_decel) for lv in levels]
@@ -134,21 +233,22 @@ def build_candidates(
     ds = 0.5 * dt * (speeds + np.concatenate((np.full((len(levels), 1), v0), speeds[:, :-1]), axis=1))
     travelled = np.cumsum(ds, axis=1)
     ramp = np.maximum(cfg.min_ramp * params.length, cfg.ramp_time * np.maximum(v0, levels * v_top))  # [K] m
-    lateral = d0 + (offsets - d0)[:, None] * lateral_ramp(travelled / ramp[:, None])
     s = s0 + travelled
-    path = frenet_to_world(line, s.ravel(), lateral.ravel()).reshape(len(levels), n, 3)
-    # heading: the route's plus the angle of the lateral move (d lateral / d arc length)
-    slope = (offsets - d0)[:, None] * 0.5 * np.pi * np.sin(np.pi * np.clip(travelled / ramp[:, None], 0.0, 1.0))
-    inside = (travelled > 0.0) & (travelled < ramp[:, None])
-    path[..., 2] += np.where(inside, np.arctan(slope / ramp[:, None]), 0.0)
-    return Candidates(offsets, levels, s, lateral, speeds, path, s0, d0)
+    lateral, path = manoeuvre(line, s, s0, d0, offsets[:, None], ramp[:, None])
+    return Candidates(offsets, levels, s, lateral, speeds, path, s0, d0, ramp)
 
 
 __all__ = [
+    "SCORE_TEMPERATURE",
     "CandidateSettings",
     "Candidates",
+    "allowed_speed",
     "build_candidates",
     "candidate_descriptors",
+    "candidate_grid",
+    "candidate_settings",
     "lateral_ramp",
+    "manoeuvre",
+    "sight_of",
     "speed_profile",
 ]

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
+from perception.candidates import SCORE_TEMPERATURE, CandidateSettings, candidate_descriptors
 from perception.frames import preprocess
 from perception.geometry import candidate_set
 from perception.lvd_net import LvdNet, LvdNetConfig
@@ -56,6 +57,10 @@ class VisionOutput:
     latency_s: float  # on_frame's own time, s
     features_cached: bool  # the earlier frames' features came from the memory (not re-encoded)
     ready: bool = True  # the memory held tau_i frames (False: padded by repeating the oldest)
+    # [K] the Q layers' scores of the route-relative candidates (`perception.candidates`, in
+    # build_candidates' order): the paper's Q(s, z_d), in the teacher's score units relative to
+    # the best (0; `SCORE_TEMPERATURE`)
+    scores: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -92,6 +97,7 @@ class LvdPerception:
         num_threads: int | None = DEFAULT_THREADS,
         reencode: bool = False,
         max_gap_s: float | None = 1.0,
+        candidates: CandidateSettings | None = None,
     ) -> None:
         """`reencode=True` is the benchmark peer: keep the preprocessed frames and run the CNN on all
         tau_i of them every frame instead of caching features. `config` None: the network's own;
@@ -111,6 +117,8 @@ class LvdPerception:
         self._last: VisionOutput | None = None
         self.errors: Counter[str] = Counter()
         self.frames = 0
+        # what the Q layers are told of each candidate (the settings the daemon builds them with)
+        self._descriptors = torch.from_numpy(candidate_descriptors(candidates)).float().to(self.device)
 
     def reset(self) -> None:
         """Forget the history (new episode, route change)."""
@@ -157,15 +165,20 @@ class LvdPerception:
                 frames = [frames[0]] * (self.config.tau_i - len(frames)) + frames
                 feats = self.net.frame_projection(self.net.encode_frames(torch.stack(frames))).unsqueeze(0)
             states, ref = states.to(self.device), ref.to(self.device)
-            out = self.net.forward_projected(feats, states, ref)[0].cpu()
+            latent = self.net.latent_projected(feats, states, ref)
+            out = self.net.heads(latent)[0].cpu()
+            logits = self.net.route_values(latent, self._descriptors)[0].cpu().numpy().astype(float)
+            scores = SCORE_TEMPERATURE * (logits - float(np.max(logits)))  # score units, the best at 0
         c, w = float(out[0]), float(out[1])
         self.frames += 1
-        if not (math.isfinite(c) and math.isfinite(w)):
+        if not (math.isfinite(c) and math.isfinite(w) and bool(np.all(np.isfinite(scores)))):
             raise self._fail(
                 "non_finite", f"non-finite network output c={c}, w={w} at stamp {stamp}", NonFiniteOutputError
             )
         self._last_inputs = (feats, states, ref)
-        result = VisionOutput(c, w, float(stamp), time.perf_counter() - t0, not self.reencode, self.memory.ready)
+        result = VisionOutput(
+            c, w, float(stamp), time.perf_counter() - t0, not self.reencode, self.memory.ready, scores
+        )
         self._last = result
         return result
 

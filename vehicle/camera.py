@@ -19,6 +19,14 @@ from vehicle.params import VehicleParams
 
 FloatArray = NDArray[np.float64]
 PASSENGER_CAR_LENGTH = 4.77  # m: the mount below is scaled from the passenger car's
+# m on the passenger car: the camera obstacle detector's reliable range (every 10-15 m range bin up
+# to 60 m at recall >= 0.8: perception/train/detector_eval.py, docs/benchmarks.md)
+SIGHT_RANGE = 60.0
+
+
+def sight_range(params: VehicleParams) -> float:
+    """m: how far the camera is trusted to show an obstacle, scaled with the vehicle's length."""
+    return SIGHT_RANGE * params.length / PASSENGER_CAR_LENGTH
 
 
 @dataclass(frozen=True)
@@ -99,6 +107,31 @@ class CameraGeometry:
         veh = self.world_to_vehicle(pts, pose) if pose is not None else pts
         cam = self.vehicle_to_camera(veh)
         return self.camera_to_pixel(cam), cam[..., 2]
+
+    def visible_distance(
+        self,
+        points_xy: FloatArray,
+        arc: FloatArray,
+        pose: tuple[float, float, float],
+        sight: float,
+        seen_anyway: NDArray[np.bool_] | None = None,
+    ) -> float:
+        """m along a path ahead that the camera at `pose` shows: `points_xy` [M, 2] (map frame) at
+        arc lengths `arc` [M] (m, increasing, spaced evenly) from where the distance counts; the
+        distance to the sample before the first one behind the camera, outside the horizontal field
+        of view or beyond `sight` m (`seen_anyway`: samples that count as seen regardless, e.g. past
+        the road's end). The whole path seen: its length."""
+        veh = self.world_to_vehicle(np.asarray(points_xy, dtype=float), pose)
+        dx = veh[:, 0] - self.mount.forward
+        half_fov = math.atan(0.5 * self.intrinsics.width / self.intrinsics.fx)
+        seen = (dx > 0) & (np.abs(np.arctan2(veh[:, 1], dx)) <= half_fov) & (np.hypot(dx, veh[:, 1]) <= sight)
+        if seen_anyway is not None:
+            seen |= seen_anyway
+        if bool(np.all(seen)):
+            return float(arc[-1] - arc[0])
+        first = int(np.argmin(seen))  # the first unseen sample
+        step = float(arc[1] - arc[0]) if len(arc) > 1 else 0.0
+        return max(0.0, float(arc[first] - arc[0]) - step)
 
     def ground_rays(self) -> FloatArray:
         """[H, W, 2] vehicle-frame ground point (X, Y) seen by each pixel; NaN above the horizon."""

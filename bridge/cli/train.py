@@ -13,6 +13,7 @@ import shlex
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +23,10 @@ import torch
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
 from control.reference import Path as RefPath
+from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.pilotnet import PilotNetConfig
-from perception.train.dataset import DatasetSettings, generate_dataset, label_means, vehicle_routes
+from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset, label_means, vehicle_routes
 from perception.train.imitation import ImitationSettings, net_from_checkpoint, run_imitation
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import EvalEpisode, QSettings, Tracker, run_policy, save_q_checkpoint, train_q
@@ -98,13 +100,15 @@ def _add_subcommands(sub: Any) -> None:
     ds.add_argument("--camera-hz", type=float, default=10.0)
     ds.add_argument("--max-time", type=float, default=None, help="s of simulated time per episode")
     ds.add_argument("--steer-noise", type=float, default=0.0, help="recovery data: steering pulses, x max_steer")
+    ds.add_argument("--teacher", choices=TEACHERS, default="limited", help="who drives and labels the episodes")
 
     im = sub.add_parser("imitation", help="regression of (c, w) on the expert's labels")
-    im.add_argument("--data", required=True)
+    im.add_argument("--data", required=True, nargs="+", help="dataset directories (the teacher's, DAgger rounds')")
     im.add_argument("--out", required=True, help="checkpoint file (written every epoch)")
     im.add_argument("--epochs", type=int, default=4)
     im.add_argument("--seed", type=int, default=0)
     im.add_argument("--lr", type=float, default=5e-4)
+    im.add_argument("--score-weight", type=float, default=1.0, help="weight of the candidate ranking (0: none)")
     im.add_argument("--max-steps", type=int, default=None, help="steps per epoch (smoke runs)")
     im.add_argument("--resume", action="store_true", help="continue from --out")
     im.add_argument("--nproc", type=int, default=1, help="spawn this many DDP processes (gloo on CPU)")
@@ -132,12 +136,19 @@ def _add_subcommands(sub: Any) -> None:
     al.add_argument("--seed", type=int, default=0)
     al.add_argument("--out", default="models", help="directory of the shipped weights")
     al.add_argument("--work", default=None, help="dataset and checkpoints (default: <out>/../build/train)")
-    al.add_argument("--report", default="docs/training/report.md")
+    al.add_argument("--report", default=None, help="the training report (default: <out>/report.md, plots beside it)")
     al.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
     al.add_argument("--episodes", type=int, default=24)
     al.add_argument("--epochs", type=int, default=6)
     al.add_argument("--pilot-epochs", type=int, default=3)
-    al.add_argument("--q-steps", type=int, default=1500)
+    al.add_argument(
+        "--q-steps",
+        type=int,
+        default=0,
+        help="closed-loop steps of the (c, w)-candidate Q-learning and its ablation (0: skipped; it would retrain "
+        "the Q layers that score the route-relative candidates)",
+    )
+    al.add_argument("--teacher", choices=TEACHERS, default="limited", help="who drives and labels the episodes")
     al.add_argument("--eval-routes", nargs="*", default=None, help="ablation routes (default: six of the vehicle's)")
     al.add_argument("--eval-seeds", type=int, default=1, help="evaluation seeds per ablation route")
     al.add_argument("--eval-time", type=float, default=None, help="s per ablation episode (default: expert's + 10)")
@@ -161,7 +172,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         args.episodes,
         args.seed,
         routes=routes,
-        settings=DatasetSettings(camera_hz=args.camera_hz, max_time=args.max_time, steer_noise=args.steer_noise),
+        settings=DatasetSettings(
+            camera_hz=args.camera_hz, max_time=args.max_time, steer_noise=args.steer_noise, teacher=args.teacher
+        ),
         config=network_config(args.vehicle),
         report=say,
     )
@@ -170,12 +183,17 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
 def cmd_imitation(args: argparse.Namespace) -> int:
     settings = ImitationSettings(
-        epochs=args.epochs, seed=args.seed, lr=args.lr, max_steps=args.max_steps, nproc=args.nproc
+        epochs=args.epochs,
+        seed=args.seed,
+        lr=args.lr,
+        max_steps=args.max_steps,
+        nproc=args.nproc,
+        score_weight=args.score_weight,
     )
     run_imitation(
         args.data,
         args.out,
-        _dataset_config(args.data),
+        _dataset_config(args.data[0]),
         settings,
         resume=args.resume,
         report=say,
@@ -260,7 +278,9 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         args.episodes,
         args.seed,
         routes=vehicle_routes(args.vehicle),
-        settings=DatasetSettings(max_time=args.max_time, steer_noise=args.steer_noise, c_horizon=args.c_horizon),
+        settings=DatasetSettings(
+            max_time=args.max_time, steer_noise=args.steer_noise, c_horizon=args.c_horizon, teacher=args.teacher
+        ),
         config=config,
         report=say,
     )
@@ -274,13 +294,14 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         summary.notes.append("imitation resumed from a finished checkpoint (history in the checkpoint)")
     summary.wall_s["imitation"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
     net, _ = net_from_checkpoint(im_ckpt)
-    q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
-    seeds = [args.seed, args.seed + 1]
-    summary.qlearn = train_q(net, vehicle_routes(args.vehicle), seeds, mpc_tracker, q_settings, report=say)
-    save_q_checkpoint(work / "qlearn.ckpt", net, summary.qlearn, q_settings, str(im_ckpt))
-    summary.wall_s["qlearn"] = time.perf_counter() - t0
+    if args.q_steps > 0:
+        t0 = time.perf_counter()
+        q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
+        seeds = [args.seed, args.seed + 1]
+        summary.qlearn = train_q(net, vehicle_routes(args.vehicle), seeds, mpc_tracker, q_settings, report=say)
+        save_q_checkpoint(work / "qlearn.ckpt", net, summary.qlearn, q_settings, str(im_ckpt))
+        summary.wall_s["qlearn"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     pilot_cfg = PilotNetConfig(steer_scale=params.max_steer)
@@ -290,11 +311,12 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     )
     summary.wall_s["pilotnet"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    routes = args.eval_routes or default_eval_routes(args.vehicle)
-    eval_settings = QSettings(seed=args.seed)
-    summary.ablation = ablation(net, routes, evaluation_seeds(args.eval_seeds), eval_settings, args.eval_time)
-    summary.wall_s["ablation"] = time.perf_counter() - t0
+    if args.q_steps > 0:
+        t0 = time.perf_counter()
+        routes = args.eval_routes or default_eval_routes(args.vehicle)
+        eval_settings = QSettings(seed=args.seed)
+        summary.ablation = ablation(net, routes, evaluation_seeds(args.eval_seeds), eval_settings, args.eval_time)
+        summary.wall_s["ablation"] = time.perf_counter() - t0
 
     meta: dict[str, Any] = {
         "command": command,
@@ -308,12 +330,16 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if summary.imitation is not None and summary.imitation.history:
         last = summary.imitation.history[-1]
         meta.update(val_mae_c=last.val_mae_c, val_mae_w=last.val_mae_w, mean_mae_c=last.mean_mae_c)
-    summary.weights["models/lvd.pt"] = save_model(
-        net, out / "lvd.pt", config=config, metadata={**meta, "stage": "imitation+qlearn"}, int8=True
-    )
+    # the Q layers score the route-relative candidates (trained in imitation) unless the (c, w)
+    # Q-learning retrained them: then the policy drives the curvature path
+    stage = "imitation+qlearn" if args.q_steps > 0 else "imitation"
+    meta["stage"] = stage
+    if args.q_steps <= 0:
+        meta["route_candidates"] = asdict(CandidateSettings())
+    summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=config, metadata=meta, int8=True)
     summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)
     summary.notes.append(f"total wall time {time.perf_counter() - t_all:.0f} s on this machine's 2 CPU cores")
-    report = write_report(summary, Path(args.report))
+    report = write_report(summary, Path(args.report) if args.report else out / "report.md")
     say(f"train all: done in {time.perf_counter() - t_all:.0f} s; weights in {out}, report {report}")
     for k, v in summary.weights.items():
         say(f"  {k}  sha256 {v}")

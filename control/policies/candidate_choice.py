@@ -4,8 +4,11 @@ near-equal scores on either side of an obstacle does not flip the car from one s
 
 The candidate kept from the last choice stays chosen unless another scores `switch_margin` more;
 a candidate on the other side of the centreline from the kept one must beat it by
-`side_margin` (a side change mid-manoeuvre is what puts the car into the obstacle). A kept
-candidate whose score falls below `give_up` (it now predicts a hit) is dropped at once.
+`side_margin` (a side change mid-manoeuvre is what puts the car into the obstacle). Scores are
+compared by difference only (the network learns them through a softmax, which fixes no offset),
+in the teacher's score units (`perception.candidates.SCORE_TEMPERATURE`): a candidate that
+hits costs at least 1 more than one that does not, so a kept one that now predicts a hit is
+dropped at once. A kept candidate whose score is not finite is dropped too.
 """
 
 from __future__ import annotations
@@ -21,7 +24,6 @@ from numpy.typing import ArrayLike
 class ChoiceSettings:
     switch_margin: float = 0.05  # score units: a new candidate must beat the kept one by this much
     side_margin: float = 0.3  # ... and by this much if it lies on the other side of the centreline
-    give_up: float = -0.5  # a kept candidate scored below this is dropped
 
 
 class CandidateChooser:
@@ -47,7 +49,7 @@ class CandidateChooser:
         best = int(np.argmax(q))
         kept = self.kept
         cfg = self.settings
-        if kept is None or not finite[kept] or q[kept] < cfg.give_up or best == kept:
+        if kept is None or not finite[kept] or best == kept:
             self.kept = best
             return best
         other_side = self.offsets[best] * self.offsets[kept] < 0.0

@@ -15,6 +15,7 @@ from control.policies.dwa_nmpc import DwaNmpcPolicy
 from control.policies.interface import POLICY_NAMES, DrivingPolicy, FloatArray, Image
 from control.policies.lvd_nmpc import LvdNmpcPolicy
 from control.policies.pilotnet import PilotNetPolicy
+from perception.candidates import candidate_settings
 from perception.weight_files import default_weights
 from vehicle.params import VehicleParams
 
@@ -63,11 +64,15 @@ def build_policy(
             raise PolicyError(f"lvd-nmpc: {exc}") from exc
         if int8 and available():
             net = quantize_for_inference(net)
-        perception = LvdPerception(net, net.config, params, num_threads=torch_threads)
+        try:
+            cands = candidate_settings(meta.get("route_candidates"))
+        except (TypeError, ValueError) as exc:
+            raise PolicyError(f"lvd-nmpc: {lvd_weights}: bad route_candidates metadata: {exc}") from exc
+        perception = LvdPerception(net, net.config, params, num_threads=torch_threads, candidates=cands)
         camera_hz = meta.get("camera_hz")  # the frame rate the network's memory was trained on
         period = 1.0 / float(camera_hz) if camera_hz else None
         size = (net.config.image_width, net.config.image_height) if dct_decode else None
-        policy = LvdNmpcPolicy(params, perception, mpc_settings, frame_period=period, input_size=size)
+        policy = LvdNmpcPolicy(params, perception, mpc_settings, frame_period=period, input_size=size, candidates=cands)
         return BuiltPolicy(policy, file_sha256(lvd_weights))
     if name == "pilotnet":
         from perception.inference import PilotNetPerception

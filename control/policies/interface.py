@@ -125,6 +125,8 @@ class PerceptionOutput:
     steer: float | None = None  # PilotNet: the network's steering angle, rad
     obstacles: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))  # DWA-NMPC: [K, 3] circles, map frame
     fresh: bool = True  # False: the network skipped this frame (see LvdNmpcPolicy.frame_period); values repeated
+    # LVD-NMPC: [K] the learned scores of the route-relative candidates (perception.candidates); None: none
+    scores: FloatArray | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,15 @@
-"""LVD-NMPC: the vision dynamics network's (c, w) set the desired path and the MPC weights."""
+"""LVD-NMPC: the vision dynamics network sets the desired path and the MPC weights.
+
+Two ways to set the path, chosen by the weight file (`route_candidates` in its metadata):
+- candidates (the paper's "the vehicle selects the best desired trajectory from the set of
+  possible candidates"): the route-relative candidates of `perception.candidates` built from the
+  car's pose and speed, the network's scores of them (its Q(s, z_d)) choosing one with hysteresis
+  (`candidate_choice`); where w (the traversable width) falls below `STOP_WIDTH` the way is closed
+  and the chosen offset's stop is driven. A lateral move keeps its start while its target holds
+  (`perception.candidates.manoeuvre`): rebuilt from the car every tick, its ramp would start flat
+  again and again and the car would drift towards the target far slower than the move planned;
+- curvature: z_d = z_ref + z_c from the network's c (the weights trained before the candidates).
+Both track with Q = diag(w), R = diag(1 - w)."""
 
 from __future__ import annotations
 
@@ -9,6 +20,7 @@ from typing import ClassVar, Protocol
 import numpy as np
 
 from control.mpc.settings import MpcSettings
+from control.policies.candidate_choice import CandidateChooser, ChoiceSettings
 from control.policies.interface import (
     ControlOutput,
     FloatArray,
@@ -23,9 +35,14 @@ from control.policies.interface import (
 )
 from control.policies.tracking import MpcTracker
 from control.reference import align_heading
+from perception.candidates import CandidateSettings, allowed_speed, build_candidates, candidate_grid, manoeuvre
 from perception.frames import dct_scale
 from perception.geometry import vision_dynamics_term
+from perception.route_line import polyline
+from vehicle.camera import CameraGeometry
 from vehicle.params import VehicleParams
+
+STOP_WIDTH = 0.1  # w below this: no corridor admits the car (its label is 0 there), drive the stop
 
 
 class LvdNmpcPolicy:
@@ -57,8 +74,19 @@ class LvdNmpcPolicy:
         h_gains: tuple[float, float, float] = (0.0, 0.0, 0.0),
         frame_period: float | None = None,
         input_size: tuple[int, int] | None = None,
+        candidates: CandidateSettings | None = None,
+        choice: ChoiceSettings | None = None,
     ) -> None:
         self.params = params
+        # None: the curvature path; else the route-relative candidates the network scores
+        self.candidates = candidates
+        self.camera = CameraGeometry.for_vehicle(params)
+        self.chooser: CandidateChooser | None = None
+        if candidates is not None:
+            self.chooser = CandidateChooser(candidate_grid(candidates)[0], choice)
+        self.chosen: int | None = None  # the candidate driven at the last step
+        # (start s m, start offset m, target offset m, length m) of the lateral move being driven
+        self._anchor: tuple[float, float, float, float] | None = None
         self.perception = perception
         self.input_size = input_size
         self.tracker = MpcTracker(params, mpc_settings or MpcSettings())
@@ -74,13 +102,17 @@ class LvdNmpcPolicy:
         self._speed_cmd = None
         self._last = None
         self._hint = None
+        self.chosen = None
+        self._anchor = None
+        if self.chooser is not None:
+            self.chooser.reset()
 
     def skip(self, frame_stamp: float) -> PerceptionOutput | None:
         last = self._last
         # 0.75: a frame a little early (camera jitter) still counts as the next one
         period = self.frame_period
         if last is not None and period is not None and 0.0 <= frame_stamp - last.frame_stamp < 0.75 * period:
-            return PerceptionOutput(last.frame_stamp, last.c, last.w, 0.0, fresh=False)
+            return PerceptionOutput(last.frame_stamp, last.c, last.w, 0.0, fresh=False, scores=last.scores)
         return None
 
     def decode_scale(self, width: int, height: int) -> int:
@@ -92,7 +124,9 @@ class LvdNmpcPolicy:
         if skipped is not None:
             return skipped
         out = self.perception.on_frame(image, frame_stamp, _memory_state(state), route.xy)
-        self._last = PerceptionOutput(frame_stamp, float(out.c), float(out.w), time.perf_counter() - t0)
+        self._last = PerceptionOutput(
+            frame_stamp, float(out.c), float(out.w), time.perf_counter() - t0, scores=out.scores
+        )
         return self._last
 
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
@@ -107,20 +141,56 @@ class LvdNmpcPolicy:
         # the profile starts at the speed last commanded: the powertrain lags (0.6 s on the passenger
         # car), so starting it at the measured speed would ask for almost no acceleration
         v0 = lagged_command(self._speed_cmd, state.speed, p)
-        speeds = speed_profile(v0, w * p.max_speed, ms.horizon_steps, ms.dt, p)
-        desired = self._desired(state, route, c, speeds, ms.dt)
+        if self.candidates is not None:
+            if perception.scores is None or not bool(np.all(np.isfinite(perception.scores))):
+                return stop_output(state, perception, t0, "no finite candidate scores")
+            desired = self._chosen_path(state, route, perception.scores, w, v0)
+        else:
+            speeds = speed_profile(v0, w * p.max_speed, ms.horizon_steps, ms.dt, p)
+            desired = self._desired(state, route, c, speeds, ms.dt)
         k_x, k_y, k_rho = self.h_gains
         h = vision_dynamics_term(c, w, k_x, k_y, k_rho)
         out = self.tracker.track(state, perception, desired, perception.c, w, h, t0)
         self._speed_cmd = out.speed if math.isfinite(out.speed) else None
         return out
 
-    def _desired(self, state: VehicleState, route: RouteView, c: float, speeds: FloatArray, dt: float) -> FloatArray:
-        """z_d = z_ref + z_c, [N, 3] in the map frame (see the class docstring)."""
+    def _chosen_path(
+        self, state: VehicleState, route: RouteView, scores: FloatArray, w: float, v0: float
+    ) -> FloatArray:
+        """z_d: the candidate the scores choose (its stop where w says the way is closed), [N, 3] map frame."""
+        cfg, chooser, p = self.candidates, self.chooser, self.params
+        assert cfg is not None and chooser is not None
+        s0 = self._project(state, route)
+        reach = p.max_speed**2 / (2.0 * cfg.brake_fraction * p.max_decel)  # m: the braking distance from top speed
+        limit = route.lowest_speed_limit(s0, s0 + reach)
+        top = allowed_speed(route.xy, state.pose, state.speed, limit, p, cfg, self.camera)
+        cand = build_candidates(route.xy, state.pose, v0, top, p, cfg)
+        k = chooser.choose(scores)
+        if w < STOP_WIDTH:
+            k = cand.index(float(cand.offset[k]), 0.0)
+        self.chosen = k
+        target = float(cand.offset[k])
+        a = self._anchor
+        # a new target, or the car's arc length ran back (a loop's wrap): the move starts at the car
+        if a is None or a[2] != target or cand.s0 < a[0] - p.length:
+            a = self._anchor = (cand.s0, cand.d0, target, float(cand.ramp[k]))
+        _, path = manoeuvre(polyline(route.xy), cand.s[k], *a)
+        out: FloatArray = path
+        out[:, 2] = align_heading(out[:, 2], state.heading)
+        return out
+
+    def _project(self, state: VehicleState, route: RouteView) -> float:
+        """Arc length (m) of the vehicle's projection on the route, searched near the last one."""
         path = route.path
         window = max(4.0 * self.params.max_speed, 10.0 * self.params.length)  # m around the last projection
         s0 = float(path.project(np.array(state.pose[:2]), self._hint, window if self._hint is not None else np.inf))
         self._hint = s0
+        return s0
+
+    def _desired(self, state: VehicleState, route: RouteView, c: float, speeds: FloatArray, dt: float) -> FloatArray:
+        """z_d = z_ref + z_c, [N, 3] in the map frame (see the class docstring)."""
+        path = route.path
+        s0 = self._project(state, route)
         ref = path.sample(s0 + np.cumsum(speeds * dt))
         ref[:, 2] = align_heading(ref[:, 2], state.heading)
         # the route's mean curvature over the horizon: tangent change over arc length (exact on an arc)
@@ -168,6 +238,9 @@ class _CwOutput(Protocol):
 
     @property
     def w(self) -> float: ...
+
+    @property
+    def scores(self) -> FloatArray | None: ...
 
 
 def _memory_state(state: VehicleState) -> tuple[float, float, float, float, float]:

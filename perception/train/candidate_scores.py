@@ -11,11 +11,14 @@ them), and scored
 with progress the arc length gained over what the allowed speed gains in the horizon (0..1);
 hit / off between 0.5 and 1 where the candidate meets an obstacle or leaves the road (1 at its
 first point, 0.5 at its last: the earlier, the heavier, and any hit costs more than all
-progress); gap the smallest lateral clearance to an obstacle alongside (m); the small deviation
-term keeps the lane centre first where nothing is in the way. A candidate that cannot stop, from
-its last point at the planning deceleration, short of a static obstacle on its line counts as
-hitting it at its last point: where the road is blocked every moving candidate hits, and the
-stops that halt short of the block score best. `soft_targets` turns the scores into a
+progress); gap the smallest lateral clearance to an obstacle alongside (m); the deviation term
+keeps the lane centre first where nothing is in the way (at the softmax's temperature a metre
+off costs a factor of e^1.2 in the target: the learner is not told that every offset of an
+empty road is as good). A candidate that cannot stop, from its last point at the planning
+deceleration, short of a static obstacle on its line counts as hitting it at its last point:
+where the road is blocked every moving candidate hits, and the stops that halt short of the
+block score best. Only the obstacles within `sight` of the car's front count: the teacher must
+not rank on what a camera of the detector's range could not have shown. `soft_targets` turns the scores into a
 distribution over the candidates (a softmax at `TEMPERATURE`), so the network learns a ranking,
 not an average of left and right.
 """
@@ -29,7 +32,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from perception.candidates import Candidates
+from perception.candidates import SCORE_TEMPERATURE, Candidates
 from vehicle.sim.world import World
 
 FloatArray = NDArray[np.float64]
@@ -38,8 +41,9 @@ COLLISION = 2.0  # score lost by a candidate that hits an obstacle at its first 
 OFF_ROAD = 1.5  # lost by one that leaves the road at its first point
 CLEARANCE = 0.3  # lost at zero lateral clearance alongside an obstacle
 CLEARANCE_SCALE = 0.5  # m: the clearance penalty falls by 1/e per half metre
-DEVIATION = 0.05  # lost at the widest offset: the lane centre wins ties
-TEMPERATURE = 0.1  # of the softmax over scores
+DEVIATION = 0.3  # lost at the widest offset: the lane centre wins, clearly at the softmax temperature
+TEMPERATURE = SCORE_TEMPERATURE  # of the softmax over scores
+DECISION_MARGIN = 0.3  # score units: where the lane centre at full speed is this much worse, a decision frame
 
 
 @dataclass(frozen=True)
@@ -67,9 +71,10 @@ class _Obstacles:
                 _Span(float(proj.s.min()), float(proj.s.max()), float(proj.lateral.min()), float(proj.lateral.max()))
             )
 
-    def spans(self, t: float, s_near: float, reach: float, moving: bool = True) -> list[_Span]:
-        """The obstacles (with `moving`, the other cars too) within [s_near - reach, s_near + 2 reach] at t."""
-        lo, hi = s_near - reach, s_near + 2.0 * reach
+    def spans(self, t: float, s_near: float, reach: float, moving: bool = True, seen: float = np.inf) -> list[_Span]:
+        """The obstacles (with `moving`, the other cars too) within [s_near - reach, s_near + 2 reach]
+        at t whose near end lies at most `seen` m beyond s_near (m)."""
+        lo, hi = s_near - reach, min(s_near + 2.0 * reach, s_near + seen)
         out = [sp for sp in self.static if sp.s_hi >= lo and sp.s_lo <= hi]
         if moving:
             road = self.world.road
@@ -88,25 +93,39 @@ class CandidateScorer:
     """`score_candidates` for one world, its static obstacles projected once (a dataset scores every
     frame of an episode on the same world)."""
 
-    def __init__(self, world: World) -> None:
+    def __init__(self, world: World, sight: float = np.inf) -> None:
         self.world = world
+        self.sight = sight
         self._obstacles = _Obstacles(world)
 
     def score(self, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float) -> FloatArray:
-        return _score(self.world, self._obstacles, cand, t, allowed_speed, dt, brake)
+        return _score(self.world, self._obstacles, cand, t, allowed_speed, dt, brake, self.sight)
+
+    def width(self, s0: float, t: float, ahead: float) -> float:
+        """`traversable_width` at the car's arc length s0 (m), time t, over `ahead` m, within sight."""
+        return traversable_width(self.world, self._obstacles, s0, t, ahead, self.sight)
 
 
 def score_candidates(
-    world: World, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float
+    world: World, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float, sight: float = np.inf
 ) -> FloatArray:
     """[K] scores of the candidates built at time t (s) on `world` (module docstring); `dt` the
     candidates' point spacing (s), `allowed_speed` (m/s) their level 1, `brake` (m/s^2) the
-    planning deceleration of the stop after the horizon."""
-    return _score(world, _Obstacles(world), cand, t, allowed_speed, dt, brake)
+    planning deceleration of the stop after the horizon. `sight` (m): only the obstacles whose
+    near end lies at most this far beyond the car's front count (what a camera of that range could
+    have shown; the teacher must not rank on what the learner cannot see)."""
+    return _score(world, _Obstacles(world), cand, t, allowed_speed, dt, brake, sight)
 
 
 def _score(
-    world: World, obstacles: _Obstacles, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float
+    world: World,
+    obstacles: _Obstacles,
+    cand: Candidates,
+    t: float,
+    allowed_speed: float,
+    dt: float,
+    brake: float,
+    sight: float,
 ) -> FloatArray:
     p = world.params
     k_count, n = cand.s.shape
@@ -118,16 +137,17 @@ def _score(
     gap = np.full(k_count, np.inf)  # m, smallest lateral clearance alongside an obstacle
     half_road = 0.5 * world.road.width_at(cand.s)  # [K, n]
     beyond = np.abs(cand.lateral) + half_w > half_road
+    seen = half_l + sight  # m beyond the car's centre (its arc length s0)
     for i in range(n):
         off = np.where(beyond[:, i] & ~np.isfinite(off), i, off)
-        for sp in obstacles.spans(t + (i + 1) * dt, cand.s0, reach):
+        for sp in obstacles.spans(t + (i + 1) * dt, cand.s0, reach, seen=seen):
             s_i, d_i = cand.s[:, i], cand.lateral[:, i]
             alongside = (s_i + half_l >= sp.s_lo) & (s_i - half_l <= sp.s_hi)
             clearance = np.maximum(sp.d_lo - (d_i + half_w), (d_i - half_w) - sp.d_hi)  # < 0: overlap
             overlap = alongside & (clearance < 0.0)
             hit = np.where(overlap & ~np.isfinite(hit), i, hit)
             gap = np.where(alongside & (clearance >= 0.0), np.minimum(gap, clearance), gap)
-    for sp in obstacles.spans(t + n * dt, cand.s0, reach, moving=False):  # the stop after the horizon
+    for sp in obstacles.spans(t + n * dt, cand.s0, reach, moving=False, seen=seen):  # the stop after the horizon
         s_end, d_end = cand.s[:, -1], cand.lateral[:, -1]
         ahead = (s_end + tail + half_l >= sp.s_lo) & (s_end - half_l <= sp.s_hi)
         on_line = np.maximum(sp.d_lo - (d_end + half_w), (d_end - half_w) - sp.d_hi) < 0.0
@@ -146,6 +166,30 @@ def _score(
     return out
 
 
+def traversable_width(
+    world: World, obstacles: _Obstacles | None, s0: float, t: float, ahead: float, sight: float = np.inf
+) -> float:
+    """The paper's w: the widest free lateral corridor of the road (m, between the edges and the
+    obstacles whose arc-length extent meets [s0, s0 + ahead] at time t, those at most `sight` m
+    ahead only) over the road's width there; 0 where no corridor admits the car (its width plus a
+    tenth: the way is closed, the car must stop). An empty road: 1."""
+    p = world.params
+    obs = obstacles or _Obstacles(world)
+    half_road = 0.5 * float(world.road.width_at(np.array([s0]))[0])
+    lo, hi = s0 - 0.5 * p.length, s0 + ahead + 0.5 * p.length
+    blocks = sorted(
+        (max(sp.d_lo, -half_road), min(sp.d_hi, half_road))
+        for sp in obs.spans(t, s0, ahead, seen=0.5 * p.length + sight)
+        if sp.s_hi >= lo and sp.s_lo <= hi and sp.d_hi > -half_road and sp.d_lo < half_road
+    )
+    widest, edge = 0.0, -half_road
+    for d_lo, d_hi in blocks:
+        widest = max(widest, d_lo - edge)
+        edge = max(edge, d_hi)
+    widest = max(widest, half_road - edge)
+    return 0.0 if widest < 1.1 * p.width else min(1.0, widest / (2.0 * half_road))
+
+
 def soft_targets(scores: FloatArray, temperature: float = TEMPERATURE) -> FloatArray:
     """[K] softmax of the scores at `temperature`: the teacher's distribution over the candidates."""
     z = (np.asarray(scores, dtype=float) - np.max(scores)) / temperature
@@ -154,15 +198,35 @@ def soft_targets(scores: FloatArray, temperature: float = TEMPERATURE) -> FloatA
     return out
 
 
-def soft_target_loss(logits: Tensor, targets: Tensor) -> Tensor:
+def soft_target_loss(logits: Tensor, targets: Tensor, weights: Tensor | None = None) -> Tensor:
     """Cross-entropy of the network's candidate scores logits [B, K] against the teacher's
     distributions targets [B, K] (rows of `soft_targets`): a ranking of the candidates, not an
-    average of left and right. Minimal (the targets' entropy) where softmax(logits) = targets."""
+    average of left and right. Minimal (the targets' entropy) where softmax(logits) = targets.
+    `weights` [B]: each sample's weight (a weighted mean)."""
     if logits.shape != targets.shape or logits.dim() != 2:
         raise ValueError(
             f"soft_target_loss needs logits and targets [B, K] alike, got {tuple(logits.shape)}, {tuple(targets.shape)}"
         )
-    return -(targets * torch.log_softmax(logits, dim=-1)).sum(dim=-1).mean()
+    per = -(targets * torch.log_softmax(logits, dim=-1)).sum(dim=-1)
+    if weights is None:
+        return per.mean()
+    return (weights * per).sum() / weights.sum().clamp(min=1e-12)
 
 
-__all__ = ["CandidateScorer", "score_candidates", "soft_target_loss", "soft_targets"]
+def decision_weights(scores: Tensor, default: int, boost: float, margin: float = DECISION_MARGIN) -> Tensor:
+    """[B] sample weights: 1 + `boost` where the teacher's best candidate beats the `default` one
+    (the lane centre at full speed) by more than `margin` score units: the frames where something
+    is in the way (a box, a wall, a slower car, a bend too fast), a minority of any drive, which
+    the ranking must not be averaged away on."""
+    gap = scores.max(dim=-1).values - scores[:, default]
+    return 1.0 + boost * (gap > margin).to(scores.dtype)
+
+
+__all__ = [
+    "CandidateScorer",
+    "decision_weights",
+    "score_candidates",
+    "soft_target_loss",
+    "soft_targets",
+    "traversable_width",
+]

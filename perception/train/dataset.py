@@ -1,9 +1,10 @@
 """Training data for the LVD network and PilotNet, generated straight from the simulator.
 
 Each episode is one world (`make_world(road, params, seed)`, training seeds only) driven by the
-privileged expert (`vehicle.sim.expert.run_episode`, the paper's "human driver"), with a camera of
-seeded random lighting rendering a frame every 1 / camera_hz s of simulated time. One npz shard
-per episode holds, per camera frame:
+teacher (`DatasetSettings.teacher`: the camera-limited expert by default, or the privileged one;
+`vehicle.sim.expert.run_episode`, the paper's "human driver"), with a camera of seeded random
+lighting rendering a frame every 1 / camera_hz s of simulated time. One npz shard per episode
+holds, per camera frame:
 
 - `frames`  uint8 [N, h, w, 3]: the frame resized to the LVD network's input (INTER_AREA, as
   `perception.frames.preprocess` does before normalising),
@@ -11,12 +12,16 @@ per episode holds, per camera frame:
 - `states`  float32 [N, 5]: world-frame (x, y, heading, speed, steer) of the vehicle (m, rad, m/s),
 - `reference` float32 [N, ref_points, 2]: the route window in the vehicle frame, built with the
   same `perception.memory.reference_window` call as the live path,
-- `c`, `w`, `steer`, `speed` float32 [N]: the paper's labels (1/m, fraction of max speed), the
-  expert's front-wheel angle (rad) and speed command (fraction of max speed): PilotNet's labels,
+- `c`, `w`, `steer`, `speed` float32 [N]: the paper's labels: the curvature (1/m) and the
+  traversable width (`candidate_scores.traversable_width` over the next `horizon` s at the
+  current speed, the obstacles within the camera's sight; 0: the way is closed); the expert's
+  front-wheel angle (rad) and speed command (fraction of max speed): PilotNet's labels,
+- `w_speed` float32 [N]: the earlier w label, the mean speed of the next `horizon` s over max speed,
+- `allowed` float32 [N] m/s: the candidates' level 1 (`perception.candidates.allowed_speed`),
 - `scores` float32 [N, K]: the teacher's score of each route-relative candidate trajectory from
-  that frame's pose and speed (`perception.candidates`, default `CandidateSettings`, level 1 the
-  route's speed limit or the car's top speed; `perception.train.candidate_scores`, from the
-  simulator's truth): what the network's candidate head learns to rank,
+  that frame's pose and speed (`perception.candidates`, default `CandidateSettings`;
+  `perception.train.candidate_scores`, from the simulator's truth of the obstacles within the
+  camera's sight): what the network's candidate head learns to rank,
 - `t` float32 [N] s, plus scalars `route`, `seed`, `vehicle`, `outcome`.
 
 `meta.json` beside the shards records the generation settings. `LvdDataset` loads every shard into
@@ -39,7 +44,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from perception.candidates import CandidateSettings, build_candidates
+from perception.candidates import CandidateSettings, allowed_speed, build_candidates, sight_of
 from perception.frames import INPUT_HEIGHT, INPUT_WIDTH, check_image, crop_sky
 from perception.lvd_net import LvdNetConfig
 from perception.memory import history_indices, reference_extent, reference_window, states_in_frame
@@ -47,7 +52,8 @@ from perception.pilotnet import PILOTNET_HEIGHT, PILOTNET_WIDTH, pilotnet_prepro
 from perception.train.candidate_scores import CandidateScorer
 from vehicle.params import VehicleParams
 from vehicle.sim.expert import Episode as DrivenEpisode
-from vehicle.sim.expert import run_episode
+from vehicle.sim.expert import Expert, ExpertConfig, run_episode
+from vehicle.sim.limited_expert import LimitedExpert
 from vehicle.sim.render import make_camera
 from vehicle.sim.routes import ROUTES, Road, params_for, road, route_names
 from vehicle.sim.world import EVAL_SEED_START, World, make_world
@@ -57,6 +63,7 @@ U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
 
 META_FILE = "meta.json"
+TEACHERS = ("limited", "privileged")
 
 
 @dataclass(frozen=True)
@@ -75,6 +82,14 @@ class DatasetSettings:
     pulse_s: float = 0.4
     pulse_every: float = 5.0
     max_time: float | None = None  # s per episode; None: the expert's default
+    # who drives and labels: "limited" the camera-limited expert (vehicle.sim.limited_expert: it
+    # plans round what the camera has shown it, the bar for a camera-only learner), "privileged"
+    # the expert that knows every obstacle
+    teacher: str = "limited"
+
+    def __post_init__(self) -> None:
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"teacher must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
 
 
 def route_waypoints(rd: Road, params: VehicleParams) -> FloatArray:
@@ -112,6 +127,11 @@ def future_speed_fraction(
     return out
 
 
+def make_teacher(world: World, settings: DatasetSettings) -> Expert:
+    """The driver of `settings.teacher` built for `world`."""
+    return LimitedExpert(world) if settings.teacher == "limited" else Expert(world, ExpertConfig())
+
+
 def noisy_episode(
     world: World, settings: DatasetSettings, rng: np.random.Generator, dt: float = 0.02
 ) -> tuple[DrivenEpisode, FloatArray]:
@@ -131,7 +151,9 @@ def noisy_episode(
             next_pulse = pulse_end + float(rng.exponential(settings.pulse_every)) + 1.0
         return steer_cmd + pulse if t < pulse_end else steer_cmd
 
-    driven = run_episode(world, dt, settings.max_time or None, steer_hook=add_pulse)
+    driven = run_episode(
+        world, dt, settings.max_time or None, steer_hook=add_pulse, expert=make_teacher(world, settings)
+    )
     # a drive ended by the world (goal, crash) has no command at its last sample: the actuated angle there
     n = len(driven.t)
     labels = commands + [float(driven.steer[-1])] * (n - len(commands))
@@ -161,17 +183,53 @@ def render_episode(
     params = params_for(route)
     world = make_world(rd, params, seed)
     if settings.steer_noise <= 0.0:
-        ep = run_episode(world, max_time=settings.max_time)
+        ep = run_episode(world, max_time=settings.max_time, expert=make_teacher(world, settings))
         steer_label = ep.steer  # the actuated front-wheel angle
     else:
         ep, steer_label = noisy_episode(world, settings, np.random.default_rng([seed, 0xDA27]))
     c_all, w_now = ep.labels(params.max_speed, settings.c_horizon)
-    w_all = future_speed_fraction(ep.t, ep.x, ep.y, w_now, params.max_speed, settings.horizon)
-    camera = make_camera(params, seed)
+    w_speed = future_speed_fraction(ep.t, ep.x, ep.y, w_now, params.max_speed, settings.horizon)
     period = 1.0 / settings.camera_hz
     n_frames = math.floor(ep.t[-1] / period + 1e-9) + 1
     rows = np.searchsorted(ep.t, np.arange(n_frames) * period - 1e-9)
     rows = np.clip(rows, 0, len(ep.t) - 1)
+    drive = Drive(ep.t[rows], ep.x[rows], ep.y[rows], ep.heading[rows], ep.speed[rows], ep.steer[rows])
+    shard = label_frames(world, seed, drive, settings, config)
+    shard.update(
+        c=c_all[rows].astype(np.float32),
+        w_speed=w_speed[rows].astype(np.float32),
+        w_now=w_now[rows].astype(np.float32),
+        steer=steer_label[rows].astype(np.float32),
+        speed=(ep.speed_cmd[rows] / params.max_speed).astype(np.float32),
+        outcome=np.array(ep.outcome.name),
+    )
+    return shard
+
+
+@dataclass(frozen=True)
+class Drive:
+    """The vehicle at each camera frame of a drive: time (s), world-frame pose (m, rad), speed
+    (m/s), front-wheel angle (rad), [N] each."""
+
+    t: FloatArray
+    x: FloatArray
+    y: FloatArray
+    heading: FloatArray
+    speed: FloatArray
+    steer: FloatArray
+
+
+def label_frames(
+    world: World, seed: int, drive: Drive, settings: DatasetSettings, config: LvdNetConfig
+) -> dict[str, NDArray[np.generic]]:
+    """The camera frames (seeded lighting of `seed`) at the drive's poses and the labels that need
+    no teacher's drive: frames, pilot, states, reference, the traversable width `w`, `allowed`,
+    `scores`, `t`, route, seed, vehicle (the module docstring). The caller adds `c`, `steer`,
+    `speed` and `outcome`: the teacher's episodes from its own drive, DAgger's from the teacher's
+    view of the learner's."""
+    rd, params = world.road, world.params
+    n_frames = len(drive.t)
+    camera = make_camera(params, seed)
     route_xy = route_waypoints(rd, params)
     back, ahead = reference_extent(config, params.max_speed)
     frames = np.empty((n_frames, INPUT_HEIGHT, INPUT_WIDTH, 3), np.uint8)
@@ -179,45 +237,50 @@ def render_episode(
     reference = np.empty((n_frames, config.ref_points, 2), np.float32)
     cand_cfg = CandidateSettings()
     scores = np.empty((n_frames, cand_cfg.count), np.float32)
-    scorer = CandidateScorer(world)
-    allowed = min(params.max_speed, rd.speed_limit)  # m/s, the candidates' level 1: what the route says
+    widths = np.empty(n_frames, np.float32)
+    allowed = np.empty(n_frames, np.float32)
+    # the teacher ranks on the obstacles a camera of the detector's range could have shown
+    scorer = CandidateScorer(world, sight_of(cand_cfg, params))
     brake = cand_cfg.brake_fraction * params.max_decel
-    for k, i in enumerate(rows):
-        pose = (float(ep.x[i]), float(ep.y[i]), float(ep.heading[i]))
-        rgb = camera.render_world(world, pose, float(ep.t[i]), k)
+    for k in range(n_frames):
+        t = float(drive.t[k])
+        pose = (float(drive.x[k]), float(drive.y[k]), float(drive.heading[k]))
+        rgb = camera.render_world(world, pose, t, k)
         frames[k] = resize_frame(rgb)
         pilot[k] = pilotnet_preprocess(rgb)  # integral values 0..255: exact in uint8
         reference[k] = reference_window(route_xy, pose, back, ahead, config.ref_points)
-        cand = build_candidates(route_xy, pose, float(ep.speed[i]), allowed, params, cand_cfg)
-        scores[k] = scorer.score(cand, float(ep.t[i]), allowed, cand_cfg.dt, brake)
-    states = np.stack((ep.x[rows], ep.y[rows], ep.heading[rows], ep.speed[rows], ep.steer[rows]), axis=-1)
+        v = float(drive.speed[k])
+        # m/s, the candidates' level 1, from what the daemon knows too (the route, its limit, the pose)
+        allowed[k] = allowed_speed(route_xy, pose, v, rd.speed_limit, params, cand_cfg)
+        cand = build_candidates(route_xy, pose, v, float(allowed[k]), params, cand_cfg)
+        scores[k] = scorer.score(cand, t, float(allowed[k]), cand_cfg.dt, brake)
+        widths[k] = scorer.width(cand.s0, t, max(settings.horizon * v, 2.0 * params.length))
+    states = np.stack((drive.x, drive.y, drive.heading, drive.speed, drive.steer), axis=-1)
     return {
         "frames": frames,
         "pilot": pilot,
         "states": states.astype(np.float32),
         "reference": reference,
-        "c": c_all[rows].astype(np.float32),
-        "w": w_all[rows].astype(np.float32),
-        "w_now": w_now[rows].astype(np.float32),
-        "steer": steer_label[rows].astype(np.float32),
-        "speed": (ep.speed_cmd[rows] / params.max_speed).astype(np.float32),
+        "w": widths,
+        "allowed": allowed,
         "scores": scores,
-        "t": ep.t[rows].astype(np.float32),
-        "route": np.array(route),
+        "t": drive.t.astype(np.float32),
+        "route": np.array(rd.name),
         "seed": np.array(seed),
         "vehicle": np.array(params.name),
-        "outcome": np.array(ep.outcome.name),
     }
 
 
 def episode_plan(routes: Sequence[str], episodes: int, seed: int) -> list[tuple[str, int]]:
-    """(route, world seed) of each episode: round-robin over the routes, seeds seed, seed + 1, ..."""
+    """(route, world seed) of each episode: round-robin over the routes, each episode its own seed
+    (seed, seed + 1, ...): the seed sets the world and the camera's lighting, so a seed shared by
+    every route's episode would give the whole dataset as few lightings as it has rounds."""
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
     for name in routes:
         if name not in ROUTES:
             raise KeyError(f"unknown route {name!r}; choose from {', '.join(route_names())}")
-    plan = [(routes[k % len(routes)], seed + k // len(routes)) for k in range(episodes)]
+    plan = [(routes[k % len(routes)], seed + k) for k in range(episodes)]
     for _, s in plan:
         check_training_seed(s)
     return plan
@@ -323,42 +386,50 @@ def window_states(states_world: F32, end: int, tau: int, state_dim: int) -> F32:
 
 
 class LvdDataset:
-    """Every shard of a dataset directory in memory."""
+    """Every shard of one or more dataset directories in memory (the teacher's dataset, then the
+    DAgger rounds' shards: `replay.eval.dagger`)."""
 
-    def __init__(self, directory: str | Path, config: LvdNetConfig) -> None:
-        root = Path(directory)
-        meta_path = root / META_FILE
-        if not meta_path.exists():
-            raise FileNotFoundError(f"{root}: no {META_FILE} (generate it with `lvd train dataset`)")
-        self.meta = json.loads(meta_path.read_text())
+    def __init__(self, directory: str | Path | Sequence[str | Path], config: LvdNetConfig) -> None:
+        roots = [Path(directory)] if isinstance(directory, (str, Path)) else [Path(d) for d in directory]
+        if not roots:
+            raise ValueError("LvdDataset needs at least one dataset directory")
+        metas = []
+        for root in roots:
+            meta_path = root / META_FILE
+            if not meta_path.exists():
+                raise FileNotFoundError(f"{root}: no {META_FILE} (generate it with `lvd train dataset`)")
+            metas.append(json.loads(meta_path.read_text()))
+        self.meta = metas[0]
         self.config = config
         self.episodes: list[Episode] = []
-        for name in self.meta["shards"]:
-            with np.load(root / name) as z:
-                ep = Episode(
-                    str(z["route"]),
-                    int(z["seed"]),
-                    str(z["vehicle"]),
-                    z["frames"],
-                    z["pilot"],
-                    z["states"],
-                    z["reference"],
-                    z["c"],
-                    z["w"],
-                    z["steer"],
-                    z["speed"] if "speed" in z.files else None,
-                    z["scores"] if "scores" in z.files else None,
-                )
-            if ep.reference.shape[1] != config.ref_points:
-                raise ValueError(
-                    f"{name}: {ep.reference.shape[1]} reference points, the network wants {config.ref_points}"
-                )
-            if ep.frames.shape[1:3] != (config.image_height, config.image_width):
-                raise ValueError(
-                    f"{name}: frames {ep.frames.shape[1:3]}, "
-                    f"the network wants {config.image_height}x{config.image_width}"
-                )
-            self.episodes.append(ep)
+        for root, meta in zip(roots, metas, strict=True):
+            for name in meta["shards"]:
+                self.episodes.append(self._load(root, name, config))
+
+    @staticmethod
+    def _load(root: Path, name: str, config: LvdNetConfig) -> Episode:
+        with np.load(root / name) as z:
+            ep = Episode(
+                str(z["route"]),
+                int(z["seed"]),
+                str(z["vehicle"]),
+                z["frames"],
+                z["pilot"],
+                z["states"],
+                z["reference"],
+                z["c"],
+                z["w"],
+                z["steer"],
+                z["speed"] if "speed" in z.files else None,
+                z["scores"] if "scores" in z.files else None,
+            )
+        if ep.reference.shape[1] != config.ref_points:
+            raise ValueError(f"{name}: {ep.reference.shape[1]} reference points, the network wants {config.ref_points}")
+        if ep.frames.shape[1:3] != (config.image_height, config.image_width):
+            raise ValueError(
+                f"{name}: frames {ep.frames.shape[1:3]}, the network wants {config.image_height}x{config.image_width}"
+            )
+        return ep
 
     def __len__(self) -> int:
         return sum(len(e) for e in self.episodes)

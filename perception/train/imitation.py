@@ -1,9 +1,12 @@
 """Imitation learning of the LVD network: regression of (c, w) on the expert's labels.
 
 Loss: Huber on the curvature error in units of `c_unit(vehicle)` = 0.2 / vehicle length (1/m; so
-a passenger car's and a model car's curves weigh alike) plus binary cross-entropy on w in [0, 1].
-The split into training and validation is by episode (seeded). Adam with the learning rate decayed per
-epoch, seeded; the Q head is not trained here (Q-learning's). A checkpoint (model,
+a passenger car's and a model car's curves weigh alike) plus binary cross-entropy on w in [0, 1],
+plus (`score_weight`, where the shards carry the teacher's `scores`) the cross-entropy of the Q
+layers' scores of the route-relative candidates (`LvdNet.route_values`) against the teacher's soft
+targets (`candidate_scores.soft_targets`): the network learns which candidate the teacher ranks
+first. The split into training and validation is by episode (seeded). Adam with the learning rate
+decayed per epoch, seeded. A checkpoint (model,
 optimiser, epoch, history) after every epoch; `resume=True` continues from it and, the data order
 being a function of (seed, epoch) alone, reaches the same weights as an uninterrupted run.
 
@@ -20,7 +23,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,12 +35,16 @@ from numpy.typing import NDArray
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from perception.candidates import CandidateSettings, candidate_descriptors
 from perception.lvd_net import LvdNet, LvdNetConfig
+from perception.train.candidate_scores import TEMPERATURE, decision_weights, soft_target_loss
 from perception.train.checkpoint import write_checkpoint
 from perception.train.dataset import LvdDataset, to_input, window_indices, window_states
 from perception.train.distributed import DistInfo, all_mean, barrier, init_from_env, shutdown, spawn, wrap
 
 Report = Callable[[str], None]
+# the candidate that drives on as if nothing were there: the lane centre at full speed
+DEFAULT_CANDIDATE = CandidateSettings().offsets.index(0.0) * len(CandidateSettings().levels)
 
 
 @dataclass(frozen=True)
@@ -51,6 +58,11 @@ class ImitationSettings:
     val_fraction: float = 0.15
     seed: int = 0
     w_weight: float = 1.0  # weight of the BCE on w against the Huber on c
+    score_weight: float = 1.0  # weight of the candidate ranking's cross-entropy (0: the Q layers stay untrained)
+    decision_boost: float = 4.0  # extra weight of the ranking on decision frames (`decision_weights`)
+    # colour jitter of the training frames (`jitter`): per channel gain 1 +- j and offset +- j (of
+    # the [-1, 1] range): lightings the dataset's worlds did not have
+    colour_jitter: float = 0.15
     max_steps: int | None = None  # per epoch (tests, smoke runs); None: the whole epoch
     log_every: int = 20  # steps between progress lines
     threads: int = 1  # torch threads of a single process (1 measured 2x faster than 2 on the shared cores)
@@ -90,6 +102,7 @@ class ChunkSet(Dataset[dict[str, NDArray[Any]]]):
             "c": ep.c[ends],
             "w": ep.w[ends],
             "c_unit": np.full(len(ends), c_unit(self.lengths[ep.vehicle]), np.float32),
+            "scores": np.zeros((len(ends), 0), np.float32) if ep.scores is None else ep.scores[ends],
         }
 
 
@@ -104,27 +117,67 @@ def collate(items: list[dict[str, NDArray[Any]]]) -> dict[str, Tensor]:
         "c": torch.from_numpy(np.concatenate([it["c"] for it in items])),
         "w": torch.from_numpy(np.concatenate([it["w"] for it in items])),
         "c_unit": torch.from_numpy(np.concatenate([it["c_unit"] for it in items])),
+        "scores": torch.from_numpy(_stack_scores([it["scores"] for it in items])),
     }
 
 
+def _stack_scores(parts: list[NDArray[np.float32]]) -> NDArray[np.float32]:
+    """The chunks' teacher scores stacked; [B, 0] unless every chunk has them."""
+    if any(p.shape[1] == 0 for p in parts):
+        return np.zeros((sum(len(p) for p in parts), 0), np.float32)
+    return np.concatenate(parts)
+
+
 class ChunkModel(nn.Module):
-    """Encode a chunk's frames once, gather the windows, run the heads: [F, 3, h, w] -> [B, 2]."""
+    """Encode a chunk's frames once, gather the windows, run the heads: [F, 3, h, w] -> [B, 2 + K]
+    ((c, w), then the scores of the K route-relative candidates, `perception.candidates` order)."""
 
     def __init__(self, net: LvdNet) -> None:
         super().__init__()
         self.net = net
+        self.register_buffer("descriptors", torch.from_numpy(candidate_descriptors()).float(), persistent=False)
 
     def forward(self, frames: Tensor, index: Tensor, states: Tensor, reference: Tensor) -> Tensor:
         feats = self.net.encode_frames(frames)
-        out: Tensor = self.net.forward_features(feats[index], states, reference)
-        return out
+        latent = self.net.latent(feats[index], states, reference)
+        scores = self.net.route_values(latent, self.descriptors)  # type: ignore[arg-type]
+        return torch.cat((self.net.heads(latent), scores), dim=-1)
 
 
-def imitation_loss(pred: Tensor, batch: dict[str, Tensor], w_weight: float) -> Tensor:
-    c_err = (pred[:, 0] - batch["c"]) / batch["c_unit"]
-    huber = F.huber_loss(c_err, torch.zeros_like(c_err), delta=1.0)
+def jitter(frames: Tensor, strength: float) -> Tensor:
+    """Frames [F, 3, h, w] in [-1, 1] with one random gain and offset per channel (torch's seeded
+    generator: the same for a seed and epoch), clamped to the range."""
+    if strength <= 0.0:
+        return frames
+    gain = 1.0 + strength * (2.0 * torch.rand(1, 3, 1, 1) - 1.0)
+    offset = strength * (2.0 * torch.rand(1, 3, 1, 1) - 1.0)
+    return (frames * gain + offset).clamp(-1.0, 1.0)
+
+
+def imitation_loss(
+    pred: Tensor, batch: dict[str, Tensor], w_weight: float, score_weight: float = 1.0, decision_boost: float = 0.0
+) -> Tensor:
+    labelled = torch.isfinite(batch["c"])  # DAgger's frames carry no curvature label (NaN)
+    c_err = torch.where(labelled, (pred[:, 0] - torch.nan_to_num(batch["c"])) / batch["c_unit"], 0.0)
+    huber = F.huber_loss(c_err, torch.zeros_like(c_err), delta=1.0, reduction="sum") / labelled.sum().clamp(min=1)
     bce = F.binary_cross_entropy(pred[:, 1].clamp(1e-4, 1 - 1e-4), batch["w"].clamp(0.0, 1.0))
-    return huber + w_weight * bce
+    loss = huber + w_weight * bce
+    scores = batch["scores"]
+    if score_weight > 0.0 and scores.shape[1] > 0:
+        weights = decision_weights(scores, DEFAULT_CANDIDATE, decision_boost) if decision_boost > 0.0 else None
+        targets = torch.softmax(scores / TEMPERATURE, dim=-1)
+        loss = loss + score_weight * soft_target_loss(pred[:, 2:], targets, weights)
+    return loss
+
+
+def regret(chosen: NDArray[np.int64], scores: NDArray[np.float32]) -> tuple[float, float]:
+    """(mean regret, share of hits) of choosing candidate `chosen` [N] against the teacher's
+    scores [N, K]: the teacher's best score less that of the chosen one, and the share of samples
+    where the chosen one costs a hit's worth (>= 1) more than the best. NaN without scores."""
+    if scores.shape[1] == 0 or len(scores) == 0:
+        return math.nan, math.nan
+    gap = scores.max(axis=1) - scores[np.arange(len(scores)), chosen]
+    return float(gap.mean()), float(np.mean(gap >= 1.0))
 
 
 @dataclass
@@ -137,6 +190,12 @@ class EpochRecord:
     mean_mae_c: float  # predicting the training mean
     mean_mae_w: float
     wall_s: float
+    # the network's top-scored candidate against the teacher's scores on the validation samples
+    # (`regret`; NaN: no scores): mean regret and the share that costs a hit
+    val_regret: float = math.nan
+    val_hit_share: float = math.nan
+    prior_regret: float = math.nan  # ... always choosing the candidate the teacher ranks first most often
+    prior_hit_share: float = math.nan
 
 
 @dataclass
@@ -156,24 +215,35 @@ def _seed_all(seed: int) -> None:
     np.random.seed(seed % (2**32))
 
 
+@dataclass(frozen=True)
+class Evaluation:
+    loss: float  # mean over the samples
+    pred: NDArray[np.float32]  # [N, 2 + K] (c, w, candidate scores)
+    labels: NDArray[np.float32]  # [N, 2] (c, w)
+    scores: NDArray[np.float32]  # [N, K] the teacher's scores ([N, 0] without them)
+    routes: list[str]  # per sample
+
+
 def evaluate(
     model: ChunkModel, data: LvdDataset, episodes: list[int], settings: ImitationSettings, lengths: dict[str, float]
-) -> tuple[float, NDArray[np.float32], NDArray[np.float32], list[str]]:
-    """(mean loss, predictions [N, 2], labels [N, 2], route per sample) over the episodes."""
+) -> Evaluation:
+    """The model's loss, outputs and labels over the episodes."""
     chunks = ChunkSet(data, episodes, settings.chunk * settings.chunks, lengths)
-    preds, labels, routes, losses = [], [], [], []
+    preds, labels, scores, routes, losses = [], [], [], [], []
     model.eval()
     with torch.inference_mode():
         for i in range(len(chunks)):
             batch = collate([chunks[i]])
             pred = model(batch["frames"], batch["index"], batch["states"], batch["reference"])
-            losses.append(float(imitation_loss(pred, batch, settings.w_weight)) * len(pred))
+            loss = imitation_loss(pred, batch, settings.w_weight, settings.score_weight, settings.decision_boost)
+            losses.append(float(loss) * len(pred))
             preds.append(pred.numpy())
             labels.append(torch.stack((batch["c"], batch["w"]), dim=-1).numpy())
+            scores.append(batch["scores"].numpy())
             routes += [data.episodes[chunks.items[i][0]].route] * len(pred)
     model.train()
     p, y = np.concatenate(preds), np.concatenate(labels)
-    return sum(losses) / max(len(p), 1), p, y, routes
+    return Evaluation(sum(losses) / max(len(p), 1), p, y, _stack_scores(scores), routes)
 
 
 def vehicle_lengths() -> dict[str, float]:
@@ -196,7 +266,7 @@ def net_from_checkpoint(path: str | Path) -> tuple[LvdNet, dict[str, Any]]:
 
 
 def train_imitation(
-    data_dir: str | Path,
+    data_dir: str | Path | Sequence[str | Path],
     out: str | Path,
     config: LvdNetConfig,
     settings: ImitationSettings,
@@ -218,8 +288,11 @@ def train_imitation(
     _seed_all(settings.seed)
     net = LvdNet(config)
     model = ChunkModel(net)
+    # the Q layers learn the teacher's ranking where every shard has scores; else they are left to
+    # Q-learning (and DDP wants every trained parameter used)
+    rank = settings.score_weight > 0.0 and all(data.episodes[e].scores is not None for e in train_eps)
     for name, p in net.named_parameters():
-        p.requires_grad_(not name.startswith("q_"))  # the Q head is Q-learning's (and DDP wants every param used)
+        p.requires_grad_(rank or not name.startswith("q_"))
     trained = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(trained, lr=settings.lr, weight_decay=settings.weight_decay)
     result = ImitationResult(train_episodes=train_eps, val_episodes=val_eps)
@@ -242,7 +315,8 @@ def train_imitation(
     )
     loader = DataLoader(chunks, batch_size=settings.chunks, sampler=sampler, collate_fn=collate, drop_last=True)
     train_labels = np.concatenate([np.stack((data.episodes[e].c, data.episodes[e].w), -1) for e in train_eps])
-    mean_label = train_labels.mean(axis=0)
+    mean_label = np.nanmean(train_labels, axis=0)
+    prior = _most_common_first(data, train_eps)
     steps_per_epoch = len(loader) if settings.max_steps is None else min(len(loader), settings.max_steps)
     total_steps = steps_per_epoch * (settings.epochs - start_epoch)
     say(
@@ -261,8 +335,11 @@ def train_imitation(
         for step, batch in enumerate(loader):
             if step >= steps_per_epoch:
                 break
-            pred = ddp_model(batch["frames"], batch["index"], batch["states"], batch["reference"])
-            loss = imitation_loss(pred, batch, settings.w_weight)
+            frames = jitter(batch["frames"], settings.colour_jitter)
+            pred = ddp_model(frames, batch["index"], batch["states"], batch["reference"])
+            loss = imitation_loss(
+                pred, batch, settings.w_weight, settings.score_weight if rank else 0.0, settings.decision_boost
+            )
             opt.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
             torch.nn.utils.clip_grad_norm_(trained, 5.0)
@@ -279,24 +356,33 @@ def train_imitation(
                 )
         record: EpochRecord | None = None
         if info.is_main:
-            val_loss, pred_val, y, routes = evaluate(model, data, val_eps, settings, lengths)
-            mae = np.abs(pred_val - y).mean(axis=0)
-            mean_mae = np.abs(mean_label[None, :] - y).mean(axis=0)
+            ev = evaluate(model, data, val_eps, settings, lengths)
+            y = ev.labels
+            mae = np.nanmean(np.abs(ev.pred[:, :2] - y), axis=0)
+            mean_mae = np.nanmean(np.abs(mean_label[None, :] - y), axis=0)
+            chosen = np.argmax(ev.pred[:, 2:], axis=1) if ev.scores.shape[1] else np.zeros(len(y), np.int64)
+            net_regret = regret(chosen, ev.scores)
+            prior_regret = regret(np.full(len(y), prior or 0), ev.scores)
             record = EpochRecord(
                 epoch + 1,
                 float(np.mean(losses)) if losses else math.nan,
-                val_loss,
+                ev.loss,
                 float(mae[0]),
                 float(mae[1]),
                 float(mean_mae[0]),
                 float(mean_mae[1]),
                 time.perf_counter() - t_ep,
+                *net_regret,
+                *prior_regret,
             )
             result.history.append(record)
-            result.val_c_true, result.val_c_pred, result.val_routes = y[:, 0].tolist(), pred_val[:, 0].tolist(), routes
+            result.val_c_true, result.val_c_pred = y[:, 0].tolist(), ev.pred[:, 0].tolist()
+            result.val_routes = ev.routes
             say(
-                f"imitation epoch {epoch + 1}: train {record.train_loss:.4f} val {val_loss:.4f}; "
-                f"val MAE c {mae[0]:.5f} 1/m (mean {mean_mae[0]:.5f}), w {mae[1]:.4f} (mean {mean_mae[1]:.4f})"
+                f"imitation epoch {epoch + 1}: train {record.train_loss:.4f} val {ev.loss:.4f}; "
+                f"val MAE c {mae[0]:.5f} 1/m (mean {mean_mae[0]:.5f}), w {mae[1]:.4f} (mean {mean_mae[1]:.4f}); "
+                f"candidate regret {record.val_regret:.3f}, hits {record.val_hit_share:.3f} "
+                f"(always the commonest: {record.prior_regret:.3f}, {record.prior_hit_share:.3f})"
             )
             save_checkpoint(out_path, net, opt, epoch + 1, config, settings, result)
         barrier(info)
@@ -306,6 +392,15 @@ def train_imitation(
         torch.save(net.state_dict(), Path(rank_dump) / f"rank{info.rank}.pt")
     result.wall_s = time.perf_counter() - wall0
     return result
+
+
+def _most_common_first(data: LvdDataset, episodes: list[int]) -> int | None:
+    """The candidate the teacher ranks first most often over the episodes (None: no scores)."""
+    scored = [sc for e in episodes if (sc := data.episodes[e].scores) is not None]
+    firsts = [np.argmax(sc, axis=1) for sc in scored]
+    if not firsts:
+        return None
+    return int(np.bincount(np.concatenate(firsts)).argmax())
 
 
 def save_checkpoint(
@@ -336,7 +431,12 @@ def save_checkpoint(
 
 
 def _worker(
-    data_dir: str, out: str, config: dict[str, Any], settings: dict[str, Any], resume: bool, rank_dump: str | None
+    data_dir: str | list[str],
+    out: str,
+    config: dict[str, Any],
+    settings: dict[str, Any],
+    resume: bool,
+    rank_dump: str | None,
 ) -> None:
     info = init_from_env()
     try:
@@ -355,7 +455,7 @@ def _worker(
 
 
 def run_imitation(
-    data_dir: str | Path,
+    data_dir: str | Path | Sequence[str | Path],
     out: str | Path,
     config: LvdNetConfig,
     settings: ImitationSettings,
@@ -371,7 +471,7 @@ def run_imitation(
         spawn(
             _worker,
             settings.nproc,
-            str(data_dir),
+            str(data_dir) if isinstance(data_dir, (str, Path)) else [str(d) for d in data_dir],
             str(out),
             config.to_dict(),
             asdict(settings),

@@ -3,7 +3,8 @@
 Plots: the imitation loss per step with the per-epoch validation loss, the Q-learning TD loss,
 PilotNet's loss, and predicted vs true c on the validation episodes. The markdown holds the exact
 command, the wall times, the validation errors against predicting the mean, the closed-loop
-ablation (imitation only vs imitation + Q-learning on evaluation seeds) and the weight hashes.
+ablation (imitation only vs imitation + Q-learning on evaluation seeds, where Q-learning ran) and
+the weight hashes.
 """
 
 from __future__ import annotations
@@ -167,18 +168,23 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
     im = summary.imitation
     if im is not None and im.history:
         lines += [
-            "## Imitation (regression of c, w on the expert's labels)",
+            "## Imitation (c, w on the teacher's labels; the candidates' ranking on its scores)",
             "",
             f"Split by episode: {len(im.train_episodes)} training, {len(im.val_episodes)} validation episodes.",
             "",
+            "Candidate regret: the teacher's best score less the score of the candidate the network ranks "
+            "first (score units; a hit costs >= 1); hits: the share of validation frames where that costs a "
+            "hit's worth. The peer: always the candidate the teacher ranks first most often.",
+            "",
             "| epoch | train loss | val loss | val MAE c (1/m) | mean-predictor MAE c | val MAE w "
-            "| mean-predictor MAE w |",
-            "|---|---|---|---|---|---|---|",
+            "| mean-predictor MAE w | candidate regret (peer) | hits (peer) |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in im.history:
             lines.append(
                 f"| {r.epoch} | {r.train_loss:.4f} | {r.val_loss:.4f} | {r.val_mae_c:.5f} | {r.mean_mae_c:.5f} | "
-                f"{r.val_mae_w:.4f} | {r.mean_mae_w:.4f} |"
+                f"{r.val_mae_w:.4f} | {r.mean_mae_w:.4f} | {r.val_regret:.3f} ({r.prior_regret:.3f}) | "
+                f"{r.val_hit_share:.3f} ({r.prior_hit_share:.3f}) |"
             )
         lines.append("")
     q = summary.qlearn

@@ -92,6 +92,17 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     aud.add_argument("--trials", dest="audit_trials", type=int, default=20, help="worlds per route")
     aud.add_argument("--seed", dest="audit_seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")
     aud.add_argument("--out", dest="audit_out", type=Path, default=None, help="write audit.md / audit.json here")
+    dag = sub.add_parser(
+        "dagger",
+        help="a DAgger round: LVD-NMPC drives training worlds mixed with the camera-limited expert; shards labelled",
+    )
+    dag.add_argument("--out", dest="dagger_out", type=Path, required=True, help="the round's shard directory")
+    dag.add_argument("--round", dest="dagger_round", type=int, default=1, help="1-based: sets the teacher's share")
+    dag.add_argument("--episodes", dest="dagger_episodes", type=int, default=48)
+    dag.add_argument("--beta0", type=float, default=0.5, help="the teacher's share of the driving in round 1")
+    dag.add_argument("--seed", dest="dagger_seed", type=int, default=500_000, help="first training world of round 1")
+    dag.add_argument("--vehicle", default="passenger-car", help="the vehicle whose routes are driven")
+    dag.add_argument("--lvd-weights", dest="dagger_weights", type=Path, default=DEFAULT_LVD_WEIGHTS)
     return ev
 
 
@@ -100,6 +111,8 @@ def run_eval_command(args: argparse.Namespace) -> int:
         return _offline(args)
     if getattr(args, "eval_command", None) == "audit":
         return _audit(args)
+    if getattr(args, "eval_command", None) == "dagger":
+        return _dagger(args)
     return _closed_loop(args)
 
 
@@ -231,6 +244,28 @@ def _audit(args: argparse.Namespace) -> int:
         (args.audit_out / "audit.json").write_text(json.dumps(result.to_json(), indent=2) + "\n")
         _say(f"lvd eval audit: {args.audit_out / 'audit.md'} and audit.json written")
     return 0 if result.expert_solves_all and result.camera_expert_within_bound else 1
+
+
+def _dagger(args: argparse.Namespace) -> int:
+    from perception.train.dataset import DatasetSettings, vehicle_routes
+    from perception.weights import WeightsError, load_lvd
+    from replay.eval.dagger import DaggerSettings, collect_round
+
+    if args.dagger_round < 1 or args.dagger_episodes < 1 or not 0.0 <= args.beta0 <= 1.0:
+        print("lvd eval dagger: --round and --episodes must be >= 1 and --beta0 in [0, 1]", file=sys.stderr)
+        return 2
+    try:
+        net, _ = load_lvd(args.dagger_weights)
+        routes = vehicle_routes(args.vehicle)
+        if not routes:
+            raise ValueError(f"no routes for vehicle {args.vehicle!r}")
+        settings = DaggerSettings(episodes=args.dagger_episodes, beta0=args.beta0, seed=args.dagger_seed)
+        out, rnd = args.dagger_out, args.dagger_round
+        collect_round(args.dagger_weights, out, rnd, routes, settings, DatasetSettings(), net.config, _say)
+    except (WeightsError, OSError, ValueError) as exc:
+        print(f"lvd eval dagger: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def _say(line: str) -> None:

@@ -257,6 +257,10 @@ def rerun_log(
         report.wall_s = time.perf_counter() - t0  # the re-run's work; stopping the child is not
     finally:
         outputs.finish()  # a control stage that ended early releases a waiting producer
+        if child is not None and thread is not None:
+            # the child's last message carries the frame counts: wait for it before closing the
+            # pipe (on a loaded machine the child can still be reading when the plans are done)
+            thread.join(DONE_TIMEOUT)
         if child is not None:
             child.close()
         if thread is not None:
@@ -286,6 +290,9 @@ def _read_inputs(
     finally:
         report.frames, report.missing_frames = stage.frames, stage.missing
         outputs.finish()
+
+
+DONE_TIMEOUT = 30.0  # s: how long the re-run waits for the perception child's last message
 
 
 class _Child:
@@ -324,7 +331,7 @@ class _Child:
                 else:
                     errors.append(RerunError(f"the perception process failed: {msg[1]}"))
                     return
-        except (EOFError, OSError) as exc:
+        except (EOFError, OSError, TypeError) as exc:  # TypeError: the pipe closed under a recv
             if not outputs.finished:  # not a re-run that stopped early and closed the pipe
                 errors.append(RerunError(f"the perception process died (code {self._proc.exitcode}): {exc!r}"))
         finally:

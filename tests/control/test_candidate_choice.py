@@ -32,9 +32,9 @@ def test_same_side_switches_need_only_the_small_margin() -> None:
 
 
 def test_a_kept_candidate_that_now_hits_is_dropped_at_once() -> None:
-    chooser = CandidateChooser(OFFSETS, ChoiceSettings(give_up=-0.5))
+    chooser = CandidateChooser(OFFSETS, ChoiceSettings(switch_margin=0.05, side_margin=0.3))
     assert chooser.choose([0.5, 0.0, 0.0, 0.0, 0.45]) == 0
-    assert chooser.choose([-0.6, -0.9, -0.9, -0.9, -0.4]) == 4  # below give_up: the best of the rest
+    assert chooser.choose([-1.6, -0.9, -0.9, -0.9, -0.4]) == 4  # a hit's cost below the best: the best
     assert chooser.choose([math.nan, 0.0, 0.1, 0.0, -0.4]) == 2  # a non-finite score drops it too
 
 

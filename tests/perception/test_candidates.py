@@ -8,7 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from perception.candidates import CandidateSettings, build_candidates, candidate_descriptors, lateral_ramp
+from perception.candidates import (
+    CandidateSettings,
+    allowed_speed,
+    build_candidates,
+    candidate_descriptors,
+    lateral_ramp,
+)
 from perception.route_line import frenet, frenet_to_world, polyline
 from vehicle.params import PASSENGER_CAR
 
@@ -106,3 +112,30 @@ def test_descriptors_follow_the_candidates_order() -> None:
     assert np.all(np.abs(d) <= 1.0)
     np.testing.assert_allclose(d[:, 0] * max(abs(o) for o in cfg.offsets), cands.offset)
     np.testing.assert_allclose(0.5 * (d[:, 1] + 1.0), cands.level)
+
+
+def test_allowed_speed_on_a_straight_is_the_stop_within_sight() -> None:
+    """No curve and a limit above it: the stop at 0.8 max_decel, a length short of the 60 m seen,
+    after the speed loop's lag at the speed driven."""
+    cfg = CandidateSettings()
+    for speed in (0.0, 15.0):
+        gap = 60.0 - cfg.standoff * P.length - speed * P.speed_time_constant
+        want = math.sqrt(2.0 * cfg.sight_decel * P.max_decel * gap)
+        got = allowed_speed(STRAIGHT, (100.0, 0.0, 0.0), speed, 30.0, P, cfg)
+        assert want - 0.6 < got <= want + 1e-9  # the seen road is sampled every quarter length
+    assert allowed_speed(STRAIGHT, (100.0, 0.0, 0.0), 0.0, 12.0, P) == 12.0  # the limit, when lower
+    assert allowed_speed(STRAIGHT, (100.0, 0.0, 0.0), 0.0, None, P) <= P.max_speed
+
+
+def test_allowed_speed_on_a_circle_is_the_curves() -> None:
+    """A 60 m circle: sqrt(a_lat R) = sqrt(2.5 * 60) = 12.2 m/s (the sight cap is higher there)."""
+    got = allowed_speed(CIRCLE, (0.0, -R, 0.0), 10.0, 30.0, P)
+    assert abs(got - math.sqrt(2.5 * R)) < 0.3
+
+
+def test_allowed_speed_sees_less_where_the_road_bends_out_of_view() -> None:
+    """A straight that turns hard left 20 m ahead: the road leaves the image there, so the stop must
+    fit in the ~20 m seen, far below the straight's 21 m/s."""
+    corner = np.array([[0.0, 0.0], [120.0, 0.0], [120.0, 100.0]])
+    before = allowed_speed(corner, (100.0, 0.0, 0.0), 0.0, 30.0, P)
+    assert before < 0.6 * allowed_speed(STRAIGHT, (100.0, 0.0, 0.0), 0.0, 30.0, P)

@@ -29,13 +29,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from vehicle.camera import PASSENGER_CAR_LENGTH, CameraGeometry
+from vehicle.camera import CameraGeometry, sight_range
 from vehicle.sim.expert import Expert, Other
 from vehicle.sim.world import Box
 
 FloatArray = NDArray[np.float64]
 
-SIGHT_RANGE = 60.0  # m on the passenger car: the detector's reliable range
 DECEL_FRACTION = 0.8  # of max_decel: the deceleration the sight cap plans with
 CAMERA_HZ = 20.0  # Hz: the camera's frame rate (the daemon's `rates.camera_hz`)
 
@@ -67,7 +66,7 @@ class LimitedExpert(Expert):
     def __post_init__(self) -> None:
         p = self.world.params
         if self.sight_range <= 0.0:
-            self.sight_range = SIGHT_RANGE * p.length / PASSENGER_CAR_LENGTH
+            self.sight_range = sight_range(p)
         if not 0.0 < self.decel_fraction <= 1.0:
             raise ValueError("decel_fraction must lie in (0, 1]")
         if self.camera is None:
@@ -149,17 +148,9 @@ class LimitedExpert(Expert):
         ahead = front + np.arange(0.0, self.sight_range + step, step)
         beyond = ahead > road.length
         ahead = np.minimum(ahead, road.length)
-        path = road.pose_at(ahead, self.lateral_plan(ahead))
-        veh = cam.world_to_vehicle(np.asarray(path, dtype=float)[..., :2], pose)
-        dx = veh[:, 0] - cam.mount.forward
-        half_fov = math.atan(0.5 * cam.intrinsics.width / cam.intrinsics.fx)
-        seen = (
-            (dx > 0) & (np.abs(np.arctan2(veh[:, 1], dx)) <= half_fov) & (np.hypot(dx, veh[:, 1]) <= self.sight_range)
-        ) | beyond
-        if bool(np.all(seen)):
-            return float(ahead[-1] - front) if not bool(beyond[-1]) else math.inf
-        first = int(np.argmin(seen))  # the first unseen sample
-        return max(0.0, float(ahead[first] - front) - step)
+        path = np.asarray(road.pose_at(ahead, self.lateral_plan(ahead)), dtype=float)
+        seen = cam.visible_distance(path[..., :2], front + np.arange(len(ahead)) * step, pose, self.sight_range, beyond)
+        return math.inf if seen >= (len(ahead) - 1) * step and bool(beyond[-1]) else seen
 
     # -- driving -------------------------------------------------------------------------------
     def speed_limit(self, s: float, speed: float, t: float) -> float:

@@ -9,7 +9,7 @@ import torch
 
 from perception.candidates import Candidates, CandidateSettings, build_candidates, candidate_descriptors
 from perception.lvd_net import LvdNet, LvdNetConfig
-from perception.train.candidate_scores import score_candidates, soft_target_loss, soft_targets
+from perception.train.candidate_scores import CandidateScorer, score_candidates, soft_target_loss, soft_targets
 from vehicle.params import PASSENGER_CAR
 from vehicle.sim.routes import road
 from vehicle.sim.world import EVAL_SEED_START, Box, DynamicObstacle, StaticObstacle, World
@@ -112,3 +112,28 @@ def test_soft_target_loss_is_least_at_the_targets() -> None:
     assert float(soft_target_loss(torch.tensor([[0.0, 1.0, 2.0]]), targets)) > float(at)
     with pytest.raises(ValueError, match="alike"):
         soft_target_loss(torch.zeros(1, 3), torch.zeros(1, 4))
+
+
+def test_traversable_width_is_the_widest_free_corridor_over_the_road() -> None:
+    w = _world()  # 7 m wide
+    scorer = CandidateScorer(w, sight=60.0)
+    assert scorer.width(20.0, 0.0, 30.0) == 1.0  # an empty road
+    w.static.append(StaticObstacle(Box(40.0, 1.5, 0.0, 1.0, 1.0, 1.0), 40.0, 1.5, False))  # d 1.0 .. 2.0
+    scorer = CandidateScorer(w, sight=60.0)
+    assert scorer.width(20.0, 0.0, 30.0) == pytest.approx(4.5 / 7.0)  # -3.5 .. 1.0 is free
+    assert scorer.width(20.0, 0.0, 10.0) == 1.0  # not yet within the stretch ahead
+    assert CandidateScorer(w, sight=10.0).width(20.0, 0.0, 30.0) == 1.0  # beyond sight
+    w.static.append(StaticObstacle(Box(41.0, -1.5, 0.0, 1.0, 4.0, 1.0), 41.0, -1.5, True))  # d -3.5 .. 0.5
+    assert CandidateScorer(w, sight=60.0).width(20.0, 0.0, 30.0) == 0.0  # 0.5 m between them: closed
+
+
+def test_the_teacher_does_not_rank_on_what_lies_beyond_sight() -> None:
+    w = _world()
+    w.static.append(StaticObstacle(Box(70.0, 0.0, 0.0, 1.0, 7.0, 1.0), 70.0, 0.0, True))  # a wall 50 m ahead
+    route_xy = w.road.pose_at(np.linspace(0.0, w.road.length, 301))[:, :2]
+    cand = build_candidates(route_xy, w.road.pose_at(20.0, 0.0), 20.0, ALLOWED, P, CFG)
+    brake = CFG.brake_fraction * P.max_decel
+    near = score_candidates(w, cand, 0.0, ALLOWED, CFG.dt, brake, sight=60.0)
+    blind = score_candidates(w, cand, 0.0, ALLOWED, CFG.dt, brake, sight=30.0)
+    fast = cand.index(0.0, 1.0)
+    assert near[fast] < blind[fast] - 1.0  # seen: 20 m/s cannot stop short of it; unseen: no wall

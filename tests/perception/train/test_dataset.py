@@ -38,15 +38,17 @@ def test_shards_hold_frames_labels_and_inputs(tiny: Path) -> None:
     cfg = tiny_config()
     data = LvdDataset(tiny, cfg)
     assert len(data.episodes) == 3
-    assert [(e.route, e.seed) for e in data.episodes] == [("arc-left-r30", 0), ("straight", 0), ("arc-left-r30", 1)]
+    assert [(e.route, e.seed) for e in data.episodes] == [("arc-left-r30", 0), ("straight", 1), ("arc-left-r30", 2)]
     ep = data.episodes[0]
     n = len(ep)
     assert n == 25  # frames at t = 0, 0.1, .., 2.4 s (the expert stops before 2.5 s)
     assert ep.frames.shape == (n, cfg.image_height, cfg.image_width, 3) and ep.frames.dtype == np.uint8
     assert ep.pilot.shape == (n, 3, 66, 200) and ep.pilot.dtype == np.uint8
     assert ep.reference.shape == (n, cfg.ref_points, 2)
-    assert np.all((ep.w >= 0) & (ep.w <= 1))
-    assert ep.w[-1] > ep.w[0]  # the expert accelerates from standstill
+    assert np.all((ep.w >= 0) & (ep.w <= 1))  # the traversable width
+    with np.load(tiny / data.meta["shards"][0]) as z:
+        assert z["w_speed"][-1] > z["w_speed"][0]  # the earlier label: the expert accelerates from standstill
+        assert np.all(z["allowed"] > 0) and np.all(z["allowed"] <= 30.0)
     assert np.all(np.isfinite(ep.c))
     # The reference window: 90 m ahead (3 s at top speed) along +x on the straight route, bending
     # left (+y) into the arc ahead on arc-left-r30.
@@ -102,7 +104,7 @@ def test_evaluation_seeds_are_refused() -> None:
     with pytest.raises(ValueError, match="not a training seed"):
         episode_plan(["straight"], 1, 1_000_000)
     with pytest.raises(ValueError, match="not a training seed"):
-        episode_plan(["straight", "circle"], 4, 999_999)  # the second round reaches 1_000_000
+        episode_plan(["straight", "circle"], 4, 999_999)  # the second episode reaches 1_000_000
     with pytest.raises(KeyError, match="unknown route"):
         episode_plan(["no-such-road"], 1, 0)
 
@@ -150,3 +152,20 @@ def test_recovery_data_labels_pilotnet_with_the_noise_free_command() -> None:
     label = noisy["steer"].astype(float)
     assert label.shape == actuated.shape
     assert np.abs(label - actuated).max() > 0.02  # during pulses the car steers more than the expert asks
+
+
+def test_the_teacher_is_the_camera_limited_expert_unless_asked(tiny: Path) -> None:
+    meta = LvdDataset(tiny, tiny_config()).meta
+    assert meta["settings"]["teacher"] == "limited"
+    with pytest.raises(ValueError, match="teacher"):
+        DatasetSettings(teacher="oracle")
+
+
+def test_a_dataset_can_span_directories(tiny: Path, tmp_path: Path) -> None:
+    """The teacher's dataset and the DAgger rounds' shards train together."""
+    more = make_tiny_dataset(tmp_path / "more", episodes=1)
+    both = LvdDataset([tiny, more], tiny_config())
+    assert len(both.episodes) == len(LvdDataset(tiny, tiny_config()).episodes) + 1
+    assert both.meta == LvdDataset(tiny, tiny_config()).meta  # the first directory's settings
+    with pytest.raises(ValueError, match="at least one"):
+        LvdDataset([], tiny_config())

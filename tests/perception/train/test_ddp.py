@@ -19,7 +19,7 @@ SETTINGS = ImitationSettings(epochs=2, chunk=6, chunks=1, lr=2e-3, val_fraction=
 def _train_loss(net: LvdNet, data_dir: Path) -> float:
     data = LvdDataset(data_dir, net.config)
     train, _ = data.split(SETTINGS.val_fraction, SETTINGS.seed)
-    loss, _, _, _ = evaluate(ChunkModel(net), data, train, SETTINGS, vehicle_lengths())
+    loss = evaluate(ChunkModel(net), data, train, SETTINGS, vehicle_lengths()).loss
     return loss
 
 

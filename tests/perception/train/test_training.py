@@ -33,7 +33,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _train_loss(net: LvdNet, data_dir: Path) -> float:
     data = LvdDataset(data_dir, net.config)
     train, _ = data.split(SETTINGS.val_fraction, SETTINGS.seed)
-    loss, _, _, _ = evaluate(ChunkModel(net), data, train, SETTINGS, vehicle_lengths())
+    loss = evaluate(ChunkModel(net), data, train, SETTINGS, vehicle_lengths()).loss
     return loss
 
 
@@ -110,3 +110,41 @@ def test_lvd_train_subcommands_parse_and_run(tmp_path: Path) -> None:
     assert run_train_command(bad) == 2  # a clear error, no traceback
     bad_seed = parser.parse_args(["train", "dataset", "--out", str(out), "--seed", "1000000"])
     assert run_train_command(bad_seed) == 2
+
+
+def test_frames_without_a_curvature_label_train_only_the_others(tiny: Path) -> None:
+    """DAgger's frames carry NaN for c: the loss is the labelled samples' c term plus every sample's w
+    and ranking terms, finite, and the same as without those samples' c."""
+    from perception.train.imitation import ChunkSet, collate, imitation_loss
+
+    torch.manual_seed(0)
+    net = LvdNet(tiny_config())
+    data = LvdDataset(tiny, net.config)
+    batch = collate([ChunkSet(data, [0], 6, vehicle_lengths())[0]])
+    model = ChunkModel(net)
+    with torch.no_grad():
+        pred = model(batch["frames"], batch["index"], batch["states"], batch["reference"])
+    masked = dict(batch)
+    masked["c"] = batch["c"].clone()
+    masked["c"][3:] = float("nan")
+    loss = imitation_loss(pred, masked, 1.0)
+    assert torch.isfinite(loss)
+    head = {k: v[:3] if k in ("c", "w", "c_unit", "scores") else v for k, v in batch.items()}
+    c_only = imitation_loss(pred[:3], head, 0.0, 0.0)  # the labelled samples' c term
+    rest = imitation_loss(pred, batch, 1.0) - imitation_loss(pred, batch, 0.0, 0.0)  # w + ranking, all samples
+    assert float(loss) == pytest.approx(float(c_only + rest), rel=1e-5)
+
+
+def test_the_q_layers_learn_the_candidate_ranking_in_imitation(tiny: Path, tmp_path: Path) -> None:
+    """With scores in the shards the Q layers are trained (they move); with score_weight 0 they are not."""
+    torch.manual_seed(SETTINGS.seed)
+    init = {k: v.clone() for k, v in LvdNet(tiny_config()).state_dict().items() if k.startswith("q_")}
+    ranked = train_imitation(tiny, tmp_path / "a.ckpt", tiny_config(), SETTINGS)
+    net, _ = net_from_checkpoint(tmp_path / "a.ckpt")
+    moved = any(not torch.equal(v, net.state_dict()[k]) for k, v in init.items())
+    assert moved and np.isfinite(ranked.history[-1].val_regret) and np.isfinite(ranked.history[-1].prior_regret)
+    from dataclasses import replace
+
+    train_imitation(tiny, tmp_path / "b.ckpt", tiny_config(), replace(SETTINGS, score_weight=0.0))
+    still, _ = net_from_checkpoint(tmp_path / "b.ckpt")
+    assert all(torch.equal(v, still.state_dict()[k]) for k, v in init.items())

@@ -7,9 +7,10 @@ import math
 
 import numpy as np
 
+from vehicle.camera import SIGHT_RANGE
 from vehicle.params import PASSENGER_CAR
 from vehicle.sim.expert import Expert, run_episode
-from vehicle.sim.limited_expert import SIGHT_RANGE, LimitedExpert
+from vehicle.sim.limited_expert import LimitedExpert
 from vehicle.sim.routes import road
 from vehicle.sim.world import Box, DynamicObstacle, Outcome, StaticObstacle, World, evaluation_seeds, make_world
 

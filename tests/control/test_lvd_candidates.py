@@ -1,0 +1,100 @@
+"""LVD-NMPC driving the route-relative candidates: the candidate the scores rank first is the
+desired trajectory, built by the same functions as the training labels; w below the stop width
+drives that offset's stop; scores that are missing or not finite stop the car."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from control.mpc.settings import MpcSettings
+from control.policies.interface import PerceptionOutput, RouteView, VehicleState
+from control.policies.lvd_nmpc import STOP_WIDTH, LvdNmpcPolicy
+from perception.candidates import CandidateSettings, allowed_speed, build_candidates, candidate_grid
+from perception.inference import LvdPerception
+from perception.lvd_net import LvdNet, LvdNetConfig
+from vehicle.params import PASSENGER_CAR
+
+P = PASSENGER_CAR
+CFG = CandidateSettings()
+XY = np.stack((np.linspace(0.0, 400.0, 201), np.zeros(201)), axis=1)
+ROUTE = RouteView.from_points("straight", XY, width=np.full(201, 7.0), speed_limit=np.full(201, 25.0))
+STATE = VehicleState(stamp=1.0, x=50.0, y=0.0, heading=0.0, speed=12.0)
+
+
+def _policy() -> LvdNmpcPolicy:
+    torch.manual_seed(0)
+    net = LvdNet(LvdNetConfig()).eval()
+    return LvdNmpcPolicy(P, LvdPerception(net, None, P, num_threads=1), MpcSettings(), candidates=CFG)
+
+
+def _scores(best: int) -> np.ndarray:
+    out = np.zeros(CFG.count)
+    out[best] = 1.0
+    return out
+
+
+def _perception(scores: np.ndarray | None, w: float = 0.8) -> PerceptionOutput:
+    return PerceptionOutput(0.9, 0.0, w, 0.0, scores=scores)
+
+
+def test_the_top_scored_candidate_is_the_desired_trajectory_the_training_labels_use() -> None:
+    policy = _policy()
+    offsets, levels = candidate_grid(CFG)
+    k = int(np.flatnonzero((offsets == 1.75) & (levels == 1.0))[0])
+    out = policy.control(STATE, ROUTE, _perception(_scores(k)))
+    assert policy.chosen == k and not out.stop_requested
+    # the training labels' candidates from the same pose and speed (the policy starts the profile at
+    # the speed last commanded, the measured one on its first step)
+    top = allowed_speed(XY, STATE.pose, STATE.speed, 25.0, P, CFG)
+    same = build_candidates(XY, STATE.pose, STATE.speed, top, P, CFG)
+    np.testing.assert_allclose(out.desired, same.path[k], atol=1e-9)
+    assert out.desired[-1, 1] > 1.0  # moving left towards +1.75 m
+    assert out.steer > 0.0  # and steering left
+
+
+def test_hysteresis_keeps_the_side_it_chose() -> None:
+    policy = _policy()
+    offsets, levels = candidate_grid(CFG)
+    left = int(np.flatnonzero((offsets == 1.75) & (levels == 1.0))[0])
+    right = int(np.flatnonzero((offsets == -1.75) & (levels == 1.0))[0])
+    policy.control(STATE, ROUTE, _perception(_scores(left)))
+    close = _scores(left)
+    close[right] = 1.1  # better, but by less than the side margin
+    policy.control(STATE, ROUTE, _perception(close))
+    assert policy.chosen == left
+
+
+def test_a_closed_way_drives_the_stop() -> None:
+    policy = _policy()
+    offsets, levels = candidate_grid(CFG)
+    k = int(np.flatnonzero((offsets == 0.0) & (levels == 1.0))[0])
+    out = policy.control(STATE, ROUTE, _perception(_scores(k), w=0.5 * STOP_WIDTH))
+    assert policy.chosen is not None and levels[policy.chosen] == 0.0 and offsets[policy.chosen] == 0.0
+    step = np.hypot(*np.diff(out.desired[:, :2], axis=0).T) / CFG.dt  # m/s along the desired path
+    brake = CFG.brake_fraction * P.max_decel  # m/s^2, the candidates' planning deceleration
+    assert np.all(np.diff(step) < 0.0)  # slowing all the way: 12 m/s less 2.25 m/s^2 for 3 s
+    assert abs(step[-1] - (STATE.speed - brake * CFG.horizon)) < 0.2 and out.speed < STATE.speed
+
+
+def test_missing_or_non_finite_scores_stop_the_car() -> None:
+    policy = _policy()
+    assert policy.control(STATE, ROUTE, _perception(None)).stop_requested
+    bad = _scores(0)
+    bad[3] = np.nan
+    assert policy.control(STATE, ROUTE, _perception(bad)).stop_requested
+
+
+def test_a_lateral_move_keeps_its_start_while_its_target_holds() -> None:
+    """Tick 2, 5 m on and part of the way over: the desired path is the first tick's plan (the same
+    lateral offset at the same arc length), not a ramp started afresh (flat at the car)."""
+    policy = _policy()
+    offsets, levels = candidate_grid(CFG)
+    k = int(np.flatnonzero((offsets == 1.75) & (levels == 1.0))[0])
+    first = policy.control(STATE, ROUTE, _perception(_scores(k))).desired
+    y_at = float(np.interp(55.0, first[:, 0], first[:, 1]))  # the plan's offset 5 m on
+    moved = VehicleState(stamp=1.4, x=55.0, y=y_at, heading=0.0, speed=12.0)
+    second = policy.control(moved, ROUTE, _perception(_scores(k))).desired
+    np.testing.assert_allclose(second[:, 1], np.interp(second[:, 0], first[:, 0], first[:, 1]), atol=0.02)
+    fresh = build_candidates(XY, moved.pose, 12.0, 20.0, P, CFG)  # what a restarted move would ask
+    assert abs(fresh.lateral[k, 5] - y_at) < abs(second[5, 1] - y_at)  # flatter at the car than the plan
