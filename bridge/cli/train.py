@@ -138,7 +138,7 @@ def _add_subcommands(sub: Any) -> None:
     al.add_argument("--work", default=None, help="dataset and checkpoints (default: <out>/../build/train)")
     al.add_argument("--report", default=None, help="the training report (default: <out>/report.md, plots beside it)")
     al.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
-    al.add_argument("--episodes", type=int, default=24)
+    al.add_argument("--episodes", type=int, default=180)
     al.add_argument("--epochs", type=int, default=6)
     al.add_argument("--pilot-epochs", type=int, default=3)
     al.add_argument(
@@ -292,7 +292,9 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     summary.imitation = run_imitation(data_dir, im_ckpt, config, im_settings, resume=True, report=say)
     if summary.imitation is not None and not summary.imitation.history:
         summary.notes.append("imitation resumed from a finished checkpoint (history in the checkpoint)")
-    summary.wall_s["imitation"] = time.perf_counter() - t0
+    # resumed: the epochs' own times (the checkpoint's history) count, not this call's
+    epochs_s = sum(r.wall_s for r in summary.imitation.history) if summary.imitation is not None else 0.0
+    summary.wall_s["imitation"] = max(time.perf_counter() - t0, epochs_s)
 
     net, _ = net_from_checkpoint(im_ckpt)
     if args.q_steps > 0:
@@ -309,7 +311,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     pilot, summary.pilotnet = train_pilotnet(
         data_dir, work / "pilotnet.ckpt", pilot_cfg, pilot_settings, lvd_config=config, resume=True, report=say
     )
-    summary.wall_s["pilotnet"] = time.perf_counter() - t0
+    summary.wall_s["pilotnet"] = max(time.perf_counter() - t0, summary.pilotnet.wall_s)
 
     if args.q_steps > 0:
         t0 = time.perf_counter()

@@ -59,7 +59,9 @@ class ImitationSettings:
     seed: int = 0
     w_weight: float = 1.0  # weight of the BCE on w against the Huber on c
     score_weight: float = 1.0  # weight of the candidate ranking's cross-entropy (0: the Q layers stay untrained)
-    decision_boost: float = 4.0  # extra weight of the ranking on decision frames (`decision_weights`)
+    # extra weight of the ranking on decision frames (`decision_weights`); 4 was tried: it shifts the
+    # ranking towards decisions the network cannot yet see (regret above the peer's), so 0
+    decision_boost: float = 0.0
     # colour jitter of the training frames (`jitter`): per channel gain 1 +- j and offset +- j (of
     # the [-1, 1] range): lightings the dataset's worlds did not have
     colour_jitter: float = 0.15

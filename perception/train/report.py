@@ -120,21 +120,23 @@ def ablation_table(episodes: Sequence[EvalEpisode]) -> list[str]:
 
 
 STANDARD_NOTES = [
-    "Labels: c is `vehicle.sim.expert.path_labels`' curvature of the driven path over the next 3 s; w is the "
-    "mean speed over the next 3 s / max_speed (`perception.train.dataset.future_speed_fraction`, the inverse of "
-    "`geometry.desired_path`), not the current-speed fraction of `path_labels`, which from standstill says 0 "
-    "and, used as the target speed, never pulls away.",
+    "Labels: c is `vehicle.sim.expert.path_labels`' curvature of the teacher's driven path over the next 3 s; "
+    "w is the traversable width (`candidate_scores.traversable_width`: the widest free corridor across the "
+    "road over the next 3 s at the current speed, within the camera's sight, over the road's width; 0 where no"
+    " corridor admits the car); the scores are the teacher's of every route-relative candidate from the "
+    "simulator's truth (`candidate_scores`), learnt as a softmax at `SCORE_TEMPERATURE`.",
+    "The teacher is the camera-limited expert (`--teacher`): it plans round what its camera has shown it and "
+    "never drives faster than lets it stop within what it sees. Each episode has its own world and lighting.",
     "The memory holds tau_i consecutive frames at the dataset's camera rate (metadata `camera_hz`): the live "
     "path must push frames at that rate (decimate a faster camera) for the network to see the same time span.",
-    "Imitation trains the CNN, the LSTMs, the projections and the c / w heads (the Q head is frozen: it is "
-    "Q-learning's). Q-learning trains the Q head only, on latents of the frozen trunk, so (c_hat, w_hat) and "
-    "the candidate grid stay as imitation left them.",
+    "Imitation trains everything: the CNN, the LSTMs, the projections, the c / w heads and the Q layers (on "
+    "the candidates' ranking), with colour jitter of the frames. The (c, w)-candidate Q-learning runs only "
+    "with `--q-steps` > 0: it would retrain the Q layers the route candidates' scores share.",
     "`--steer-noise`: DART-style recovery data: random steering pulses push the expert off its line and the "
-    "frames of the way back teach recovery (imitation of on-line driving alone drifts off the road in closed "
-    "loop: the DAgger effect the paper names). PilotNet's label there is the expert's noise-free steering "
-    "command (DART), elsewhere the actuated front-wheel angle.",
-    "Timings are wall-clock on the shared 2-core machine (other engineers' jobs may run at the same time); torch "
-    "uses 1 thread, which measured faster than 2 under that load.",
+    "frames of the way back teach recovery. PilotNet's label there is the expert's noise-free steering command"
+    " (DART), elsewhere the actuated front-wheel angle.",
+    "Timings are wall-clock on the shared 2-core machine; torch uses 1 thread, which measured faster than 2 "
+    "under that load.",
 ]
 
 

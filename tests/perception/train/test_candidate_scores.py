@@ -9,7 +9,13 @@ import torch
 
 from perception.candidates import Candidates, CandidateSettings, build_candidates, candidate_descriptors
 from perception.lvd_net import LvdNet, LvdNetConfig
-from perception.train.candidate_scores import CandidateScorer, score_candidates, soft_target_loss, soft_targets
+from perception.train.candidate_scores import (
+    CandidateScorer,
+    decision_weights,
+    score_candidates,
+    soft_target_loss,
+    soft_targets,
+)
 from vehicle.params import PASSENGER_CAR
 from vehicle.sim.routes import road
 from vehicle.sim.world import EVAL_SEED_START, Box, DynamicObstacle, StaticObstacle, World
@@ -137,3 +143,15 @@ def test_the_teacher_does_not_rank_on_what_lies_beyond_sight() -> None:
     blind = score_candidates(w, cand, 0.0, ALLOWED, CFG.dt, brake, sight=30.0)
     fast = cand.index(0.0, 1.0)
     assert near[fast] < blind[fast] - 1.0  # seen: 20 m/s cannot stop short of it; unseen: no wall
+
+
+def test_decision_weights_single_out_the_frames_where_the_lane_centre_is_wrong() -> None:
+    scores = torch.tensor([[1.0, 0.9, 0.2], [1.0, 0.2, 0.8], [0.5, 0.5, 0.5]])  # default: candidate 1
+    w = decision_weights(scores, default=1, boost=4.0)
+    assert w.tolist() == [1.0, 5.0, 1.0]  # only the second: its best beats the default by 0.8 > 0.3
+    per = torch.tensor([1.0, 2.0, 3.0])
+    logits = torch.zeros(3, 3)
+    targets = torch.softmax(scores / 0.1, dim=-1)
+    weighted = soft_target_loss(logits, targets, per)
+    plain = -(targets * torch.log_softmax(logits, dim=-1)).sum(dim=-1)
+    assert float(weighted) == pytest.approx(float((per * plain).sum() / per.sum()))
