@@ -213,10 +213,13 @@ def build_candidates(
     allowed_speed: float,
     params: VehicleParams,
     settings: CandidateSettings | None = None,
+    only: int | None = None,
 ) -> Candidates:
     """The candidates from the car at `pose` (world frame) driving at `speed` (m/s) on the route
     `route_xy` ([K, 2] world frame), where `allowed_speed` (m/s: the route's limit, the curve's,
-    the car's top speed, whichever is lowest) is level 1. ValueError for a non-finite input."""
+    the car's top speed, whichever is lowest) is level 1. `only`: just candidate `only` (the one
+    being driven; a `Candidates` of one, the same numbers as that row of all of them). ValueError
+    for a non-finite input or an index out of range."""
     cfg = settings or CandidateSettings()
     p = np.asarray(pose, dtype=float).reshape(-1)
     if p.shape[0] < 3 or not np.all(np.isfinite(p[:3])) or not math.isfinite(speed) or not math.isfinite(allowed_speed):
@@ -225,6 +228,10 @@ def build_candidates(
     s0, d0 = frenet(line, float(p[0]), float(p[1]))
     v0, v_top = max(0.0, speed), max(0.0, allowed_speed)
     offsets, levels = candidate_grid(cfg)
+    if only is not None:
+        if not 0 <= only < len(offsets):
+            raise ValueError(f"candidate {only} of {len(offsets)}")
+        offsets, levels = offsets[only : only + 1], levels[only : only + 1]
     n, dt = cfg.steps, cfg.dt
     speeds = np.stack(
         [speed_profile(v0, lv * v_top, n, dt, params.max_accel, cfg.brake_fraction * params.max_decel) for lv in levels]

@@ -83,7 +83,8 @@ class LvdNmpcPolicy:
         self.camera = CameraGeometry.for_vehicle(params)
         self.chooser: CandidateChooser | None = None
         if candidates is not None:
-            self.chooser = CandidateChooser(candidate_grid(candidates)[0], choice)
+            self._grid = candidate_grid(candidates)  # [K] offsets (m), [K] speed levels
+            self.chooser = CandidateChooser(self._grid[0], choice)
         self.chosen: int | None = None  # the candidate driven at the last step
         # (start s m, start offset m, target offset m, length m) of the lateral move being driven
         self._anchor: tuple[float, float, float, float] | None = None
@@ -164,17 +165,18 @@ class LvdNmpcPolicy:
         reach = p.max_speed**2 / (2.0 * cfg.brake_fraction * p.max_decel)  # m: the braking distance from top speed
         limit = route.lowest_speed_limit(s0, s0 + reach)
         top = allowed_speed(route.xy, state.pose, state.speed, limit, p, cfg, self.camera)
-        cand = build_candidates(route.xy, state.pose, v0, top, p, cfg)
         k = chooser.choose(scores)
-        if w < STOP_WIDTH:
-            k = cand.index(float(cand.offset[k]), 0.0)
+        offsets, levels = self._grid
+        if w < STOP_WIDTH:  # that offset's stop
+            k = int(np.argmin(np.abs(offsets - offsets[k]) + 10.0 * levels))
         self.chosen = k
-        target = float(cand.offset[k])
+        cand = build_candidates(route.xy, state.pose, v0, top, p, cfg, only=k)  # the one driven
+        target = float(cand.offset[0])
         a = self._anchor
         # a new target, or the car's arc length ran back (a loop's wrap): the move starts at the car
         if a is None or a[2] != target or cand.s0 < a[0] - p.length:
-            a = self._anchor = (cand.s0, cand.d0, target, float(cand.ramp[k]))
-        _, path = manoeuvre(polyline(route.xy), cand.s[k], *a)
+            a = self._anchor = (cand.s0, cand.d0, target, float(cand.ramp[0]))
+        _, path = manoeuvre(polyline(route.xy), cand.s[0], *a)
         out: FloatArray = path
         out[:, 2] = align_heading(out[:, 2], state.heading)
         return out

@@ -139,3 +139,17 @@ def test_allowed_speed_sees_less_where_the_road_bends_out_of_view() -> None:
     corner = np.array([[0.0, 0.0], [120.0, 0.0], [120.0, 100.0]])
     before = allowed_speed(corner, (100.0, 0.0, 0.0), 0.0, 30.0, P)
     assert before < 0.6 * allowed_speed(STRAIGHT, (100.0, 0.0, 0.0), 0.0, 30.0, P)
+
+
+def test_one_candidate_is_that_row_of_all_of_them() -> None:
+    """The policy builds only the candidate it drives; it must be the same trajectory."""
+    pose = (30.0, 0.4, 0.02)
+    every = build_candidates(CIRCLE, (0.0, -R + 0.3, 0.05), 9.0, 12.0, P)
+    for k in (0, 17, len(every) - 1):
+        one = build_candidates(CIRCLE, (0.0, -R + 0.3, 0.05), 9.0, 12.0, P, only=k)
+        assert len(one) == 1 and one.offset[0] == every.offset[k] and one.level[0] == every.level[k]
+        np.testing.assert_array_equal(one.path[0], every.path[k])
+        np.testing.assert_array_equal(one.speed[0], every.speed[k])
+        assert one.ramp[0] == every.ramp[k]
+    with pytest.raises(ValueError, match="candidate 36 of 36"):
+        build_candidates(STRAIGHT, pose, 9.0, 12.0, P, only=36)
