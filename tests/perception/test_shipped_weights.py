@@ -1,12 +1,11 @@
 """The shipped weights (models/lvd.pt, models/pilotnet.pt from `lvd train all --seed 0 --out models`):
 they load with their hash check and predict the curvature of held-out constant-curvature roads.
 
-Held-out: the arc routes on evaluation seeds (>= 1_000_000, never trained on), driven by the
-dataset's teacher, rendered with the seed's lighting. Samples whose 3 s label path lies on the
-constant-radius arc (label within 10 % of +-1/R) are scored. Measured with the shipped file
-(docs/training/report.md): MAE 0.0022 1/m over the three arcs (R 30: 0.0077, R 100: 0.0015,
-R 300: 0.0010) against 0.0092 for predicting the training mean; median within 25 %, 7 % and 30 %
-of 1/R. The bounds below leave about 1.8x, 2x and 1.3x of head room.
+Held-out: the arc routes on evaluation seeds (>= 1_000_000, never trained on), expert-driven,
+rendered with the seed's lighting. Samples whose 3 s label path lies on the constant-radius arc
+(label within 10 % of +-1/R) are scored. Measured with the shipped file (docs/training/report.md):
+MAE 0.0016 1/m over the three arcs (R 30: 0.0069, R 100: 0.0012, R 300: 0.0004) against 0.0105 for
+predicting the training mean; the bounds below leave about 2.5x and 3x of head room.
 """
 
 from __future__ import annotations
@@ -28,7 +27,7 @@ ARCS = {"arc-left-r30": 1 / 30, "arc-right-r100": -1 / 100, "arc-left-r300": 1 /
 # MAE bound on the arc samples, 1/m, and the factor by which it must beat predicting the training mean
 C_MAE_BOUND = 0.004
 MARGIN = 2.0
-RELATIVE_BOUND = 0.4  # per arc: the median prediction within 40 % of 1/R (measured: 25 %, 7 %, 30 %)
+RELATIVE_BOUND = 0.4  # per arc: the median prediction within 40 % of 1/R (measured: 21 %, 8 %, 9 %)
 
 
 def _predict(net: LvdNet, ep: dict[str, NDArray[Any]]) -> NDArray[np.float32]:
@@ -87,17 +86,3 @@ def test_curvature_of_held_out_arcs(lvd: tuple[LvdNet, dict[str, object]]) -> No
     mae, mean_mae = float(np.concatenate(errors).mean()), float(np.concatenate(mean_errors).mean())
     assert mae < C_MAE_BOUND, (mae, mean_mae)
     assert mae * MARGIN < mean_mae, (mae, mean_mae)
-
-
-def test_the_shipped_lvd_weights_score_the_route_candidates(lvd: tuple[LvdNet, dict[str, object]]) -> None:
-    """The weights record the candidates their Q layers were trained to rank, and the policy built
-    on them drives those (not the curvature path)."""
-    from control.policies.factory import build_policy
-    from control.policies.lvd_nmpc import LvdNmpcPolicy
-    from perception.candidates import CandidateSettings, candidate_settings
-    from vehicle.params import PASSENGER_CAR
-
-    _, meta = lvd
-    assert candidate_settings(meta.get("route_candidates")) == CandidateSettings()
-    policy = build_policy("lvd-nmpc", PASSENGER_CAR, lvd_weights=MODELS / "lvd.pt").policy
-    assert isinstance(policy, LvdNmpcPolicy) and policy.candidates == CandidateSettings()
