@@ -59,7 +59,7 @@ class VisionOutput:
     ready: bool = True  # the memory held tau_i frames (False: padded by repeating the oldest)
     # [K] the Q layers' scores of the route-relative candidates (`perception.candidates`, in
     # build_candidates' order): the paper's Q(s, z_d), in the teacher's score units relative to
-    # the best (0; `SCORE_TEMPERATURE`)
+    # the best (0; `SCORE_TEMPERATURE`); None without candidate settings (the curvature path)
     scores: FloatArray | None = None
 
 
@@ -117,8 +117,11 @@ class LvdPerception:
         self._last: VisionOutput | None = None
         self.errors: Counter[str] = Counter()
         self.frames = 0
-        # what the Q layers are told of each candidate (the settings the daemon builds them with)
-        self._descriptors = torch.from_numpy(candidate_descriptors(candidates)).float().to(self.device)
+        # what the Q layers are told of each candidate (the settings the daemon builds them with);
+        # None: weights that drive the curvature path, no candidate scores computed per frame
+        self._descriptors = (
+            None if candidates is None else torch.from_numpy(candidate_descriptors(candidates)).float().to(self.device)
+        )
 
     def reset(self) -> None:
         """Forget the history (new episode, route change)."""
@@ -167,11 +170,13 @@ class LvdPerception:
             states, ref = states.to(self.device), ref.to(self.device)
             latent = self.net.latent_projected(feats, states, ref)
             out = self.net.heads(latent)[0].cpu()
-            logits = self.net.route_values(latent, self._descriptors)[0].cpu().numpy().astype(float)
-            scores = SCORE_TEMPERATURE * (logits - float(np.max(logits)))  # score units, the best at 0
+            scores: FloatArray | None = None
+            if self._descriptors is not None:
+                logits = self.net.route_values(latent, self._descriptors)[0].cpu().numpy().astype(float)
+                scores = SCORE_TEMPERATURE * (logits - float(np.max(logits)))  # score units, the best at 0
         c, w = float(out[0]), float(out[1])
         self.frames += 1
-        if not (math.isfinite(c) and math.isfinite(w) and bool(np.all(np.isfinite(scores)))):
+        if not (math.isfinite(c) and math.isfinite(w) and (scores is None or bool(np.all(np.isfinite(scores))))):
             raise self._fail(
                 "non_finite", f"non-finite network output c={c}, w={w} at stamp {stamp}", NonFiniteOutputError
             )

@@ -189,10 +189,7 @@ def render_episode(
         ep, steer_label = noisy_episode(world, settings, np.random.default_rng([seed, 0xDA27]))
     c_all, w_now = ep.labels(params.max_speed, settings.c_horizon)
     w_speed = future_speed_fraction(ep.t, ep.x, ep.y, w_now, params.max_speed, settings.horizon)
-    period = 1.0 / settings.camera_hz
-    n_frames = math.floor(ep.t[-1] / period + 1e-9) + 1
-    rows = np.searchsorted(ep.t, np.arange(n_frames) * period - 1e-9)
-    rows = np.clip(rows, 0, len(ep.t) - 1)
+    rows = camera_rows(ep.t, settings.camera_hz)
     drive = Drive(ep.t[rows], ep.x[rows], ep.y[rows], ep.heading[rows], ep.speed[rows], ep.steer[rows])
     shard = label_frames(world, seed, drive, settings, config)
     shard.update(
@@ -204,6 +201,14 @@ def render_episode(
         outcome=np.array(ep.outcome.name),
     )
     return shard
+
+
+def camera_rows(t: FloatArray, camera_hz: float) -> NDArray[np.int64]:
+    """Indices into a drive sampled at times t (s, increasing) of its samples at each camera frame."""
+    period = 1.0 / camera_hz
+    n = math.floor(float(t[-1]) / period + 1e-9) + 1
+    rows: NDArray[np.int64] = np.clip(np.searchsorted(t, np.arange(n) * period - 1e-9), 0, len(t) - 1)
+    return rows
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,14 @@ from control.policies.factory import build_policy
 from control.policies.interface import ControlOutput, DrivingPolicy, Image, PerceptionOutput, RouteView, VehicleState
 from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNetConfig
-from perception.train.dataset import META_FILE, DatasetSettings, Drive, check_training_seed, label_frames
+from perception.train.dataset import (
+    META_FILE,
+    DatasetSettings,
+    Drive,
+    camera_rows,
+    check_training_seed,
+    label_frames,
+)
 from replay.eval.closed_loop import run_trial
 from replay.eval.reference_drivers import CameraExpertPolicy
 from vehicle.sim.routes import params_for, road
@@ -102,14 +109,6 @@ class MixedPolicy:
         return theirs if self.teacher_drives else mine
 
 
-def camera_rows(t: np.ndarray, camera_hz: float) -> np.ndarray:
-    """Indices into a drive sampled at times t (s, increasing) of its samples at each camera frame."""
-    period = 1.0 / camera_hz
-    n = math.floor(float(t[-1]) / period + 1e-9) + 1
-    rows: np.ndarray = np.clip(np.searchsorted(t, np.arange(n) * period - 1e-9), 0, len(t) - 1)
-    return rows
-
-
 def collect_round(
     weights: Path,
     out_dir: Path,
@@ -130,6 +129,7 @@ def collect_round(
     outcomes: dict[str, int] = {}
     total, teacher_share = 0, []
     first = settings.seed + 10_000 * (round_index - 1)
+    learners: dict[str, DrivingPolicy] = {}  # per vehicle: the weights loaded once (the trial resets it)
     for k in range(settings.episodes):
         route, seed = routes[k % len(routes)], first + k  # a seed (world, lighting) per episode
         check_training_seed(seed)
@@ -144,7 +144,9 @@ def collect_round(
         t0 = time.perf_counter()
         params = params_for(route)
         world = make_world(road(route), params, seed)
-        learner = build_policy("lvd-nmpc", params, lvd_weights=weights).policy
+        if params.name not in learners:
+            learners[params.name] = build_policy("lvd-nmpc", params, lvd_weights=weights).policy
+        learner = learners[params.name]
         mixed = MixedPolicy(learner, CameraExpertPolicy(world), beta, settings.segment_s, random.Random(seed))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # training seeds on purpose
@@ -189,4 +191,4 @@ def collect_round(
     return meta
 
 
-__all__ = ["DaggerSettings", "MixedPolicy", "camera_rows", "collect_round"]
+__all__ = ["DaggerSettings", "MixedPolicy", "collect_round"]

@@ -15,10 +15,10 @@ import torch
 
 from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNet
-from perception.train.dataset import DatasetSettings, LvdDataset
+from perception.train.dataset import DatasetSettings, LvdDataset, camera_rows
 from perception.weights import save_model
 from replay.eval.closed_loop import run_trial
-from replay.eval.dagger import DaggerSettings, MixedPolicy, camera_rows, collect_round
+from replay.eval.dagger import DaggerSettings, MixedPolicy, collect_round
 from tests.perception.train.tiny import tiny_config
 
 SEED = 500_000  # a training world
