@@ -28,9 +28,12 @@ from bridge.daemon.records import mpc_record, plan_message, state_sample
 from bridge.daemon.supervisor import Supervisor
 from bridge.record.log_format import SOLVER_TOPIC
 from bridge.runtime.aio import wait_event
+from bridge.runtime.in_order import InOrder
 from bridge.wire.messages import Plan
 from bridge.zenoh.pubsub import Publisher
 from control.policies.interface import ControlOutput, PerceptionOutput
+
+MAX_HELD = 8  # control steps (0.16 s at 50 Hz) held for an earlier one's bookkeeping; one races ahead by one
 
 
 class ControlLoop:
@@ -56,7 +59,7 @@ class ControlLoop:
         self._vision_event = asyncio.Event()  # a fresh vision output: run the step now
         self._vision_controlled = False  # the perception thread ran the vision-triggered step
         self._last_mpc_frame_stamp: float | None = None  # the frame of the last "mpc" latency sample
-        self._plan_seq = 0
+        self._in_order: InOrder[Step] = InOrder(MAX_HELD)  # the steps' bookkeeping in `Step.seq` order
 
     async def run(self) -> None:
         """Loop task `daemon:control`: a step every period, or at once on a fresh vision output."""
@@ -124,7 +127,22 @@ class ControlLoop:
         core.event("error", "control", f"control step failed: {exc!r}")
 
     def _after_control(self, step: Step) -> None:
-        """The bookkeeping of a control step whose command is already on its way."""
+        """The bookkeeping of the control steps in the order the policy ran them (`Step.seq`): a
+        policy keeps state from step to step (its last command, its chosen candidate), so the plans
+        must be logged in that order for `lvd replay rerun` to repeat them. A periodic step's result
+        reaches the loop one hop later than a vision step's post, so a step can arrive before the
+        one it followed; it waits here for that one (at most `MAX_HELD` steps: one whose bookkeeping
+        never comes, a bug, is skipped and counted rather than holding every later plan back)."""
+        lost = self._in_order.lost
+        due = self._in_order.push(step.seq, step)
+        if self._in_order.lost > lost:
+            self._core.counters["control.bookkeeping_lost"] += self._in_order.lost - lost
+            log.warning("control steps never reached the loop's bookkeeping: skipped (before step %d)", step.seq)
+        for each in due:
+            self._book(each)
+
+    def _book(self, step: Step) -> None:
+        """The bookkeeping of one control step whose command is already on its way."""
         core = self._core
         out, perception = step.out, step.perception
         if step.non_finite:
@@ -153,12 +171,10 @@ class ControlLoop:
     def _plan_message(self, step: Step) -> Plan | None:
         sample = state_sample(step.state)
         try:
-            plan = plan_message(
-                step.out, stamp=time.time(), seq=self._plan_seq, policy=self._core.policy.name, state=sample
-            )
+            # stamped when its command was ready: the plans' stamps follow the steps' order
+            name = self._core.policy.name
+            return plan_message(step.out, stamp=step.mpc_done, seq=step.seq, policy=name, state=sample)
         except ValueError as exc:
             self._core.counters["plan.invalid"] += 1
             log.warning("plan message not built: %s", exc)
             return None
-        self._plan_seq += 1
-        return plan

@@ -10,7 +10,7 @@ command to the CAN sender thread (`bridge.request`, replaced whole, and `sender.
 command's latency record before it (`CanTicks.pending`). It reads `vision_done` (`Shared`, the
 loop writes it) and `CanTicks.last_frame_stamp` (`Shared`, the CAN sender thread writes it).
 It touches no counter, the health monitor or the log: the loop's bookkeeping does, from the
-returned `Step`.
+returned `Step`, in the order of `Step.seq` (the order the policy ran, which a re-run repeats).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ class Step:
     state: VehicleState
     perception: PerceptionOutput | None
     mpc_done: float  # time.time() when the command was ready
+    seq: int = 0  # the steps' order on the control thread: the order of their plans
     non_finite: bool = False  # a non-finite command: none was sent (the loop counts it)
 
 
@@ -47,6 +48,7 @@ class ControlStep:
         self._ticks = ticks
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="lvd-control")
         self._controlled: PerceptionOutput | None = None  # the newest vision output a step used
+        self._seq = 0  # the next step's sequence number (this thread only)
         # loop -> this thread: time.time() when the newest fresh vision output was ready
         self.vision_done: Shared[float] = Shared("vision done", 0.0)
         # perception thread -> the loop's control task: the last vision-triggered step submitted
@@ -87,9 +89,13 @@ class ControlStep:
         self._controlled = perception
         out = core.policy.control(state, route, perception)
         mpc_done = time.time()
+        # numbered here, in the order the policy ran: the loop learns of the steps in another order
+        # (a periodic step's future takes one more hop than a vision step's post) and keeps this one
+        seq = self._seq
+        self._seq += 1
         if not (math.isfinite(out.steer) and math.isfinite(out.speed)):
             core.bridge.request(None)
-            return Step(out, state, perception, mpc_done, non_finite=True)
+            return Step(out, state, perception, mpc_done, seq, non_finite=True)
         request = ActuatorRequest(out.steer, out.speed)
         kick = False
         if perception is not None and perception.frame_stamp != self._ticks.last_frame_stamp.get():
@@ -101,4 +107,4 @@ class ControlStep:
         core.bridge.request(request)
         if kick:
             core.bridge.sender.kick()
-        return Step(out, state, perception, mpc_done)
+        return Step(out, state, perception, mpc_done, seq)
