@@ -10,11 +10,19 @@ frame would spend a third of its pixels on sky, 320 x 180 costs about 4x more. T
 per-frame path is measured by bench/inference.py against the 5 ms p99 budget (see
 models/README.md for the figures and the shared-machine caveat).
 Pixels are scaled to [-1, 1] (x / 127.5 - 1), RGB, channels first.
+
+The foveated layout (`Fovea`, weights whose config gives `fovea_horizon`): at 4x a 1 m box is
+6 px wide only 15 m ahead, too late for a sidestep at 10 m/s. The same 160 x 64 input is made of
+three bands of the full-size frame, each area-averaged to its share: the sky above the horizon
+(8 rows), the far road round the horizon at 1.25 rows and 2 columns a pixel (32 rows of the
+middle half of the frame: a 1 m box at 40 m is 5 x 8 px), and the near road at full width (24
+rows, about 7 x 4). The full-size decode costs about 0.5 ms more than the DCT-scaled one.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import cast
 
 import cv2
@@ -46,12 +54,65 @@ def crop_sky(image: Image, fraction: float = CROP_TOP) -> Image:
     return image[top:]
 
 
+@dataclass(frozen=True)
+class Fovea:
+    """The foveated layout of the network's input (the module docstring). Rows and widths are
+    fractions of the frame's, so any resolution of the same camera gives the same input."""
+
+    horizon: float  # fraction of the frame height at the horizon row (vehicle.camera.horizon_row)
+    above: float = 6 / 360  # the far band starts this far above the horizon (tall obstacles' tops)
+    below: float = 34 / 360  # and ends this far below it: the ground 14.6 m ahead of a 1.3 m camera
+    half_width: float = 0.25  # fraction of the frame width each side of the centre in the far band
+    sky_rows: int = 8  # input rows of the sky band (from the crop to the far band)
+    far_rows: int = 32  # input rows of the far band; the near band has the rest
+
+    def __post_init__(self) -> None:
+        if not CROP_TOP + 0.01 < self.horizon - self.above < self.horizon + self.below < 0.99:
+            raise ValueError(f"a fovea round the horizon at {self.horizon:.3f} of the frame does not fit in it")
+        if not 0.0 < self.half_width <= 0.5:
+            raise ValueError(f"fovea half_width must be in (0, 0.5], got {self.half_width}")
+
+    def bands(self, height: int, width: int) -> list[tuple[slice, slice]]:
+        """The (rows, columns) of the frame's sky, far and near bands."""
+        top, far0 = round(CROP_TOP * height), round((self.horizon - self.above) * height)
+        far1 = round((self.horizon + self.below) * height)
+        c0, c1 = round((0.5 - self.half_width) * width), round((0.5 + self.half_width) * width)
+        every = slice(0, width)
+        return [(slice(top, far0), every), (slice(far0, far1), slice(c0, c1)), (slice(far1, height), every)]
+
+
+def network_frame(
+    image: NDArray[np.generic], width: int = INPUT_WIDTH, height: int = INPUT_HEIGHT, fovea: Fovea | None = None
+) -> Image:
+    """RGB uint8 H x W x 3 -> uint8 height x width x 3: the sky crop area-averaged to the input size,
+    or `fovea`'s three bands each area-averaged to its rows."""
+    img = check_image(image)
+    if fovea is None:
+        return cast(Image, cv2.resize(crop_sky(img), (width, height), interpolation=cv2.INTER_AREA))
+    rows = (fovea.sky_rows, fovea.far_rows, height - fovea.sky_rows - fovea.far_rows)
+    if min(rows) < 1:
+        raise ValueError(f"a {height}-row input cannot hold the fovea's {fovea.sky_rows} + {fovea.far_rows} rows")
+    out = np.empty((height, width, 3), np.uint8)
+    r = 0
+    for (ys, xs), n in zip(fovea.bands(img.shape[0], img.shape[1]), rows, strict=True):
+        out[r : r + n] = cv2.resize(img[ys, xs], (width, n), interpolation=cv2.INTER_AREA)
+        r += n
+    return out
+
+
 def preprocess(
-    image: NDArray[np.generic], width: int = INPUT_WIDTH, height: int = INPUT_HEIGHT, crop_top: float = CROP_TOP
+    image: NDArray[np.generic],
+    width: int = INPUT_WIDTH,
+    height: int = INPUT_HEIGHT,
+    crop_top: float = CROP_TOP,
+    fovea: Fovea | None = None,
 ) -> Tensor3:
-    """RGB uint8 H x W x 3 -> float32 3 x height x width in [-1, 1]: sky crop, cv2.INTER_AREA resize."""
-    img = crop_sky(check_image(image), crop_top)
-    small = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    """RGB uint8 H x W x 3 -> float32 3 x height x width in [-1, 1]: sky crop and cv2.INTER_AREA
+    resize (or `fovea`'s bands, `network_frame`)."""
+    if fovea is None:
+        small = cv2.resize(crop_sky(check_image(image), crop_top), (width, height), interpolation=cv2.INTER_AREA)
+    else:
+        small = network_frame(image, width, height, fovea)
     out: Tensor3 = np.ascontiguousarray(small.transpose(2, 0, 1), dtype=np.float32)
     out *= 1.0 / 127.5
     out -= 1.0
@@ -63,12 +124,13 @@ def preprocess_batch(
     width: int = INPUT_WIDTH,
     height: int = INPUT_HEIGHT,
     crop_top: float = CROP_TOP,
+    fovea: Fovea | None = None,
 ) -> NDArray[np.float32]:
     """N RGB images (a sequence or an N x H x W x 3 array) -> float32 N x 3 x height x width."""
     n = len(images)
     out = np.empty((n, 3, height, width), dtype=np.float32)
     for i in range(n):
-        out[i] = preprocess(images[i], width, height, crop_top)
+        out[i] = preprocess(images[i], width, height, crop_top, fovea)
     return out
 
 
@@ -99,6 +161,17 @@ def dct_scale(
         if h - round(crop_top * h) >= input_height:
             return r
     return 1
+
+
+JPEG_QUALITY = 85  # the simulated camera's JPEG quality (bridge.sim.vehicle's frames)
+
+
+def encode_jpeg(rgb: NDArray[np.uint8], quality: int = JPEG_QUALITY) -> bytes:
+    """JPEG bytes of an RGB image (the simulated camera's encoding)."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return bytes(buf.tobytes())
 
 
 def decode_jpeg(data: bytes | bytearray | memoryview, reduce: int = 1) -> Image:

@@ -146,7 +146,8 @@ class LvdPerception:
         t0 = time.perf_counter()
         try:
             st = _state(state)
-            x = torch.from_numpy(preprocess(image_rgb, self.config.image_width, self.config.image_height))
+            cfg = self.config
+            x = torch.from_numpy(preprocess(image_rgb, cfg.image_width, cfg.image_height, fovea=cfg.fovea))
         except ValueError as exc:
             raise self._fail("bad_input", str(exc)) from exc
         last = self.memory.last_stamp

@@ -25,7 +25,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from perception.frames import INPUT_HEIGHT, INPUT_WIDTH
+from perception.frames import INPUT_HEIGHT, INPUT_WIDTH, Fovea
+from vehicle.camera import CameraGeometry
 from vehicle.params import VehicleParams
 
 
@@ -59,6 +60,9 @@ class LvdNetConfig:
     cand_n_w: int = 5
     cand_dc_frac: float = 0.0625  # c step as a fraction of c_scale
     cand_dw: float = 0.1
+    # the horizon row over the frame height of the camera trained on: the input's foveated layout
+    # (perception.frames.Fovea: far obstacles at 2.5x the pixels); None: the uniform 4x frame
+    fovea_horizon: float | None = None
 
     def __post_init__(self) -> None:
         positive = ("tau_i", "ref_points", "state_dim", "image_height", "image_width", "latent", "reduced")
@@ -70,6 +74,11 @@ class LvdNetConfig:
                 raise ValueError(f"LvdNetConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.state_dim < 5:
             raise ValueError("LvdNetConfig.state_dim must be >= 5 (x, y, heading, speed, steer)")
+        self.fovea  # noqa: B018 -- a horizon the fovea does not fit round raises here
+
+    @property
+    def fovea(self) -> Fovea | None:
+        return None if self.fovea_horizon is None else Fovea(self.fovea_horizon)
 
     @property
     def n_candidates(self) -> int:
@@ -83,9 +92,12 @@ class LvdNetConfig:
     @classmethod
     def for_vehicle(cls, params: VehicleParams, **overrides: Any) -> LvdNetConfig:
         """Scales for a vehicle: c_scale from its tightest turn (tan(max_steer) / wheelbase, capped at
-        0.5 1/m), speeds by its top speed, lengths by ~3 s at top speed."""
+        0.5 1/m), speeds by its top speed, lengths by ~3 s at top speed; the foveated input round
+        its camera's horizon."""
         kappa_max = math.tan(params.max_steer) / params.wheelbase
+        camera = CameraGeometry.for_vehicle(params)
         base: dict[str, Any] = {
+            "fovea_horizon": camera.horizon_row / camera.intrinsics.height,
             "c_scale": min(0.5, kappa_max),
             "speed_scale": params.max_speed,
             "length_scale": 3.0 * params.max_speed,

@@ -33,7 +33,8 @@ import can
 import numpy as np
 
 from bridge.record.log_writer import LogWriter
-from bridge.sim.vehicle import camera_frame, encode_jpeg, odometry_message, route_message, sigma_of
+from bridge.sim.vehicle import camera_frame, odometry_message, route_message, sigma_of
+from perception.frames import encode_jpeg
 from vehicle.params import VehicleParams
 from vehicle.sim.expert import Expert, ExpertConfig, default_max_time, path_labels
 from vehicle.sim.routes import ROUTES, params_for, road, route_names

@@ -32,10 +32,11 @@ from bridge.runtime.gc_pauses import freeze_startup_heap
 from bridge.runtime.periodic import TickStats, ticks
 from bridge.runtime.service import AsyncService
 from bridge.sim.ecu_service import EcuService
-from bridge.sim.vehicle import camera_frame, encode_jpeg, odometry_message, route_message, sigma_of
+from bridge.sim.vehicle import camera_frame, odometry_message, route_message, sigma_of
 from bridge.wire.messages import CameraFrame, Odometry, Route
 from bridge.zenoh.pubsub import Publisher
 from bridge.zenoh.session import ZenohSettings, open_session
+from perception.frames import encode_jpeg
 from vehicle.params import VehicleParams
 from vehicle.sim.plant import Odometry as PlantOdometry
 from vehicle.sim.routes import params_for, road

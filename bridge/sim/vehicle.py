@@ -1,12 +1,9 @@
 """Bus messages of the simulated vehicle, shared by its recorder (`bridge.sim.record`) and its
-real-time service (`bridge.sim.service`): camera, odometry and route messages and JPEG encoding.
+real-time service (`bridge.sim.service`): camera, odometry and route messages (the frames' JPEG
+encoding is `perception.frames.encode_jpeg`).
 The vehicle itself and its command frames are `vehicle.sim.step`'s."""
 
 from __future__ import annotations
-
-import cv2
-import numpy as np
-from numpy.typing import NDArray
 
 from bridge.wire.messages import CameraFrame, CameraIntrinsics, Odometry, Route, Sigma, Waypoint
 from vehicle.camera import Intrinsics
@@ -15,8 +12,6 @@ from vehicle.sim.plant import Odometry as PlantOdometry
 from vehicle.sim.plant import OdometryNoise
 from vehicle.sim.routes import Road
 
-JPEG_QUALITY = 85
-
 
 def sigma_of(noise: OdometryNoise) -> Sigma:
     return Sigma(x=noise.x, y=noise.y, heading=noise.heading, speed=noise.speed, yaw_rate=noise.yaw_rate)
@@ -24,14 +19,6 @@ def sigma_of(noise: OdometryNoise) -> Sigma:
 
 def camera_intrinsics(k: Intrinsics) -> CameraIntrinsics:
     return CameraIntrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy)
-
-
-def encode_jpeg(rgb: NDArray[np.uint8], quality: int = JPEG_QUALITY) -> bytes:
-    """JPEG bytes of an RGB image."""
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return bytes(buf.tobytes())
 
 
 def camera_frame(jpeg: bytes, intrinsics: Intrinsics, stamp: float, seq: int) -> CameraFrame:

@@ -71,7 +71,8 @@ def build_policy(
         perception = LvdPerception(net, net.config, params, num_threads=torch_threads, candidates=cands)
         camera_hz = meta.get("camera_hz")  # the frame rate the network's memory was trained on
         period = 1.0 / float(camera_hz) if camera_hz else None
-        size = (net.config.image_width, net.config.image_height) if dct_decode else None
+        # the foveated input needs the full-size frame; the uniform one is decoded at its DCT scale
+        size = (net.config.image_width, net.config.image_height) if dct_decode and net.config.fovea is None else None
         policy = LvdNmpcPolicy(params, perception, mpc_settings, frame_period=period, input_size=size, candidates=cands)
         return BuiltPolicy(policy, file_sha256(lvd_weights))
     if name == "pilotnet":

@@ -6,8 +6,9 @@ teacher (`DatasetSettings.teacher`: the camera-limited expert by default, or the
 lighting rendering a frame every 1 / camera_hz s of simulated time. One npz shard per episode
 holds, per camera frame:
 
-- `frames`  uint8 [N, h, w, 3]: the frame resized to the LVD network's input (INTER_AREA, as
-  `perception.frames.preprocess` does before normalising),
+- `frames`  uint8 [N, h, w, 3]: the frame as the camera sends it (a JPEG at the simulated camera's
+  quality, decoded) resized to the LVD network's input (`perception.frames.network_frame`, the
+  config's layout, as `perception.frames.preprocess` does before normalising),
 - `pilot`   uint8 [N, 66, 200, 3]: the PilotNet crop (sky removed) resized to its input,
 - `states`  float32 [N, 5]: world-frame (x, y, heading, speed, steer) of the vehicle (m, rad, m/s),
 - `reference` float32 [N, ref_points, 2]: the route window in the vehicle frame, built with the
@@ -39,13 +40,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
 from perception.candidates import CandidateSettings, allowed_speed, build_candidates, sight_of
-from perception.frames import INPUT_HEIGHT, INPUT_WIDTH, check_image, crop_sky
+from perception.frames import INPUT_HEIGHT, INPUT_WIDTH, Fovea, decode_jpeg, encode_jpeg, network_frame
 from perception.lvd_net import LvdNetConfig
 from perception.memory import history_indices, reference_extent, reference_window, states_in_frame
 from perception.pilotnet import PILOTNET_HEIGHT, PILOTNET_WIDTH, pilotnet_preprocess
@@ -98,10 +98,15 @@ def route_waypoints(rd: Road, params: VehicleParams) -> FloatArray:
     return out
 
 
-def resize_frame(rgb: U8) -> U8:
+def resize_frame(rgb: U8, fovea: Fovea | None = None) -> U8:
     """The frame at the LVD network's input size, uint8: `frames.preprocess` before its scaling."""
-    out: U8 = cv2.resize(crop_sky(check_image(rgb)), (INPUT_WIDTH, INPUT_HEIGHT), interpolation=cv2.INTER_AREA)  # type: ignore[assignment]
-    return out
+    return network_frame(rgb, INPUT_WIDTH, INPUT_HEIGHT, fovea)
+
+
+def as_sent(rgb: U8) -> U8:
+    """The rendered frame as the network gets it live: through the camera's JPEG (its artefacts
+    matter at the fovea's full resolution)."""
+    return decode_jpeg(encode_jpeg(rgb))
 
 
 def to_input(frames: U8) -> torch.Tensor:
@@ -250,8 +255,8 @@ def label_frames(
     for k in range(n_frames):
         t = float(drive.t[k])
         pose = (float(drive.x[k]), float(drive.y[k]), float(drive.heading[k]))
-        rgb = camera.render_world(world, pose, t, k)
-        frames[k] = resize_frame(rgb)
+        rgb = as_sent(camera.render_world(world, pose, t, k))
+        frames[k] = resize_frame(rgb, config.fovea)
         pilot[k] = pilotnet_preprocess(rgb)  # integral values 0..255: exact in uint8
         reference[k] = reference_window(route_xy, pose, back, ahead, config.ref_points)
         v = float(drive.speed[k])
@@ -408,6 +413,11 @@ class LvdDataset:
         self.config = config
         self.episodes: list[Episode] = []
         for root, meta in zip(roots, metas, strict=True):
+            made = meta.get("config", {}).get("fovea_horizon")
+            if made != config.fovea_horizon:  # frames of another layout would train on the wrong pixels
+                raise ValueError(
+                    f"{root}: frames made with fovea_horizon {made}, the network's is {config.fovea_horizon}"
+                )
             for name in meta["shards"]:
                 self.episodes.append(self._load(root, name, config))
 

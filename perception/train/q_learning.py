@@ -182,7 +182,7 @@ class ClosedLoop:
         self.frame += 1
         with torch.inference_mode():
             # the live path's per-frame cache (LvdPerception.on_frame): the frame's projected features
-            x = torch.from_numpy(preprocess(rgb)).unsqueeze(0)
+            x = torch.from_numpy(preprocess(rgb, fovea=self.net.config.fovea)).unsqueeze(0)
             feats = self.net.frame_projection(self.net.encode_frames(x))[0]
             self.memory.push(self.t, feats, (*pose, self.lag.speed, self.lag.steer))
             latent = self.net.latent_projected(*self.memory.inputs(self.route_xy))

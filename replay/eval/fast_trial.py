@@ -10,8 +10,8 @@ import time
 import numpy as np
 
 from bridge.can.safety import ActuatorRequest, EngagementState, SafetyEnvelope
-from bridge.sim.vehicle import encode_jpeg
 from control.policies.interface import DrivingPolicy, Image, PerceptionOutput, VehicleState, decode_camera_frame
+from perception.frames import encode_jpeg
 from replay.eval.trial_setup import (
     CONTROL_PERIOD,
     PERCEPTION_FAILURES,

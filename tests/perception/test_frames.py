@@ -90,7 +90,7 @@ def test_dct_scale_leaves_the_network_input_after_the_sky_crop() -> None:
 def test_a_dct_scaled_decode_feeds_the_network_the_same_image_closely() -> None:
     """A rendered road frame: the DCT-domain 1/4 decode then the sky crop gives the network's input
     size directly, within a few grey levels of the full decode + area resize."""
-    from bridge.sim.vehicle import encode_jpeg
+    from perception.frames import encode_jpeg
     from vehicle.params import PASSENGER_CAR
     from vehicle.sim.render import Camera
     from vehicle.sim.routes import road
@@ -107,3 +107,44 @@ def test_a_dct_scaled_decode_feeds_the_network_the_same_image_closely() -> None:
     assert scaled.shape == full.shape == (3, INPUT_HEIGHT, INPUT_WIDTH)
     diff = np.abs(scaled - full) * 127.5  # grey levels
     assert diff.mean() < 1.5 and np.percentile(diff, 99) < 12
+
+
+def test_the_fovea_is_three_area_averaged_bands() -> None:
+    from perception.frames import Fovea, network_frame
+
+    fovea = Fovea(157 / 360)
+    img = _image(4)
+    out = network_frame(img, fovea=fovea)
+    assert out.shape == (INPUT_HEIGHT, INPUT_WIDTH, 3) and out.dtype == np.uint8
+    (sky_r, _sky_c), (far_r, far_c), (near_r, near_c) = fovea.bands(360, 640)
+    assert (sky_r.start, sky_r.stop, far_r.start, far_r.stop, near_r.stop) == (104, 151, 151, 191, 360)
+    assert (far_c.start, far_c.stop) == (160, 480) and (near_c.start, near_c.stop) == (0, 640)
+    far = cv2.resize(img[151:191, 160:480], (INPUT_WIDTH, 32), interpolation=cv2.INTER_AREA)
+    near = cv2.resize(img[191:], (INPUT_WIDTH, INPUT_HEIGHT - 40), interpolation=cv2.INTER_AREA)
+    assert np.array_equal(out[8:40], far) and np.array_equal(out[40:], near)
+    pre = preprocess(img, fovea=fovea)
+    assert np.allclose(pre, out.transpose(2, 0, 1) / 127.5 - 1.0, atol=1e-6)
+
+
+def test_the_fovea_gives_a_far_obstacle_more_pixels() -> None:
+    """A 1 m box 40 m ahead of the passenger car's camera (10 x 10 px round the horizon) covers
+    about 2.5x the input pixels of the uniform layout, which leaves it at most 3 x 3."""
+    from perception.frames import Fovea, network_frame
+
+    img = np.zeros((360, 640, 3), np.uint8)
+    img[160:170, 315:325] = 255
+    uniform = network_frame(img)
+    foveated = network_frame(img, fovea=Fovea(157 / 360))
+    lit_uniform = int((uniform.max(axis=2) > 64).sum())
+    lit_fovea = int((foveated.max(axis=2) > 64).sum())
+    assert lit_uniform <= 9 and lit_fovea >= 2 * lit_uniform
+
+
+@pytest.mark.parametrize("horizon", [0.2, 0.99])
+def test_a_fovea_that_does_not_fit_the_frame_is_refused(horizon: float) -> None:
+    from perception.frames import Fovea
+
+    with pytest.raises(ValueError, match="does not fit"):
+        Fovea(horizon)
+    with pytest.raises(ValueError, match="half_width"):
+        Fovea(0.45, half_width=0.0)

@@ -79,7 +79,7 @@ def test_the_cache_matches_the_network_on_the_whole_sequence(
     p = LvdPerception(net, None, MODEL_CAR, num_threads=None)
     out = [p.on_frame(img, t, st, route) for img, t, st in frames][-1]
     last = frames[-tau:]
-    x = torch.from_numpy(preprocess_batch([f[0] for f in last])).unsqueeze(0)
+    x = torch.from_numpy(preprocess_batch([f[0] for f in last], fovea=net.config.fovea)).unsqueeze(0)
     st, ref = memory_inputs(np.stack([f[2] for f in last]), route, net.config, MODEL_CAR.max_speed)
     with torch.no_grad():
         full = net(x, torch.from_numpy(st).float().unsqueeze(0), torch.from_numpy(ref).float().unsqueeze(0))[0]

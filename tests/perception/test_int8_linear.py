@@ -92,8 +92,8 @@ def test_available_only_on_cpu() -> None:
 def test_policies_decode_camera_frames_at_their_own_scale() -> None:
     """LVD-NMPC decodes a 640 x 360 JPEG at 1/4 in the DCT domain (its 160 x 64 input after the sky
     crop), unless `dct_decode` is off; the detector and PilotNet keep full-size frames."""
-    from bridge.sim.vehicle import encode_jpeg
     from control.policies.interface import decode_camera_frame
+    from perception.frames import encode_jpeg
 
     params = preset("passenger-car")
     on = build_policy("lvd-nmpc", params).policy

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from bridge.daemon.perception_process import BadFrameError, PerceptionProcess, PerceptionProcessError, PerceptionSpec
-from bridge.sim.vehicle import encode_jpeg
 from control.policies.factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS, build_policy
 from control.policies.interface import RouteView, VehicleState
-from perception.frames import decode_jpeg
+from perception.frames import decode_jpeg, encode_jpeg
 from vehicle.sim.render import make_camera
 from vehicle.sim.routes import params_for, road
 from vehicle.sim.world import make_world

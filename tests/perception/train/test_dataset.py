@@ -64,12 +64,17 @@ def test_shards_hold_frames_labels_and_inputs(tiny: Path) -> None:
     assert first is not None and int(np.argmax(first[0])) == centre_full  # the empty straight's start
 
 
-def test_stored_frames_are_what_the_live_preprocess_gives() -> None:
+@pytest.mark.parametrize("foveated", [False, True])
+def test_stored_frames_are_what_the_live_preprocess_gives(foveated: bool) -> None:
+    from perception.frames import decode_jpeg, encode_jpeg
+    from perception.train.dataset import as_sent
+
     params = params_for("arc-left-r30")
     world = make_world(road("arc-left-r30"), params, 3)
+    fovea = LvdNetConfig.for_vehicle(params).fovea if foveated else None
     rgb = make_camera(params, 3).render_world(world, (0.0, 0.0, 0.0), 0.0, 0)
-    live = preprocess(rgb)
-    stored = to_input(resize_frame(rgb)[None])[0].numpy()
+    live = preprocess(decode_jpeg(encode_jpeg(rgb)), fovea=fovea)  # the daemon's frame: the camera's JPEG
+    stored = to_input(resize_frame(as_sent(rgb), fovea)[None])[0].numpy()
     np.testing.assert_allclose(stored, live, atol=1e-6)
 
 
