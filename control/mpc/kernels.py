@@ -305,26 +305,31 @@ def merit(
 
 
 @njit(cache=True, nogil=True)
-def shift_plan(zp: FloatArray, up: FloatArray, dt: float, lr: float) -> tuple[FloatArray, FloatArray]:
-    """The plan zp [N + 1, 3], up [N, 2] one step on: the last input held, the last state stepped with it."""
+def shift_plan(
+    zp: FloatArray, up: FloatArray, dt: float, lr: float, frac: float = 1.0
+) -> tuple[FloatArray, FloatArray]:
+    """The plan zp [N + 1, 3], up [N, 2] `frac` of a step on (the time since it was made over dt):
+    interpolated between its steps, the last input held and the last state stepped with it."""
     n = up.shape[0]
     ubar = np.empty_like(up)
     zbar = np.empty_like(zp)
+    keep = 1.0 - frac  # a * x + b * y: exactly y at frac 1
     for k in range(n - 1):
-        ubar[k, 0] = up[k + 1, 0]
-        ubar[k, 1] = up[k + 1, 1]
+        ubar[k, 0] = keep * up[k, 0] + frac * up[k + 1, 0]
+        ubar[k, 1] = keep * up[k, 1] + frac * up[k + 1, 1]
     ubar[n - 1, 0] = up[n - 1, 0]
     ubar[n - 1, 1] = up[n - 1, 1]
     for k in range(n):
         for i in range(3):
-            zbar[k, i] = zp[k + 1, i]
+            zbar[k, i] = keep * zp[k, i] + frac * zp[k + 1, i]
     v = up[n - 1, 0]
     om = up[n - 1, 1]
     x, y, rho = zp[n, 0], zp[n, 1], zp[n, 2]
     course = rho + om
-    zbar[n, 0] = x + dt * v * math.cos(course)
-    zbar[n, 1] = y + dt * v * math.sin(course)
-    zbar[n, 2] = rho + dt * v * math.sin(om) / lr
+    step = frac * dt
+    zbar[n, 0] = x + step * v * math.cos(course)
+    zbar[n, 1] = y + step * v * math.sin(course)
+    zbar[n, 2] = rho + step * v * math.sin(om) / lr
     return zbar, ubar
 
 
@@ -428,14 +433,15 @@ def tick_setup(
     u_max: FloatArray,
     pos_n: IntArray,
     ax: FloatArray,
+    frac: float = 1.0,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """A tick's start, in one call: (guess states, guess inputs, u_d, sin and cos of the headings).
 
     zd [N, 3]: the desired states (the tick's own copy; with `turn_zd` its headings are moved
     by the whole turns between its first one and z0's, in place); ud_in: the caller's u_d, or
     [0, 2] to derive it (feed_forward); prev_states/inputs: the previous plan, or [0, 3]/[0, 2]
-    when there is none (the guess is then a rollout of u_d); the normals of the desired headings
-    go into A (heading_normals).
+    when there is none (the guess is then a rollout of u_d), shifted by `frac` of a step (the
+    time between ticks over dt); the normals of the desired headings go into A (heading_normals).
     """
     if turn_zd:
         shift_turns(zd, z0[2])
@@ -444,7 +450,7 @@ def tick_setup(
         ubar = ud.copy()
         zbar = rollout(z0, ubar, hv, dt, lr)
     else:
-        zbar, ubar = shift_plan(prev_states, prev_inputs, dt, lr)
+        zbar, ubar = shift_plan(prev_states, prev_inputs, dt, lr, frac)
         rebase(zbar, z0)
     return zbar, ubar, ud, heading_normals(zd[:, 2], pos_n, ax)
 

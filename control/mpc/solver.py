@@ -6,7 +6,9 @@ Problem (per tick, horizon N steps of dt):
     s.t. z_0 = current state
          z_k+1 = f(z_k, u_k) + h                  (nominal kinematic model, vision correction h)
          0 <= v_k <= max_speed, |omega_k| <= max_slip
-         rate bounds on u_k - u_k-1 (k = 0 against the last applied command)
+         rate bounds on u_k - u_k-1 (k = 0 against the last applied command, over the mean of the
+         command ramp within the first step: (dt + control_period) / 2 of rate; the applied
+         command itself moves one control_period of rate)
          |n_k . (p_k - p_d,k)| <= e_max + s_k, s_k >= 0   (soft cross-track bound)
 
 f is linearized about a guess trajectory (zbar, ubar) and the QP is solved by OSQP. Its variables
@@ -162,9 +164,9 @@ class Mpc(OsqpWorkspace):
 
     # ------------------------------------------------------------------ internals
     def _shifted(self) -> tuple[FloatArray, FloatArray]:
-        """The previous plan one step on; its last input is held for one more step."""
+        """The previous plan one tick on (`_shift_frac` of a step); its last input held."""
         assert self._prev_states is not None and self._prev_inputs is not None
-        zbar, ubar = kern.shift_plan(self._prev_states, self._prev_inputs, self.settings.dt, self._lr)
+        zbar, ubar = kern.shift_plan(self._prev_states, self._prev_inputs, self.settings.dt, self._lr, self._shift_frac)
         return zbar, ubar
 
     def _solve(
@@ -183,7 +185,7 @@ class Mpc(OsqpWorkspace):
         # the guess (the shifted previous plan, else a rollout of u_d), u_d, the heading normals into A
         zbar, ubar, ud, sin_cos = kern.tick_setup(
             z0, zd, not aligned, self._no_inputs if ud_in is None else ud_in, prev_z, prev_u, hv,
-            s.dt, self._lr, self._u_min, self._u_max, st.a_pos_n, self._ax,
+            s.dt, self._lr, self._u_min, self._u_max, st.a_pos_n, self._ax, self._shift_frac,
         )  # fmt: skip
 
         # cost: P = 2 diag(Q, R, l2) (refilled only when w changes), q = 2 Q (zbar - z_d), 2 R (ubar - u_d), l1
@@ -346,8 +348,8 @@ class Mpc(OsqpWorkspace):
             u_max=self._u_max.copy(),
             du_min=self._rate_min * s.dt,
             du_max=self._rate_max * s.dt,
-            du0_min=self._du0_min.copy(),
-            du0_max=self._du0_max.copy(),
+            du0_min=self._du0_qp_min.copy(),
+            du0_max=self._du0_qp_max.copy(),
             dt=s.dt,
             cg_to_rear=self._lr,
         )

@@ -55,8 +55,20 @@ class OsqpWorkspace:
         self._rate_min = np.array([-params.max_decel, -slip_rate])
         self._rate_max = np.array([params.max_accel, slip_rate])
         period = s.control_period if s.control_period is not None else s.dt
+        # each tick's guess is the previous plan this far on, in steps: ticks come every period, so
+        # a whole step's shift would start a 50 Hz tick's plan 80 ms ahead of the car
+        self._shift_frac = min(1.0, period / s.dt)
+        # the applied command moves at most one control period's rate from the last one
         self._du0_min = self._rate_min * period
         self._du0_max = self._rate_max * period
+        # the plan's first input holds over a whole dt, while the commands over that interval ramp
+        # a period at a time (dt / period of them); their mean is (dt + period) / 2 of rate away.
+        # Bounding u_0 by one period instead left every desired path that speeds up at the car's
+        # limit out of reach by the difference on every step: all rate bounds active, OSQP at
+        # thousands of iterations (candidate paths at w ~ 1)
+        first = 0.5 * (s.dt + period)  # s
+        self._du0_qp_min = self._rate_min * first
+        self._du0_qp_max = self._rate_max * first
 
         # constant parts of the bounds
         self._l = np.zeros(st.m)
@@ -91,10 +103,12 @@ class OsqpWorkspace:
         self._u_fin = self._u < _INF
         self._l_s[~self._l_fin] = -_INF
         self._u_s[~self._u_fin] = _INF
-        # the dual of the shifted plan: every row block moves one step earlier, the last step repeats
+        # the dual of the shifted plan: every row block moves one step earlier, the last step repeats;
+        # a tick under half a step (the daemon's 20 ms of a 100 ms step) keeps each row's own dual
+        lead = 1 if self._shift_frac >= 0.5 else 0
         shift = []
         for r0, size in ((st.r_dyn, 3), (st.r_inp, 2), (st.r_rate, 2), (st.r_trk, 2), (st.r_slk, 1)):
-            k_next = np.minimum(np.arange(n_h) + 1, n_h - 1)
+            k_next = np.minimum(np.arange(n_h) + lead, n_h - 1)
             shift.append((r0 + size * k_next[:, None] + np.arange(size)).ravel())
         self._dual_shift = np.concatenate(shift)
         # the next warm start's dual: the last solution's, shifted, in OSQP's scaled rows (valid when
@@ -126,8 +140,8 @@ class OsqpWorkspace:
         hi_t[:, :2] = self._u_max
         lo_t[:, 2:] = self._rate_min * s.dt
         hi_t[:, 2:] = self._rate_max * s.dt
-        lo_t[0, 2:] = self._du0_min
-        hi_t[0, 2:] = self._du0_max
+        lo_t[0, 2:] = self._du0_qp_min
+        hi_t[0, 2:] = self._du0_qp_max
         self._bound_lo = lo_t
         self._bound_hi = hi_t
         self._x_ws = np.zeros(st.n)

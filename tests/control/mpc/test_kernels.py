@@ -114,6 +114,18 @@ def test_shift_plan_and_rebase() -> None:
     np.testing.assert_allclose(zb[1:, 2], before + 4 * math.pi)
 
 
+def test_shift_plan_by_a_tick_shorter_than_a_step() -> None:
+    """A 20 ms tick of 100 ms steps starts the guess a fifth of the way to the next step."""
+    rng = np.random.default_rng(6)
+    zp = rng.normal(size=(6, 3))
+    up = _inputs(rng, 5)
+    zb, ub = kern.shift_plan(zp, up, 0.1, 1.5, 0.2)
+    np.testing.assert_allclose(ub[:-1], 0.8 * up[:-1] + 0.2 * up[1:], atol=1e-12)
+    np.testing.assert_array_equal(ub[-1], up[-1])
+    np.testing.assert_allclose(zb[:-1], 0.8 * zp[:-1] + 0.2 * zp[1:], atol=1e-12)
+    np.testing.assert_allclose(zb[-1], step(zp[-1], up[-1], 0.02, 1.5), atol=1e-12)
+
+
 def test_all_finite_and_alignment() -> None:
     a = np.arange(6.0).reshape(2, 3)
     assert kern.all_finite(a) and kern.all_finite(a[:, ::2])  # any layout

@@ -328,3 +328,33 @@ def test_rti_iteration_cap_cuts_short_only_near_feasible() -> None:
     cont = first_tick(rti_max_iter=5, rti_max_residual=1e-12)
     assert cont.stats.qp_iterations > 5 and not cont.fallback and cont.stats.status == "solved"
     assert abs(cont.steer - full.steer) < 1e-3
+
+
+@pytest.mark.parametrize("params", PARAMS, ids=lambda p: p.name)
+def test_fifty_hertz_ticks_follow_a_path_that_speeds_up_at_the_limit(params: VehicleParams) -> None:
+    """The daemon's ticks (20 ms) of 100 ms steps, on a straight whose desired speed climbs at the
+    car's acceleration limit from the last command (the candidates' profile) with w = 1: each
+    applied command moves one period's rate, the car keeps up with the profile, and the QPs stay
+    easy (with u_0 bounded by one period's rate, and each tick's guess a whole step on, the plan
+    lagged the profile on every step and OSQP ran to thousands of iterations)."""
+    settings = MpcSettings(control_period=0.02)
+    dt, n, cp = settings.dt, settings.horizon_steps, 0.02
+    mpc = Mpc(params, settings)
+    v_top = 0.6 * params.max_speed
+    mpc.reset((0.0, 0.0))
+    z, v_cmd = np.zeros(3), 0.0
+    iters: list[int] = []
+    for _ in range(int(3.0 / cp)):
+        speeds = np.minimum(v_top, v_cmd + params.max_accel * dt * np.arange(1, n + 1))
+        s = z[0] + np.cumsum(0.5 * dt * (speeds + np.concatenate(([v_cmd], speeds[:-1]))))
+        zd = np.column_stack((s, np.zeros(n), np.zeros(n)))
+        r = mpc.step(z, zd, w=1.0)
+        assert not r.fallback
+        assert -params.max_decel * cp - 1e-9 <= r.speed - v_cmd <= params.max_accel * cp + 1e-9
+        iters.append(r.stats.qp_iterations)
+        v_cmd = r.speed
+        z = step(z, [r.speed, r.slip], cp, params.cg_to_rear)
+    expected = min(v_top, params.max_accel * 3.0)
+    assert v_cmd >= 0.9 * expected, (v_cmd, expected)  # it accelerated with the profile
+    # 40: the RTI cap (an iterate then near feasible is taken); before, up to 300-460 on these
+    assert max(iters) <= 40, max(iters)
