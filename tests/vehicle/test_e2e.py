@@ -52,21 +52,46 @@ def test_counter_advances_and_wraps() -> None:
 
 def test_receiver_verdicts() -> None:
     ids = data_id_list(16)
-    frames = [protect(bytes([0, k % 16, 7, 0, 0, 0, 0, 0]), ids) for k in range(8)]
+    frames = [protect(bytes([0, k % 16, 7, 0, 0, 0, 0, 0]), ids) for k in range(16)]
     rx = E2EReceiver(ids)
     assert rx.check(frames[0]) is E2EStatus.INITIAL
     assert rx.check(frames[1]) is E2EStatus.OK
-    assert rx.check(frames[1]) is E2EStatus.REPEATED
     assert rx.check(frames[3]) is E2EStatus.OK_SOME_LOST  # one lost
-    assert rx.check(frames[7]) is E2EStatus.WRONG_SEQUENCE  # three lost
-    assert rx.check(frames[6]) is E2EStatus.WRONG_SEQUENCE  # backwards
-    assert rx.check(frames[7]) is E2EStatus.OK  # resynchronised on 6
+    assert rx.check(frames[3]) is E2EStatus.REPEATED
+    # an error starts the resynchronisation: DEFAULT_SYNC_FRAMES good frames before OK again
+    assert rx.synchronising
+    assert [rx.check(frames[k]) for k in (4, 5, 6)] == [E2EStatus.SYNC, E2EStatus.SYNC, E2EStatus.OK]
+    assert not rx.synchronising
+    assert rx.check(frames[10]) is E2EStatus.WRONG_SEQUENCE  # three lost
+    assert rx.check(frames[9]) is E2EStatus.WRONG_SEQUENCE  # backwards: the phase restarts
+    assert [rx.check(frames[k]) for k in (10, 11, 12)] == [E2EStatus.SYNC, E2EStatus.SYNC, E2EStatus.OK]
     corrupt = bytearray(frames[0])
     corrupt[2] ^= 0x10
     assert rx.check(bytes(corrupt)) is E2EStatus.WRONG_CRC
+    assert rx.check(frames[13]) is E2EStatus.SYNC  # a CRC error restarts the phase too
     assert rx.check(b"\x00") is E2EStatus.WRONG_CRC
+    assert [rx.check(frames[k]) for k in (14, 15, 0)] == [E2EStatus.SYNC, E2EStatus.SYNC, E2EStatus.OK]
     rx.reset()
     assert rx.check(frames[2]) is E2EStatus.INITIAL
+    assert rx.check(frames[3]) is E2EStatus.OK
+    assert not E2EStatus.SYNC.accepted
+
+
+def test_an_injector_alternating_with_the_sender_never_gets_an_accepted_frame_after_its_first() -> None:
+    """Frames with valid CRCs and the counter the receiver expects next, each sent just before the
+    genuine one (which is then REPEATED). Without the resynchronisation phase each injected frame
+    was OK and took the strike the genuine one gave back; now only the first is accepted, the rest
+    are SYNC, and every genuine frame is an error."""
+    ids = data_id_list(16)
+    rx = E2EReceiver(ids)
+    genuine = [protect(bytes([0, k % 16, 1, 0, 0, 0, 0, 0]), ids) for k in range(40)]
+    injected = [protect(bytes([0, k % 16, 9, 0, 0, 0, 0, 0]), ids) for k in range(40)]
+    assert rx.check(genuine[0]) is E2EStatus.INITIAL
+    verdicts = []
+    for k in range(1, 40):
+        verdicts.append((rx.check(injected[k]), rx.check(genuine[k])))
+    assert verdicts[0] == (E2EStatus.OK, E2EStatus.REPEATED)
+    assert all(v == (E2EStatus.SYNC, E2EStatus.REPEATED) for v in verdicts[1:])
 
 
 def test_masquerade_fails_the_crc() -> None:

@@ -59,6 +59,8 @@ class CommandMonitor:
         """The frame's signals if it passes the checks, else None (and a strike)."""
         decoded = self.decoder.decode(payload)
         self.verdicts[decoded.status] += 1
+        if decoded.status is E2EStatus.SYNC:
+            return None  # good, but resynchronising after an error: not applied, no strike taken off
         if not decoded.status.accepted:
             self.strikes = min(MAX_STRIKES, self.strikes + 1)
             self.last_fault = _FAULT_OF_STATUS[decoded.status]
@@ -70,8 +72,8 @@ class CommandMonitor:
 
     @property
     def rejected(self) -> int:
-        """Frames that failed the E2E checks so far."""
-        return sum(n for status, n in self.verdicts.items() if not status.accepted)
+        """Frames that failed the E2E checks so far (SYNC frames passed them; they are not counted)."""
+        return sum(n for status, n in self.verdicts.items() if status in _FAULT_OF_STATUS)
 
     @property
     def tripped(self) -> bool:

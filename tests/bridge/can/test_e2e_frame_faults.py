@@ -10,7 +10,6 @@ frames that merely share the SteeringCommand ID number (bridge/sim/ecu_service.p
 
 from __future__ import annotations
 
-import asyncio
 from collections import Counter
 from collections.abc import Callable
 
@@ -21,7 +20,6 @@ from tests.bridge.can.can_gateway import Freeze, InjectAfter, InjectMessages, Re
 from tests.bridge.can.e2e_rig import (
     EXACT,
     LONGITUDINAL,
-    POLL,
     SPEED,
     STEER,
     STEERING,
@@ -71,7 +69,8 @@ async def test_repetition_frozen_counter_trips_wrong_counter_before_timeout(rig:
 async def test_insertion_out_of_sequence_frames_give_wrong_sequence(rig: Rig) -> None:
     """Extra frames with a valid CRC, a counter 8 ahead and a hostile command are inserted after
     genuine ones. Each costs two WRONG_SEQUENCE verdicts (the inserted frame, then the genuine one
-    after the receiver resynchronised on it). One in 5 frames is absorbed by the leaky strikes (ECUs
+    after the sequence went on from it) and two SYNC frames (the resynchronisation: not applied, no
+    strike off). One in 5 frames is absorbed by the leaky strikes (2 strikes, 2 SYNC, 2 OK: ECUs
     ACTIVE); inserted after every frame, no frame passes and the ECUs trip WRONG_COUNTER. No inserted
     command is ever applied."""
     await rig.engage_steady()
@@ -88,14 +87,15 @@ async def test_insertion_out_of_sequence_frames_give_wrong_sequence(rig: Rig) ->
         timeout=2.0,
     )
     rig.install({}, baseline=False)
-    # the genuine frame after the last insertion (WRONG_SEQUENCE), then two accepted ones, each taking
-    # a strike off: the leaky count is back at 0
-    await rig.judged_delivered(more=3)
+    # the genuine frame after the last insertion (WRONG_SEQUENCE), two SYNC, then two accepted ones,
+    # each taking a strike off: the leaky count is back at 0
+    await rig.judged_delivered(more=5)
     for ecu, fault in zip(ecus, sparse.values(), strict=True):
         assert isinstance(fault, InjectAfter)
         got = rig.new_verdicts(ecu)
         assert len(fault.injected) >= 4
         assert bad_verdicts(got) == {E2EStatus.WRONG_SEQUENCE: 2 * len(fault.injected)}, got
+        assert got[E2EStatus.SYNC] == 2 * len(fault.injected), got
         assert ecu.state is EcuState.ACTIVE and ecu.fault is FaultCode.NONE
         assert ecu.monitor.strikes == 0
     rig.install(both(inserter(1)), baseline=False)
@@ -108,32 +108,28 @@ async def test_insertion_out_of_sequence_frames_give_wrong_sequence(rig: Rig) ->
     assert_never_applied(rig, start)
 
 
-async def test_insertion_of_a_duplicate_counter_gives_repeated_and_is_never_applied(rig: Rig) -> None:
+async def test_insertion_of_a_duplicate_counter_gives_repeated_and_trips_wrong_counter(rig: Rig) -> None:
     """After every genuine frame another one with the same counter, a valid CRC and a hostile
-    command is inserted. Each is REPEATED and rejected; the genuine frame in between is OK, so the
-    leaky strikes never pass 1: the ECUs stay ACTIVE, following only the genuine commands."""
+    command is inserted. Each is REPEATED and rejected, and starts the resynchronisation, so the
+    genuine frame after it is only SYNC (not applied, no strike taken off): the strikes climb by one
+    per pair and the ECUs trip WRONG_COUNTER after 5 duplicates, before the timeout. The receiver
+    cannot tell which of two frames with one counter is genuine, and an injector that sends its own
+    first wins every frame a leaky count gives back; so neither is trusted until the stream is
+    clean again. No hostile command is ever applied."""
     await rig.engage_steady()
     ecus: tuple[SimulatedEcu, ...] = (rig.steering, rig.powertrain)
     dups = both(lambda spec: InjectAfter(lambda data: hostile(spec, counter_of(data))))
     start = rig.install(dups)
-    strikes: list[int] = []
-    while not all(len(f.injected) >= 30 for f in dups.values()):  # type: ignore[attr-defined]
-        assert rig.now() < start + 2.0, f"30 insertions on each stream not within 2 s\n{rig.describe()}"
-        strikes.extend(e.monitor.strikes for e in ecus)
-        await asyncio.sleep(POLL)  # the strikes, sampled every POLL
-    rig.install({}, baseline=False)
-    await rig.judged_delivered()
-    for ecu, fault in zip(ecus, dups.values(), strict=True):
-        assert isinstance(fault, InjectAfter)
+    await wait_safe(rig, *ecus)
+    entered = await assert_safe_states(rig, ecus, FaultCode.WRONG_COUNTER)
+    for ecu in ecus:
+        assert_tripped_before_timeout(ecu)
         got = rig.new_verdicts(ecu)
-        assert len(fault.injected) >= 25
-        assert bad_verdicts(got) == {E2EStatus.REPEATED: len(fault.injected)}, got
-        assert got[E2EStatus.OK] >= len(fault.injected)
-        assert ecu.state is EcuState.ACTIVE and ecu.fault is FaultCode.NONE
-        assert len(ecu.transitions) == 1
-        status = rig.status_of(ecu)
-        assert status is not None and status.state is EcuState.ACTIVE and status.fault is FaultCode.NONE
-    assert max(strikes) <= 1
+        assert bad_verdicts(got).keys() == {E2EStatus.REPEATED}, got
+        assert got[E2EStatus.REPEATED] >= MAX_STRIKES
+        assert got[E2EStatus.SYNC] >= MAX_STRIKES - 1, got  # the genuine frames between the duplicates
+        assert got[E2EStatus.OK] <= 1, got  # the genuine frame before the first duplicate
+    await assert_safe_reaction(rig, entered)
     assert_never_applied(rig, start)
 
 

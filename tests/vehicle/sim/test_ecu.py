@@ -18,7 +18,7 @@ from vehicle.can_db import (
     FrameEncoder,
     frame_spec,
 )
-from vehicle.e2e import E2EStatus
+from vehicle.e2e import DEFAULT_SYNC_FRAMES, E2EStatus
 from vehicle.params import PASSENGER_CAR as CAR
 from vehicle.sim.ecu import MAX_STRIKES, PowertrainEcu, SteeringEcu
 
@@ -124,6 +124,9 @@ def test_strikes_leak_and_trip_at_the_threshold() -> None:
         s.t += DT
         ecu.receive(STEER_ID, bytes(corrupt), s.t)
     assert ecu.monitor.strikes == MAX_STRIKES - 1 and ecu.state is EcuState.ACTIVE
+    s.send(1, 0.1, DEFAULT_SYNC_FRAMES)  # resynchronising after the errors: not applied, no strike off
+    assert ecu.monitor.strikes == MAX_STRIKES - 1 and ecu.target == 0.0
+    assert ecu.monitor.verdicts[E2EStatus.SYNC] == DEFAULT_SYNC_FRAMES
     s.send(1, 0.0, 2)  # two good frames leak two strikes away
     assert ecu.monitor.strikes == MAX_STRIKES - 3
     for _ in range(3):
@@ -131,7 +134,8 @@ def test_strikes_leak_and_trip_at_the_threshold() -> None:
         ecu.receive(STEER_ID, bytes(corrupt), s.t)
     assert ecu.state is EcuState.SAFE_STATE and ecu.fault is FaultCode.WRONG_CRC
     assert ecu.monitor.verdicts[E2EStatus.WRONG_CRC] == MAX_STRIKES + 2
-    s.send(0, 0.0)  # a good frame leaks one strike: 4 left, below the threshold
+    assert ecu.monitor.rejected == MAX_STRIKES + 2  # SYNC frames are not rejected ones
+    s.send(0, 0.0, DEFAULT_SYNC_FRAMES + 1)  # the SYNC frames, then a good one leaks a strike: 4 left
     s.send(1, 0.0)
     assert ecu.state is EcuState.ACTIVE and ecu.monitor.strikes == MAX_STRIKES - 2
 
