@@ -27,7 +27,9 @@ States (the integer values go on CAN):
   (None) holds the last output. A request with a non-finite field means the controller is broken:
   it is rejected and the envelope degrades on the same tick.
 - DEGRADED: the minimum-risk stop. Requests are ignored, steering is held, speed ramps down by
-  ``stop_decel * dt`` per tick; the tick that reaches 0 emits SAFE_STOP.
+  ``stop_decel * dt`` per tick; the tick that reaches 0 emits SAFE_STOP. The stop latches: an
+  engage is refused, and a disengage too (Enable=0 would leave the ECUs holding their speed)
+  unless forced (the daemon's shutdown).
 - SAFE_STOP: standstill after a degrade; speed 0, steering held, until an explicit engage or
   disengage.
 
@@ -80,8 +82,9 @@ class EnvelopeOutput:
 COUNTER_NAMES: tuple[str, ...] = (
     "ticks",  # step() calls
     "engages",  # successful engage() calls
-    "engage_refused",  # engage() refused: already ENGAGED, or a non-finite measurement
+    "engage_refused",  # engage() refused: ENGAGED, DEGRADED (the stop runs to standstill), a non-finite measurement
     "disengages",  # transitions to DISENGAGED
+    "disengage_refused",  # disengage() during the minimum-risk stop (not forced): the stop goes on
     "degrades",  # transitions ENGAGED -> DEGRADED (degrade() or a non-finite request)
     "degrade_ignored",  # degrade() outside ENGAGED (no state change)
     "safe_stops",  # transitions DEGRADED -> SAFE_STOP
@@ -147,21 +150,28 @@ class SafetyEnvelope:
         return self._state
 
     @property
+    def reason(self) -> str:
+        """Why the last state change happened ("" when none yet)."""
+        return self._reason
+
+    @property
     def counters(self) -> Mapping[str, int]:
         """A read-only snapshot of the event counters (keys: COUNTER_NAMES)."""
         return MappingProxyType(dict(self._counters))
 
     def engage(self, measured_steer: float, measured_speed: float) -> bool:
-        """Engage from DISENGAGED, DEGRADED or SAFE_STOP, starting from the measured actuator state.
+        """Engage from DISENGAGED or SAFE_STOP, starting from the measured actuator state.
 
         The measured steering angle (rad) and speed (m/s) are clamped to the limits and become the
         reference of the next tick's rate limits; the first output after engaging equals them.
         Returns False, changing nothing, when already ENGAGED (the output is never re-seeded while
-        engaged: that could be a jump) or when a measurement is not finite.
+        engaged: that could be a jump), DEGRADED (the minimum-risk stop runs to standstill first),
+        or when a measurement is not finite.
         """
         steer = _as_finite(measured_steer)
         speed = _as_finite(measured_speed)
-        if self._state is EngagementState.ENGAGED or steer is None or speed is None:
+        busy = self._state in (EngagementState.ENGAGED, EngagementState.DEGRADED)
+        if busy or steer is None or speed is None:
             self._counters["engage_refused"] += 1
             return False
         self._steer = self._clamp_steer(steer)
@@ -170,10 +180,15 @@ class SafetyEnvelope:
         self._transition(EngagementState.ENGAGED, "engaged", "engages")
         return True
 
-    def disengage(self, reason: str = "") -> None:
-        """Go to DISENGAGED (enable False) from any state; a no-op when already DISENGAGED."""
+    def disengage(self, reason: str = "", *, force: bool = False) -> bool:
+        """Go to DISENGAGED (enable False); a no-op when already DISENGAGED. During the minimum-risk
+        stop (DEGRADED) only with `force`: otherwise counted and refused (False), the stop goes on."""
+        if self._state is EngagementState.DEGRADED and not force:
+            self._counters["disengage_refused"] += 1
+            return False
         if self._state is not EngagementState.DISENGAGED:
             self._transition(EngagementState.DISENGAGED, reason or "disengage requested", "disengages")
+        return True
 
     def degrade(self, reason: str) -> None:
         """Start the minimum-risk stop: ENGAGED -> DEGRADED. Elsewhere only counted."""

@@ -30,7 +30,7 @@ _operation = st.one_of(
     st.tuples(st.just("step"), _request, st.integers(min_value=1, max_value=4), _elapsed),
     st.tuples(st.just("step"), _request, st.integers(min_value=1, max_value=800), st.none()),  # to SAFE_STOP
     st.tuples(st.just("engage"), _any_float, _any_float),
-    st.tuples(st.just("disengage"), st.sampled_from(["", "driver override"])),
+    st.tuples(st.just("disengage"), st.sampled_from(["", "driver override"]), st.booleans()),
     st.tuples(st.just("degrade"), st.sampled_from(["", "stale camera"])),
 )
 
@@ -60,7 +60,9 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
     for op in operations:
         if op[0] == "engage":
             measured_steer, measured_speed = op[1], op[2]
-            allowed = model is not S.ENGAGED and math.isfinite(measured_steer) and math.isfinite(measured_speed)
+            allowed = (
+                model in (S.DISENGAGED, S.SAFE_STOP) and math.isfinite(measured_steer) and math.isfinite(measured_speed)
+            )
             assert env.engage(measured_steer, measured_speed) is allowed
             if allowed:
                 model = S.ENGAGED
@@ -68,8 +70,10 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
                 ref_speed = _clamp(measured_speed, 0.0, params.max_speed)
                 edge = True
         elif op[0] == "disengage":
-            env.disengage(op[1])
-            model = S.DISENGAGED
+            allowed = model is not S.DEGRADED or op[2]  # the minimum-risk stop: only forced
+            assert env.disengage(op[1], force=op[2]) is allowed
+            if allowed:
+                model = S.DISENGAGED
         elif op[0] == "degrade":
             env.degrade(op[1])
             if model is S.ENGAGED:

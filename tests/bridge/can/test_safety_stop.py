@@ -69,18 +69,28 @@ def test_safe_stop_holds_until_engage_or_disengage() -> None:
     assert delta(env, before) == {"ignored_requests": 2, "degrade_ignored": 1, "ticks": 3}
 
 
-@pytest.mark.parametrize("reach_safe_stop", [False, True])
-def test_engage_recovers_from_degraded_and_safe_stop(reach_safe_stop: bool) -> None:
+def test_engage_recovers_from_safe_stop() -> None:
     env = engaged(0.1, 0.5)
     env.degrade("x")
-    for _ in range(100 if reach_safe_stop else 2):
+    for _ in range(100):
         env.step(None)
-    expected: EngagementState = S.SAFE_STOP if reach_safe_stop else S.DEGRADED
-    assert state_of(env) is expected
+    assert state_of(env) is S.SAFE_STOP
     assert env.engage(0.2, 0.3) is True
     out = env.step(req(0.0, 0.0))
     assert (out.state, out.steer_angle, out.speed, out.reason) == (S.ENGAGED, 0.2, 0.3, "engaged")
     assert env.counters["engages"] == 2
+
+
+def test_engage_during_the_minimum_risk_stop_is_refused_and_the_stop_goes_on() -> None:
+    env = engaged(0.1, 0.5)
+    env.degrade("x")
+    speed = env.step(None).speed
+    before = snapshot(env)
+    assert env.engage(0.2, 0.3) is False
+    out = env.step(req(0.0, 3.0))
+    assert (out.state, out.steer_angle, out.reason, env.reason) == (S.DEGRADED, 0.1, "x", "x")
+    assert out.speed == pytest.approx(speed - MODEL_CAR.stop_decel * DT)
+    assert delta(env, before) == {"engage_refused": 1, "ignored_requests": 1, "ticks": 1}
 
 
 @pytest.mark.parametrize("state", [S.DISENGAGED, S.DEGRADED, S.SAFE_STOP])
@@ -105,8 +115,9 @@ def test_degrade_outside_engaged_is_only_counted(state: EngagementState) -> None
 # --- disengage and DISENGAGED -------------------------------------------------------------
 
 
-@pytest.mark.parametrize("state", [S.ENGAGED, S.DEGRADED, S.SAFE_STOP])
-def test_disengage_from_any_engaged_state(state: EngagementState) -> None:
+@pytest.mark.parametrize(("state", "force"), [(S.ENGAGED, False), (S.DEGRADED, True), (S.SAFE_STOP, False)])
+def test_disengage_from_any_engaged_state(state: EngagementState, force: bool) -> None:
+    """From ENGAGED and SAFE_STOP; from the minimum-risk stop only forced (the shutdown)."""
     env = engaged(0.25, 0.1)
     if state is not S.ENGAGED:
         env.degrade("x")
@@ -117,7 +128,7 @@ def test_disengage_from_any_engaged_state(state: EngagementState) -> None:
     assert state_of(env) is state
     last = env.step(None)
     before = snapshot(env)
-    env.disengage("driver override")
+    assert env.disengage("driver override", force=force) is True
     assert state_of(env) is S.DISENGAGED
     out = env.step(req(0.0, 3.0))
     assert (out.enable, out.state, out.reason, out.steer_angle) == (
@@ -128,6 +139,26 @@ def test_disengage_from_any_engaged_state(state: EngagementState) -> None:
     )
     assert out.speed == pytest.approx(max(0.0, last.speed - MODEL_CAR.max_decel * DT))
     assert delta(env, before) == {"disengages": 1, "ignored_requests": 1, "ticks": 1}
+
+
+def test_disengage_during_the_minimum_risk_stop_is_refused_and_the_stop_reaches_standstill() -> None:
+    """Enable=0 mid-stop would leave the ECUs holding their speed: the stop runs on to SAFE_STOP."""
+    env = engaged(0.25, 1.0)
+    env.degrade("camera stale")
+    before = snapshot(env)
+    outputs = []
+    for _ in range(200):
+        assert env.disengage("operator") is False
+        outputs.append(env.step(None))
+        if outputs[-1].state is S.SAFE_STOP:
+            break
+    assert all(o.enable and o.steer_angle == 0.25 for o in outputs)
+    assert all(o.state is S.DEGRADED for o in outputs[:-1])
+    assert (outputs[-1].state, outputs[-1].speed) == (S.SAFE_STOP, 0.0)
+    assert len(outputs) == math.ceil(1.0 / (MODEL_CAR.stop_decel * DT) - 1e-9)
+    assert delta(env, before)["disengage_refused"] == len(outputs)
+    assert env.disengage("operator") is True  # at standstill it is allowed
+    assert state_of(env) is S.DISENGAGED
 
 
 def test_disengaged_output_ramps_to_zero_within_the_rate_limit() -> None:
