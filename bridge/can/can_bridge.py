@@ -1,8 +1,10 @@
-"""The controller side of the CAN bus: safety envelope, 100 Hz command sender, ECU status."""
+"""The controller side of the CAN bus: safety envelope, 100 Hz command sender, ECU status, and the
+receive-side plausibility checks (steering tracking, foreign frames on our command IDs)."""
 
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Callable
 
 import can
@@ -10,10 +12,11 @@ import can
 from bridge.can.bus import CanSettings, open_bus
 from bridge.can.ecu_status import EcuStatusMonitor
 from bridge.can.link import BusOpener, CanLink
+from bridge.can.rx_checks import ForeignFrames, SteeringTracking
 from bridge.can.safety import ActuatorRequest, EngagementState, SafetyEnvelope
 from bridge.can.sender import CommandSender
 from bridge.runtime.service import AsyncService
-from vehicle.can_db import POWERTRAIN_STATUS, STEERING_COMMAND, STEERING_STATUS, frame_spec
+from vehicle.can_db import POWERTRAIN_STATUS, STEERING_COMMAND, STEERING_STATUS, EcuState, frame_spec
 from vehicle.params import VehicleParams
 
 
@@ -27,6 +30,10 @@ class CanBridge(AsyncService):
         self.envelope = SafetyEnvelope(params, frame_spec(STEERING_COMMAND).period)
         self.sender = CommandSender(self.link, self.envelope, priority=settings.sender_priority)
         self.on_frame: Callable[[can.Message], None] | None = None  # observer of every frame received (loop)
+        self.tracking = SteeringTracking(params)
+        self.foreign = ForeignFrames()
+        # the latest steering-mismatch detail (loop); the supervisor raises it as a fault while engaged
+        self.steering_fault: str | None = None
 
     async def start(self) -> None:
         await self.link.start()
@@ -34,7 +41,7 @@ class CanBridge(AsyncService):
 
     async def close(self) -> None:
         """Disengage, stop the sender, send a last disengaged tick (Enable=0, heartbeat), close."""
-        self.disengage("shutdown")
+        self.disengage("shutdown", force=True)
         await asyncio.to_thread(self.sender.stop)
         if self.link.connected:
             self.sender.request = None
@@ -44,6 +51,10 @@ class CanBridge(AsyncService):
     def request(self, request: ActuatorRequest | None) -> None:
         """The latest controller request (latest wins; sent at the next 100 Hz tick)."""
         self.sender.request = request
+
+    def hold(self) -> None:
+        """No usable request this step: hold the output, without refreshing the request's age."""
+        self.sender.hold()
 
     def engage(self) -> bool:
         """Explicit engage from the measured actuator state; False if the ECUs are not reporting."""
@@ -56,9 +67,10 @@ class CanBridge(AsyncService):
         with self.sender.lock:
             return self.envelope.engage(steering.value, powertrain.value)
 
-    def disengage(self, reason: str) -> None:
+    def disengage(self, reason: str, *, force: bool = False) -> bool:
+        """Disengage; refused (False) during the minimum-risk stop unless `force` (the shutdown)."""
         with self.sender.lock:
-            self.envelope.disengage(reason)
+            return self.envelope.disengage(reason, force=force)
 
     def degrade(self, reason: str) -> None:
         """Start the minimum-risk stop."""
@@ -70,6 +82,15 @@ class CanBridge(AsyncService):
         return self.envelope.state
 
     def _on_frame(self, msg: can.Message) -> None:
-        self.status.on_frame(msg, asyncio.get_running_loop().time())
+        now = asyncio.get_running_loop().time()
+        status = self.status.on_frame(msg, now)
+        if status is not None and status is self.status.steering:
+            out = self.sender.last_output  # replaced whole by the sender thread
+            judged = out is not None and out.enable and status.state is EcuState.ACTIVE
+            commanded = out.steer_angle if out is not None else math.nan
+            detail = self.tracking.update(now, commanded, status.value, judged)
+            if detail is not None:
+                self.steering_fault = detail
+        self.foreign.on_frame(msg, now)
         if self.on_frame is not None:
             self.on_frame(msg)

@@ -1,4 +1,9 @@
-"""Controller-side reception of the ECU status frames: E2E checks, decoding, freshness."""
+"""Controller-side reception of the ECU status frames: E2E checks, decoding, freshness.
+
+A frame that passes its E2E check but carries a State or FaultCode outside the DBC's values (a
+newer ECU, a corrupted-but-recomputed frame, an injector) is counted by reason in `invalid` and
+dropped: it never raises into the receive path (on SocketCAN an exception there tears the bus down).
+"""
 
 from __future__ import annotations
 
@@ -30,6 +35,7 @@ class EcuStatusMonitor:
     verdicts: Counter[str] = field(default_factory=Counter)
     latest: dict[str, EcuStatus] = field(default_factory=dict)
     counters_seen: dict[str, deque[int]] = field(default_factory=dict)  # last alive counters, per frame
+    invalid: Counter[str] = field(default_factory=Counter)  # "<frame>.<reason>": E2E-valid, undecodable
 
     def __post_init__(self) -> None:
         self._decoders = {
@@ -47,17 +53,26 @@ class EcuStatusMonitor:
         if not decoded.status.accepted:
             return None
         s = decoded.signals
-        status = EcuStatus(
-            EcuState(int(s["State"])), FaultCode(int(s["FaultCode"])), float(s[signal]), int(s["Counter"]), now
-        )
+        try:
+            state = EcuState(int(s["State"]))
+        except ValueError:
+            self.invalid[f"{name}.unknown_state"] += 1
+            return None
+        try:
+            fault = FaultCode(int(s["FaultCode"]))
+        except ValueError:
+            self.invalid[f"{name}.unknown_fault"] += 1
+            return None
+        status = EcuStatus(state, fault, float(s[signal]), int(s["Counter"]), now)
         self.latest[name] = status
         self.counters_seen.setdefault(name, deque(maxlen=COUNTER_HISTORY)).append(status.counter)
         return status
 
     def rejected(self) -> int:
-        """Status frames that failed their E2E check."""
+        """Status frames that failed their E2E check or carried values outside the DBC's."""
         bad = {E2EStatus.WRONG_CRC.value, E2EStatus.REPEATED.value, E2EStatus.WRONG_SEQUENCE.value}
-        return sum(n for key, n in self.verdicts.items() if key.rsplit(".", 1)[1] in bad)
+        failed = sum(n for key, n in self.verdicts.items() if key.rsplit(".", 1)[1] in bad)
+        return failed + self.invalid.total()
 
     def alive(self, name: str, now: float) -> bool:
         status = self.latest.get(name)
