@@ -81,7 +81,9 @@ async def _sender(channel: str) -> CommandSender:
     await link.start()
     envelope = SafetyEnvelope(PASSENGER_CAR, PERIOD)
     envelope.engage(0.0, 0.0)
-    return CommandSender(link, envelope, request=ActuatorRequest(steer_angle=0.01, speed=1.0))
+    sender = CommandSender(link, envelope)
+    sender.request = ActuatorRequest(steer_angle=0.01, speed=1.0)  # held: the bench's requests never age
+    return sender
 
 
 async def _run_ours(channel: str, seconds: float) -> None:

@@ -10,20 +10,27 @@ GIL switch interval `lvd` sets): this thread 0.3 / 0.7 ms; an asyncio task 1.6 /
 missed ticks in a burst and is bound to one bus object (it cannot follow a reconnect).
 
 Thread safety: the envelope is only touched under `lock` (the tick thread steps it; the event
-loop engages, disengages and degrades it); `request` is replaced atomically (latest wins).
+loop engages, disengages and degrades it); `request` is replaced atomically (latest wins), with
+the time it was handed over (`time.monotonic()`, the tick's clock).
+
+Liveness: with `max_request_age` set (the daemon: a few control periods), an ENGAGED tick whose
+request is older than that degrades the envelope on that very tick (counted `stale_request`): a
+hung or dead controller starts the minimum-risk stop here, in the sender thread, instead of its
+last request being re-sent with fresh E2E counters forever.
 """
 
 from __future__ import annotations
 
 import threading
-from collections import deque
+import time
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
 
 from bridge.can.link import CanLink
-from bridge.can.safety import ActuatorRequest, EnvelopeOutput, SafetyEnvelope
+from bridge.can.safety import ActuatorRequest, EngagementState, EnvelopeOutput, SafetyEnvelope
 from bridge.runtime.periodic import PeriodicThread, TickStats
 from vehicle.can_db import (
     CONTROLLER_HEARTBEAT,
@@ -53,7 +60,6 @@ class CommandSender:
 
     link: CanLink
     envelope: SafetyEnvelope
-    request: ActuatorRequest | None = None  # latest controller request; latest wins
     send_times: deque[float] = field(default_factory=lambda: deque(maxlen=SEND_TIME_HISTORY))
     last_output: EnvelopeOutput | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -62,6 +68,8 @@ class CommandSender:
     priority: int | None = None  # SCHED_FIFO priority of the sender thread where permitted
     # per entry of send_times: whether that send was event-triggered (`kick`), for cadence statistics
     send_kicked: deque[bool] = field(default_factory=lambda: deque(maxlen=SEND_TIME_HISTORY))
+    max_request_age: float | None = None  # s; None: requests never age (a bench, the E2E rig)
+    counters: Counter[str] = field(default_factory=Counter)  # "stale_request": degrades for an old request
 
     def __post_init__(self) -> None:
         self._steering = FrameEncoder(frame_spec(STEERING_COMMAND))
@@ -71,6 +79,27 @@ class CommandSender:
         self._heartbeat_every = max(1, round(self._heartbeat.spec.period / self.period))
         self._count = 0
         self._thread: PeriodicThread | None = None
+        # the latest controller request and when it was handed over (time.monotonic(), s), replaced whole
+        self._latest: tuple[ActuatorRequest | None, float | None] = (None, None)
+
+    @property
+    def request(self) -> ActuatorRequest | None:
+        """The latest controller request (latest wins)."""
+        return self._latest[0]
+
+    @request.setter
+    def request(self, request: ActuatorRequest | None) -> None:
+        self._latest = (request, time.monotonic())
+
+    def hold(self) -> None:
+        """Hold the output (request None) without making the request younger: a controller that
+        only produces unusable outputs still ages out."""
+        self._latest = (None, self._latest[1])
+
+    def request_age(self, now: float) -> float | None:
+        """s since the latest request was handed over (None: never)."""
+        stamp = self._latest[1]
+        return None if stamp is None else max(0.0, now - stamp)
 
     @property
     def stats(self) -> TickStats:
@@ -78,13 +107,20 @@ class CommandSender:
 
     def tick(self, now: float) -> EnvelopeOutput:
         """One command period, or an event-triggered send: run the envelope and send its output."""
-        request = self.request
+        request, stamp = self._latest
         # an event-triggered send moves the actuators only as far as the time since the last frame
         # allows; a cyclic tick is one period (the schedule's, so a late tick's successor does not
         # lose the time the late one could not make up)
         kicked = self._thread is not None and self._thread.kicked
         elapsed = now - self.send_times[-1] if kicked and self.send_times else None
         with self.lock:
+            limit = self.max_request_age
+            if limit is not None and self.envelope.state is EngagementState.ENGAGED:
+                age = None if stamp is None else now - stamp
+                if age is None or age > limit:
+                    self.counters["stale_request"] += 1
+                    shown = "no request" if age is None else f"{1e3 * age:.0f} ms old"
+                    self.envelope.degrade(f"stale control request ({shown}, limit {1e3 * limit:.0f} ms)")
             out = self.envelope.step(request, elapsed)
         enable = int(out.enable)
         self.link.send(_frame(self._steering, {"Enable": enable, "SteeringAngleCmd": out.steer_angle}))

@@ -57,6 +57,15 @@ class HealthConfig(BaseModel):
     )
     min_rate_fraction: float = Field(default=0.5, gt=0, le=1, description="freq_ok below this fraction of the rate")
     startup_grace_s: float = Field(default=10.0, ge=0, description="inputs may be absent this long at start-up, s")
+    control_timeout_periods: float = Field(
+        default=10.0,
+        gt=2,
+        description="control periods after which a request on CAN is stale (the sender degrades) and a control "
+        "step still running is hung (the supervisor degrades); above the MPC's 2-period deadline",
+    )
+    control_invalid_steps: int = Field(
+        default=5, ge=1, description="non-finite or failed control outputs in a row that degrade (the MPC's 5)"
+    )
 
 
 class EngageConfig(BaseModel):

@@ -22,8 +22,9 @@ from collections.abc import Callable
 from bridge.can.safety import EngagementState
 from bridge.daemon.control_step import ControlStep, Step
 from bridge.daemon.core import Core, log
-from bridge.daemon.health import MPC_FAILING
+from bridge.daemon.health import CONTROL_INVALID, MPC_FAILING
 from bridge.daemon.inputs import Inputs, vehicle_state
+from bridge.daemon.liveness import ControlLiveness
 from bridge.daemon.records import mpc_record, plan_message, state_sample
 from bridge.daemon.supervisor import Supervisor
 from bridge.record.log_format import SOLVER_TOPIC
@@ -45,9 +46,11 @@ class ControlLoop:
         inputs: Inputs,
         step: ControlStep,
         supervisor: Supervisor,
+        liveness: ControlLiveness,
         on_control: Callable[[ControlOutput], None] | None = None,
     ) -> None:
         self._core = core
+        self._liveness = liveness  # marked each round of the task and with each step's outcome
         self._inputs = inputs
         self._step = step
         self._supervisor = supervisor
@@ -69,6 +72,7 @@ class ControlLoop:
         on_vision = rates.control_on_vision
         deadline = loop.time() + period
         while True:
+            self._liveness.task_round()
             if on_vision:
                 await wait_event(self._vision_event, deadline - loop.time())
             else:
@@ -124,6 +128,7 @@ class ControlLoop:
         core = self._core
         core.counters["control.errors"] += 1
         core.health.raise_fault(MPC_FAILING, time.monotonic(), f"{type(exc).__name__}: {exc}")
+        self._count_outcome(False, f"control step failed: {type(exc).__name__}: {exc}")
         core.event("error", "control", f"control step failed: {exc!r}")
 
     def _after_control(self, step: Step) -> None:
@@ -147,6 +152,7 @@ class ControlLoop:
         out, perception = step.out, step.perception
         if step.non_finite:
             core.counters["control.non_finite"] += 1
+        self._count_outcome(not step.non_finite, f"non-finite command (steer={out.steer!r}, speed={out.speed!r})")
         self.last_control = out
         core.counters["control.steps"] += 1
         core.latency.add("control_compute", out.compute_s)
@@ -167,6 +173,12 @@ class ControlLoop:
                     core.log.write_json(SOLVER_TOPIC, "lvd.MpcStats", mpc_record(out))
         if self.on_control is not None:
             self.on_control(out)
+
+    def _count_outcome(self, ok: bool, what: str) -> None:
+        """K bad control outputs in a row are a fault (one is held; the request ages meanwhile)."""
+        if self._liveness.on_step(ok, what):
+            self._core.counters["control.invalid_in_row"] += 1
+            self._core.health.raise_fault(CONTROL_INVALID, time.monotonic(), self._liveness.invalid() or what)
 
     def _plan_message(self, step: Step) -> Plan | None:
         sample = state_sample(step.state)

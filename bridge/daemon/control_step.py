@@ -11,6 +11,8 @@ command's latency record before it (`CanTicks.pending`). It reads `vision_done` 
 loop writes it) and `CanTicks.last_frame_stamp` (`Shared`, the CAN sender thread writes it).
 It touches no counter, the health monitor or the log: the loop's bookkeeping does, from the
 returned `Step`, in the order of `Step.seq` (the order the policy ran, which a re-run repeats).
+It marks when the running step began (`busy_since`, `Shared`), so the loop's supervision sees a
+step that never returns.
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ class ControlStep:
         self.vision_done: Shared[float] = Shared("vision done", 0.0)
         # perception thread -> the loop's control task: the last vision-triggered step submitted
         self.vision_step: Handoff[concurrent.futures.Future[Step]] = Handoff("vision step")
+        # this thread -> the loop's supervision: time.monotonic() when the running step began (None: idle)
+        self.busy_since: Shared[float | None] = Shared("control busy since", None)
 
     def vision_busy(self) -> bool:
         """The last vision-triggered step is still queued or running."""
@@ -80,6 +84,15 @@ class ControlStep:
     ) -> Step:
         """Control thread: one control step, and its command handed to the CAN sender at once (from
         this thread: a hop through the event loop costs milliseconds when the loop is busy)."""
+        self.busy_since.set(time.monotonic())
+        try:
+            return self._step(state, route, perception, vision_done)
+        finally:
+            self.busy_since.set(None)
+
+    def _step(
+        self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None, vision_done: float | None
+    ) -> Step:
         core = self._core
         newest = self._controlled
         if perception is None or (newest is not None and newest.frame_stamp > perception.frame_stamp):
@@ -94,7 +107,8 @@ class ControlStep:
         seq = self._seq
         self._seq += 1
         if not (math.isfinite(out.steer) and math.isfinite(out.speed)):
-            core.bridge.request(None)
+            # hold the output, and let the request age: K of these in a row degrade (the loop counts)
+            core.bridge.hold()
             return Step(out, state, perception, mpc_done, seq, non_finite=True)
         request = ActuatorRequest(out.steer, out.speed)
         kick = False

@@ -61,6 +61,7 @@ from bridge.daemon.core import Core, input_monitors, log
 from bridge.daemon.health import HealthMonitor
 from bridge.daemon.inputs import Inputs
 from bridge.daemon.latency import CanTicks, LatencyStats
+from bridge.daemon.liveness import ControlLiveness
 from bridge.daemon.perception_process import PerceptionProcess
 from bridge.daemon.status import StatusReport
 from bridge.daemon.supervisor import ENGAGE_SUFFIX, Supervisor
@@ -98,8 +99,18 @@ class Daemon(AsyncService):
         self.can_ticks = CanTicks(core.latency)  # CAN sender thread
         self.inputs = Inputs(core)  # loop
         self.control_step = ControlStep(core, self.can_ticks)  # control thread
-        self.supervisor = Supervisor(core, self.can_ticks, has_vision=lambda: self.perception is not None)
-        self.control = ControlLoop(core, self.inputs, self.control_step, self.supervisor, on_control)  # loop
+        # a request older than the control timeout degrades in the sender; a step running longer is hung
+        control_timeout = settings.health.control_timeout_periods / settings.rates.control_hz  # s
+        bridge.sender.max_request_age = control_timeout
+        self.liveness = ControlLiveness(
+            control_timeout, settings.health.control_invalid_steps, self.control_step.busy_since, bridge.sender
+        )  # loop
+        self.supervisor = Supervisor(
+            core, self.can_ticks, has_vision=lambda: self.perception is not None, liveness=self.liveness
+        )
+        self.control = ControlLoop(
+            core, self.inputs, self.control_step, self.supervisor, self.liveness, on_control
+        )  # loop
         self.camera_books = CameraBookkeeping(core, self.control)  # loop
         self.camera = CameraPath(core, self.inputs, self.control_step, self.camera_books, perception_process)
         self.status_report = StatusReport(
@@ -224,8 +235,9 @@ class Daemon(AsyncService):
             "daemon:odometry": self.inputs.run_odometry(sr.odometry_sub),
             "daemon:route": self.inputs.run_route(sr.route_sub),
             "daemon:control": self.control.run(),
+            "daemon:supervise": self._run_supervision(),
             "daemon:status": sr.run(),
-            "daemon:watchdog": run_watchdog(self._stop_watchdog, healthy=self._sender_alive),
+            "daemon:watchdog": run_watchdog(self._stop_watchdog, healthy=self._alive),
         }
         self._tasks = [core.loop.create_task(coro, name=name) for name, coro in tasks.items()]
         for task in self._tasks:
@@ -264,10 +276,20 @@ class Daemon(AsyncService):
             self.event("error", "daemon", f"task {task.get_name()} crashed: {exc!r}")
             self.bridge.degrade(f"internal error in {task.get_name()}")
 
-    def _sender_alive(self) -> bool:
-        """For the systemd watchdog: the 100 Hz sender thread is still ticking."""
+    async def _run_supervision(self) -> None:
+        """Loop task `daemon:supervise`: supervision every control period, apart from the control
+        steps (a step that never returns stops those; this goes on and notices it)."""
+        period = 1.0 / self.settings.rates.control_hz
+        while True:
+            await asyncio.sleep(period)
+            self.supervisor.watch()
+
+    def _alive(self) -> bool:
+        """For the systemd watchdog: the 100 Hz sender thread is still ticking and the control path
+        is not hung (a step running, or the control task silent, past the control timeout)."""
         times = self.bridge.sender.send_times
-        return bool(times) and time.monotonic() - times[-1] < 1.0
+        now = time.monotonic()
+        return bool(times) and now - times[-1] < 1.0 and self.liveness.alive(now)
 
     def _log_can_tx(self, frame: can.Message) -> None:
         """CAN sender thread: a frame that went out (python-can marks every Message rx by default)."""

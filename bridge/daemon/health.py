@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -32,6 +32,14 @@ MIN_RATE_SAMPLES = 3  # messages needed before the rate is judged during warm-up
 MPC_FAILING = "mpc_failing"
 ECU_FAULT = "ecu_fault"
 CAN_LOST = "can_lost"
+STEERING_MISMATCH = "ecu_steering_mismatch"  # measured steering off its command (bridge.can.rx_checks)
+FOREIGN_FRAME = "can_foreign_frame"  # a frame on our command IDs that we did not send
+CONTROL_STALE = "control_stale"  # the CAN sender's request outlived its maximum age
+CONTROL_INVALID = "control_invalid"  # consecutive non-finite or failed control outputs
+CONTROL_HUNG = "control_hung"  # a control step (or the control task) has not finished in time
+
+# a fault's cause, checked at an engage: the present problem, or None once it is gone
+FaultCause = Callable[[], str | None]
 
 
 class SubscriberCounts(Protocol):
@@ -299,6 +307,21 @@ class HealthMonitor:
 
     def clear_faults(self) -> None:
         self._faults.clear()
+
+    def clear_resolved(self, causes: Mapping[str, FaultCause]) -> dict[str, str]:
+        """Unlatch every fault whose cause is gone; the remaining ones by name, with their present
+        cause (also their detail now). A fault without an entry in `causes` has no cause to check
+        and is cleared."""
+        remaining: dict[str, str] = {}
+        for name, fault in list(self._faults.items()):
+            check = causes.get(name)
+            cause = check() if check is not None else None
+            if cause is None:
+                del self._faults[name]
+            else:
+                fault.detail = f"still present: {cause}"
+                remaining[name] = cause
+        return remaining
 
     @property
     def faults(self) -> dict[str, Fault]:

@@ -70,6 +70,12 @@ class StatusReport:
         counters.update({k: int(v) for k, v in core.counters.items()})
         counters.update({f"can.{k}": int(v) for k, v in core.bridge.link.counters.items()})
         counters["can.ecu_status_rejected"] = core.bridge.status.rejected()
+        bridge = core.bridge
+        counters.update({f"can.ecu_status_invalid.{k}": int(v) for k, v in bridge.status.invalid.items()})
+        counters.update({f"can.foreign.{k}": int(v) for k, v in bridge.foreign.counts.items()})
+        counters["can.steering_mismatch"] = bridge.tracking.faults
+        counters.update({f"can.sender.{k}": int(v) for k, v in bridge.sender.counters.items()})
+        counters.update({f"safety.{k}": int(v) for k, v in bridge.envelope.counters.items() if v and "refused" in k})
         ticks = core.bridge.sender.stats
         counters["can.missed_ticks"] = int(getattr(ticks, "missed", 0))
         counters.update(self._gc.counters())

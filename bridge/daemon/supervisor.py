@@ -13,6 +13,14 @@ envelope through `CanBridge` (engage / disengage / degrade, under the sender's l
 Safety: while engaged, any health problem starts the minimum-risk stop and latches (the
 envelope's DEGRADED, then SAFE_STOP); re-engagement needs an explicit engage. An ECU in its safe
 state leaves it only on an enable edge: an engage from a standstill sends Enable=0 first.
+
+The stop runs to standstill: an engage or a disengage during it is refused with the reason. An
+engage clears only the latched faults whose cause is gone (`causes`: the bus connected, the ECUs
+reporting, no foreign frame for a while, the steering following, the control path alive); the
+others stay latched and are the refusal's reasons, on the status too.
+
+`watch` runs from a task of its own (`daemon:supervise`, every control period), not only with
+the control steps: a control step that never returns is noticed (`CONTROL_HUNG`).
 """
 
 from __future__ import annotations
@@ -27,8 +35,18 @@ import zenoh
 
 from bridge.can.safety import EngagementState
 from bridge.daemon.core import Core
-from bridge.daemon.health import CAN_LOST, ECU_FAULT
+from bridge.daemon.health import (
+    CAN_LOST,
+    CONTROL_HUNG,
+    CONTROL_INVALID,
+    CONTROL_STALE,
+    ECU_FAULT,
+    FOREIGN_FRAME,
+    STEERING_MISMATCH,
+    FaultCause,
+)
 from bridge.daemon.latency import CanTicks
+from bridge.daemon.liveness import ControlLiveness
 from vehicle.can_db import POWERTRAIN_STATUS, STEERING_STATUS, EcuState
 
 ENGAGE_SUFFIX = "engage"  # lvd/<vehicle>/engage: b"engage" | b"disengage"
@@ -39,13 +57,27 @@ ECU_ENGAGE_GRACE_S = 0.25  # s after an engage for the ECUs to report ACTIVE (st
 class Supervisor:
     """Degrade on a health problem while engaged; engage on request (or once at start-up)."""
 
-    def __init__(self, core: Core, ticks: CanTicks, has_vision: Callable[[], bool]) -> None:
+    def __init__(self, core: Core, ticks: CanTicks, has_vision: Callable[[], bool], liveness: ControlLiveness) -> None:
         self._core = core
         self._ticks = ticks
         self._has_vision = has_vision  # a vision output exists (the loop's latest one)
-        self.reasons: list[str] = []  # why degraded (last supervision)
+        self._liveness = liveness
+        self.reasons: list[str] = []  # why degraded (last supervision), or why the last engage was refused
         self._auto_engaged = False
         self._bus_lost_seen = 0  # CanLink "bus_lost" count already acted on
+        self._foreign_seen = 0  # foreign frames on our command IDs already acted on
+        self._stale_seen = 0  # the sender's "stale_request" count already acted on
+        bridge = core.bridge
+        # each latched fault's cause, checked at an engage (None: gone); faults not named here clear
+        self.causes: dict[str, FaultCause] = {
+            CAN_LOST: lambda: None if bridge.link.connected else "CAN bus not connected",
+            ECU_FAULT: lambda: "; ".join(self.ecu_problems(self._loop().time(), engaged=False)) or None,
+            STEERING_MISMATCH: bridge.tracking.present,
+            FOREIGN_FRAME: lambda: bridge.foreign.present(self._loop().time()),
+            CONTROL_STALE: liveness.stale,
+            CONTROL_INVALID: liveness.invalid,
+            CONTROL_HUNG: liveness.hung,
+        }
         self._engaged_at: float | None = None  # loop time of the last engage
         self._rearm: asyncio.TimerHandle | None = None  # the engage that follows a re-arm
 
@@ -89,17 +121,41 @@ class Supervisor:
             if latest.state is EcuState.SAFE_STATE
         ]
 
-    def supervise(self) -> None:
-        mono = time.monotonic()
-        state = self._core.bridge.state
+    def watch(self) -> None:
+        """Supervision without the start-up auto engage: the `daemon:supervise` task's, every
+        control period, whether or not control steps run."""
+        self.supervise(auto_engage=False)
+
+    def _raise_faults(self, mono: float, state: EngagementState) -> None:
+        """Latch the faults seen since the last supervision."""
+        health, bridge = self._core.health, self._core.bridge
         if state is EngagementState.ENGAGED:
             ecu = self.ecu_problems(self._loop().time(), engaged=True)
             if ecu:
-                self._core.health.raise_fault(ECU_FAULT, mono, "; ".join(ecu))
-            lost = self._core.bridge.link.counters["bus_lost"]
-            if not self._core.bridge.link.connected or lost > self._bus_lost_seen:
-                self._core.health.raise_fault(CAN_LOST, mono, "CAN bus lost")
-        self._bus_lost_seen = self._core.bridge.link.counters["bus_lost"]
+                health.raise_fault(ECU_FAULT, mono, "; ".join(ecu))
+            lost = bridge.link.counters["bus_lost"]
+            if not bridge.link.connected or lost > self._bus_lost_seen:
+                health.raise_fault(CAN_LOST, mono, "CAN bus lost")
+            hung = self._liveness.hung(mono)
+            if hung is not None:
+                health.raise_fault(CONTROL_HUNG, mono, hung)
+        self._bus_lost_seen = bridge.link.counters["bus_lost"]
+        if bridge.steering_fault is not None:  # judged only while our output is enabled
+            health.raise_fault(STEERING_MISMATCH, mono, bridge.steering_fault)
+            bridge.steering_fault = None
+        foreign = bridge.foreign.counts.total()
+        if foreign > self._foreign_seen:
+            health.raise_fault(FOREIGN_FRAME, mono, bridge.foreign.present(self._loop().time()) or "")
+        self._foreign_seen = foreign
+        stale = bridge.sender.counters["stale_request"]  # the sender degraded on its own tick
+        if stale > self._stale_seen:
+            health.raise_fault(CONTROL_STALE, mono, self._liveness.stale(mono) or "control request too old")
+        self._stale_seen = stale
+
+    def supervise(self, *, auto_engage: bool = True) -> None:
+        mono = time.monotonic()
+        state = self._core.bridge.state
+        self._raise_faults(mono, state)
         reasons = self._core.health.degraded_reasons(mono)
         if not self._has_vision():
             reasons.append("vision: no output yet")
@@ -109,7 +165,8 @@ class Supervisor:
             self._core.bridge.degrade("; ".join(reasons))
             self._core.event("warning", "safety", "minimum-risk stop: " + "; ".join(reasons), reasons=reasons)
         elif (
-            state is EngagementState.DISENGAGED
+            auto_engage
+            and state is EngagementState.DISENGAGED
             and self._core.settings.engage.mode == "auto"
             and not self._auto_engaged
             and not reasons
@@ -123,23 +180,30 @@ class Supervisor:
         frames, then Enable=1): from a standstill the daemon sends Enable=0 for ECU_REARM_TICKS
         first and engages after them by itself (`rearm`; one try)."""
         self._rearm = None
-        if self._core.bridge.state is EngagementState.ENGAGED:
+        bridge = self._core.bridge
+        if bridge.state is EngagementState.ENGAGED:
             return True  # already: the envelope must not be re-seeded while engaged
-        self._core.health.clear_faults()
-        reasons = self._core.health.degraded_reasons(time.monotonic())
+        if bridge.state is EngagementState.DEGRADED:
+            return self._refuse([f"minimum-risk stop in progress ({bridge.envelope.reason}): engage at standstill"])
+        mono = time.monotonic()
+        remaining = self._core.health.clear_resolved(self.causes)
+        reasons = self._core.health.degraded_reasons(mono)
         reasons += self.ecu_problems(self._loop().time(), engaged=False)
+        for name, cause in (
+            (CONTROL_HUNG, self._liveness.hung(mono)),
+            (CONTROL_INVALID, self._liveness.invalid()),
+            (CONTROL_STALE, self._liveness.stale(mono)),
+        ):
+            if cause is not None and name not in remaining:  # present, though not latched (yet)
+                reasons.append(f"{name}: {cause}")
         if not self._has_vision():
             reasons.append("vision: no output yet")
         safe = self._ecus_in_safe_state()
         needs_rearm = bool(safe) and self._ticks.disabled_ticks.get() < ECU_REARM_TICKS
-        if needs_rearm:
-            if self._core.bridge.state is EngagementState.DEGRADED:
-                reasons.append(f"ECU in its safe state: {', '.join(safe)}; engage after the minimum-risk stop")
-            elif not rearm:
-                reasons.append(f"ECU still in its safe state after re-arming: {', '.join(safe)}")
+        if needs_rearm and not rearm:
+            reasons.append(f"ECU still in its safe state after re-arming: {', '.join(safe)}")
         if reasons:
-            self._core.event("warning", "safety", "engage refused: " + "; ".join(reasons))
-            return False
+            return self._refuse(reasons)
         if needs_rearm:
             self._core.bridge.disengage("re-arming ECUs in their safe state")
             delay = (ECU_REARM_TICKS + 2) * self._core.bridge.sender.period
@@ -161,8 +225,17 @@ class Supervisor:
         self._core.event("info", "safety", f"engaged ({why})")
         return True
 
+    def _refuse(self, reasons: list[str]) -> bool:
+        """An engage refused: the reasons in the log, the events and the status (until the next
+        supervision, whose reasons keep the latched faults among them)."""
+        self._core.counters["engage.refused"] += 1
+        self.reasons = reasons
+        self._core.event("warning", "safety", "engage refused: " + "; ".join(reasons), reasons=reasons)
+        return False
+
     def request_engage(self, engage: bool, why: str = "request") -> bool:
-        """An explicit engage or disengage (from the engage topic or a caller on the loop)."""
+        """An explicit engage or disengage (from the engage topic or a caller on the loop). A
+        disengage during the minimum-risk stop is refused (False): the stop runs to standstill."""
         if engage:
             if self._rearm is not None:
                 return False  # an engage after re-arming the ECUs is on its way
@@ -170,7 +243,10 @@ class Supervisor:
         if self._rearm is not None:
             self._rearm.cancel()
             self._rearm = None
-        self._core.bridge.disengage(why)
+        if not self._core.bridge.disengage(why):
+            self._core.counters["disengage.refused"] += 1
+            self._core.event("warning", "safety", f"disengage refused ({why}): the minimum-risk stop continues")
+            return False
         self._core.event("info", "safety", f"disengaged ({why})")
         return True
 
