@@ -16,7 +16,9 @@ from tests.bridge.daemon.harness import Drive
 from vehicle.can_db import FrameEncoder, frame_spec
 
 HANG_BOUND_S = 10.0  # s, a hung control step returns after this at the latest (the test's bound)
-STANDSTILL_MPS = 0.01  # m/s, the DBC's VehicleSpeed resolution (an ACTIVE ECU's lag approaches 0 only)
+# m/s: standing, as far as a test waits for it (an ACTIVE powertrain's 0.6 s lag approaches 0 only
+# asymptotically: from 3 m/s it takes ~2.5 s to this, ~4 s to the DBC's 0.01 m/s resolution)
+STANDSTILL_MPS = 0.05
 
 
 class Intruder:

@@ -225,6 +225,24 @@ def test_faults_latch_until_cleared() -> None:
     assert health.fault_counts == {MPC_FAILING: 2, ECU_FAULT: 1}  # the history stays
 
 
+def test_clear_resolved_keeps_only_the_faults_whose_cause_is_present() -> None:
+    health = make_health()
+    last = feed_all(health, 0.0, 2.0)
+    for name in (MPC_FAILING, ECU_FAULT, CAN_LOST):
+        health.raise_fault(name, last, "seen")
+    bus_up = False
+    remaining = health.clear_resolved(
+        {CAN_LOST: lambda: None if bus_up else "CAN bus not connected", ECU_FAULT: lambda: None}
+    )
+    # ECU_FAULT's cause is gone, MPC_FAILING has no cause to check: both cleared
+    assert remaining == {CAN_LOST: "CAN bus not connected"}
+    assert set(health.faults) == {CAN_LOST}
+    assert health.degraded_reasons(last) == ["can_lost: still present: CAN bus not connected"]
+    bus_up = True
+    assert health.clear_resolved({CAN_LOST: lambda: None if bus_up else "down"}) == {}
+    assert health.healthy(last)
+
+
 def test_duplicate_inputs_and_unnamed_faults_are_refused() -> None:
     health = make_health()
     with pytest.raises(ValueError, match="already"):
