@@ -96,6 +96,7 @@ class LvdNmpcPolicy:
         self._speed_cmd: float | None = None  # the last commanded speed, m/s
         self._last: PerceptionOutput | None = None  # the last fresh vision output
         self._hint: float | None = None  # arc length of the vehicle's last projection on the route, m
+        self._allowed: dict[float, float] = {}  # frame stamp -> the candidates' level 1 (m/s) at that frame
 
     def reset(self) -> None:
         self.perception.reset()
@@ -103,6 +104,7 @@ class LvdNmpcPolicy:
         self._speed_cmd = None
         self._last = None
         self._hint = None
+        self._allowed = {}
         self.chosen = None
         self._anchor = None
         if self.chooser is not None:
@@ -145,7 +147,7 @@ class LvdNmpcPolicy:
         if self.candidates is not None:
             if perception.scores is None or not bool(np.all(np.isfinite(perception.scores))):
                 return stop_output(state, perception, t0, "no finite candidate scores")
-            desired = self._chosen_path(state, route, perception.scores, w, v0)
+            desired = self._chosen_path(state, route, perception, w, v0)
         else:
             speeds = speed_profile(v0, w * p.max_speed, ms.horizon_steps, ms.dt, p)
             desired = self._desired(state, route, c, speeds, ms.dt)
@@ -156,16 +158,19 @@ class LvdNmpcPolicy:
         return out
 
     def _chosen_path(
-        self, state: VehicleState, route: RouteView, scores: FloatArray, w: float, v0: float
+        self, state: VehicleState, route: RouteView, perception: PerceptionOutput, w: float, v0: float
     ) -> FloatArray:
         """z_d: the candidate the scores choose (its stop where w says the way is closed), [N, 3] map frame."""
         cfg, chooser, p = self.candidates, self.chooser, self.params
-        assert cfg is not None and chooser is not None
+        assert cfg is not None and chooser is not None and perception.scores is not None
         s0 = self._project(state, route)
-        reach = p.max_speed**2 / (2.0 * cfg.brake_fraction * p.max_decel)  # m: the braking distance from top speed
-        limit = route.lowest_speed_limit(s0, s0 + reach)
-        top = allowed_speed(route.xy, state.pose, state.speed, limit, p, cfg, self.camera)
-        k = chooser.choose(scores)
+        top = self._allowed.get(perception.frame_stamp)
+        if top is None:  # level 1 of the candidates the frame's scores are for: once a frame, not a tick
+            reach = p.max_speed**2 / (2.0 * cfg.brake_fraction * p.max_decel)  # m: braking from top speed
+            limit = route.lowest_speed_limit(s0, s0 + reach)
+            top = allowed_speed(route.xy, state.pose, state.speed, limit, p, cfg, self.camera)
+            self._allowed = {perception.frame_stamp: top}
+        k = chooser.choose(perception.scores)
         offsets, levels = self._grid
         if w < STOP_WIDTH:  # that offset's stop
             k = int(np.argmin(np.abs(offsets - offsets[k]) + 10.0 * levels))
