@@ -21,6 +21,8 @@ rows, about 7 x 4). The full-size decode costs about 0.5 ms more than the DCT-sc
 
 from __future__ import annotations
 
+import io
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import cast
@@ -28,6 +30,8 @@ from typing import cast
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image as PilImage
+from PIL import UnidentifiedImageError
 
 INPUT_WIDTH = 160  # px
 INPUT_HEIGHT = 64  # px
@@ -172,6 +176,35 @@ def encode_jpeg(rgb: NDArray[np.uint8], quality: int = JPEG_QUALITY) -> bytes:
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return bytes(buf.tobytes())
+
+
+MAX_FRAME_SIDE = 4096  # px: the largest camera frame side accepted (4K); a frame claiming more is refused undecoded
+
+
+def jpeg_size(data: bytes | bytearray | memoryview) -> tuple[int, int]:
+    """(width, height) an image's own header declares (Pillow reads the header only: nothing is
+    decoded), or ValueError for bytes that are not an image Pillow knows."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", PilImage.DecompressionBombWarning)
+            with PilImage.open(io.BytesIO(bytes(data))) as im:
+                width, height = im.size
+    except (PilImage.DecompressionBombError, PilImage.DecompressionBombWarning) as exc:
+        raise ValueError(f"the image declares more than {PilImage.MAX_IMAGE_PIXELS} px: {exc}") from exc
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise ValueError(f"not an image header ({len(data)} bytes): {exc}") from exc
+    return int(width), int(height)
+
+
+def check_frame_size(data: bytes | bytearray | memoryview, width: int, height: int) -> None:
+    """ValueError unless the encoded image's own header declares `width` x `height` (what its
+    message says) within MAX_FRAME_SIDE: a frame that lies about its size would otherwise be
+    decoded at whatever its header claims (32767 x 32767: gigabytes and seconds)."""
+    if not (0 < width <= MAX_FRAME_SIDE and 0 < height <= MAX_FRAME_SIDE):
+        raise ValueError(f"frame size {width} x {height} outside 1..{MAX_FRAME_SIDE} px")
+    declared = jpeg_size(data)
+    if declared != (width, height):
+        raise ValueError(f"the image declares {declared[0]} x {declared[1]} px, its message {width} x {height}")
 
 
 def decode_jpeg(data: bytes | bytearray | memoryview, reduce: int = 1) -> Image:

@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.mpc.result import MpcStats
 from control.reference import Path
-from perception.frames import decode_jpeg
+from perception.frames import check_frame_size, decode_jpeg
 from vehicle.params import VehicleParams
 
 FloatArray = NDArray[np.float64]
@@ -174,10 +174,12 @@ def decode_camera_frame(
     policy: DrivingPolicy, data: bytes | bytearray | memoryview, encoding: str, width: int, height: int
 ) -> Image:
     """A camera frame's bytes as `policy.perceive` takes them: raw "rgb8" as is, a JPEG decoded at the
-    policy's DCT scale (ValueError for undecodable bytes). The daemon, its perception process, the
+    policy's DCT scale (ValueError for undecodable bytes, or a JPEG whose header declares another size
+    than the message, checked before decoding). The daemon, its perception process, the
     re-run and the evaluation all decode through here, so they feed the network alike."""
     if encoding == "rgb8":
         return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
+    check_frame_size(data, width, height)  # from the header, before anything is decoded
     return decode_jpeg(data, reduce=policy.decode_scale(width, height))
 
 

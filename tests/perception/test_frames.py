@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -148,3 +150,31 @@ def test_a_fovea_that_does_not_fit_the_frame_is_refused(horizon: float) -> None:
         Fovea(horizon)
     with pytest.raises(ValueError, match="half_width"):
         Fovea(0.45, half_width=0.0)
+
+
+def _with_declared_size(jpeg: bytes, width: int, height: int) -> bytes:
+    """The JPEG with its SOF0 frame header rewritten to declare width x height (the pixels unchanged)."""
+    at = jpeg.index(b"\xff\xc0")
+    out = bytearray(jpeg)
+    out[at + 5 : at + 7] = height.to_bytes(2, "big")
+    out[at + 7 : at + 9] = width.to_bytes(2, "big")
+    return bytes(out)
+
+
+def test_a_jpeg_that_lies_about_its_size_is_refused_before_decoding() -> None:
+    from perception.frames import MAX_FRAME_SIDE, check_frame_size, encode_jpeg, jpeg_size
+
+    frame = encode_jpeg(np.full((360, 640, 3), 90, dtype=np.uint8))
+    assert jpeg_size(frame) == (640, 360)
+    check_frame_size(frame, 640, 360)
+    huge = _with_declared_size(frame, 32767, 32767)  # gigabytes if decoded
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="declares more than"):
+        check_frame_size(huge, 640, 360)
+    with pytest.raises(ValueError, match="declares 1280 x 720 px, its message 640 x 360"):
+        check_frame_size(_with_declared_size(frame, 1280, 720), 640, 360)
+    assert time.perf_counter() - t0 < 1.0  # refused from the header: nothing decoded
+    with pytest.raises(ValueError, match="outside"):
+        check_frame_size(frame, MAX_FRAME_SIDE + 1, 360)
+    with pytest.raises(ValueError, match="not an image header"):
+        check_frame_size(b"\xff\xd8garbage", 640, 360)
