@@ -88,6 +88,11 @@ class LogConfig(BaseModel):
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     raw_can: bool = Field(default=True, description="log every CAN frame sent and received")
     camera: bool = Field(default=True, description="log the camera frames (the bulk of a log)")
+    required: bool = Field(
+        default=True,
+        description="a failed log writer (a full disk, an I/O error) is a fault: the car stops and engage "
+        "is refused until a restart; false: drive on unlogged (the status still says why logging stopped)",
+    )
 
 
 class PolicyConfig(BaseModel):

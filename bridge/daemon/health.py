@@ -37,6 +37,7 @@ FOREIGN_FRAME = "can_foreign_frame"  # a frame on our command IDs that we did no
 CONTROL_STALE = "control_stale"  # the CAN sender's request outlived its maximum age
 CONTROL_INVALID = "control_invalid"  # consecutive non-finite or failed control outputs
 CONTROL_HUNG = "control_hung"  # a control step (or the control task) has not finished in time
+LOG_FAILED = "log_failed"  # the log writer thread failed: nothing is recorded any more
 
 # a fault's cause, checked at an engage: the present problem, or None once it is gone
 FaultCause = Callable[[], str | None]

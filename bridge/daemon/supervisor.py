@@ -42,6 +42,7 @@ from bridge.daemon.health import (
     CONTROL_STALE,
     ECU_FAULT,
     FOREIGN_FRAME,
+    LOG_FAILED,
     STEERING_MISMATCH,
     FaultCause,
 )
@@ -77,6 +78,7 @@ class Supervisor:
             CONTROL_STALE: liveness.stale,
             CONTROL_INVALID: liveness.invalid,
             CONTROL_HUNG: liveness.hung,
+            LOG_FAILED: self._log_failure,
         }
         self._engaged_at: float | None = None  # loop time of the last engage
         self._rearm: asyncio.TimerHandle | None = None  # the engage that follows a re-arm
@@ -121,6 +123,14 @@ class Supervisor:
             if latest.state is EcuState.SAFE_STATE
         ]
 
+    def _log_failure(self) -> str | None:
+        """The log writer's failure while logging is required (`log.required`), else None."""
+        writer = self._core.log
+        if writer is None or not self._core.settings.log.required:
+            return None
+        error = writer.error
+        return None if error is None else f"log writer failed, nothing is recorded: {error}"
+
     def watch(self) -> None:
         """Supervision without the start-up auto engage: the `daemon:supervise` task's, every
         control period, whether or not control steps run."""
@@ -147,6 +157,10 @@ class Supervisor:
         if foreign > self._foreign_seen:
             health.raise_fault(FOREIGN_FRAME, mono, bridge.foreign.present(self._loop().time()) or "")
         self._foreign_seen = foreign
+        failure = self._log_failure()
+        if failure is not None and LOG_FAILED not in health.faults:  # a dead writer stays dead: latched once
+            health.raise_fault(LOG_FAILED, mono, failure)
+            self._core.event("error", "log", failure)
         stale = bridge.sender.counters["stale_request"]  # the sender degraded on its own tick
         if stale > self._stale_seen:
             health.raise_fault(CONTROL_STALE, mono, self._liveness.stale(mono) or "control request too old")

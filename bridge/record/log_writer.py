@@ -281,6 +281,12 @@ class LogWriter(LogThread):
         await asyncio.to_thread(self.close)
 
     @property
+    def error(self) -> str | None:
+        """Why the writer thread failed (logging has stopped), or None while it works."""
+        with self._cond:
+            return self._failed
+
+    @property
     def closed(self) -> bool:
         return self._closing and not self._thread.is_alive()
 

@@ -3,7 +3,6 @@ chunks that reach the disk within their interval, and the lifecycle."""
 
 from __future__ import annotations
 
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -19,6 +18,7 @@ from replay.log.reader import read_log
 from replay.log.scanner import McapScanner
 from replay.log.tools import log_info
 from tests import samples
+from tests.tmpfs import small_tmpfs
 from tests.waiting import wait_until
 
 pytestmark = pytest.mark.timeout(30)
@@ -184,17 +184,8 @@ def test_run_directories_do_not_collide(tmp_path: Path) -> None:
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
     """A real 256 KiB tmpfs: writes past it fail with ENOSPC, as on a full disk."""
-    mount_point = tmp_path / "small-disk"
-    mount_point.mkdir()
-    result = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount_point)], capture_output=True, text=True
-    )
-    if result.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root): {result.stderr.strip()}")
-    try:
+    with small_tmpfs(tmp_path, "256k") as mount_point:
         yield mount_point
-    finally:
-        subprocess.run(["umount", "-l", str(mount_point)], check=False)
 
 
 def test_a_full_disk_stops_logging_without_raising_into_callers(small_disk: Path) -> None:
