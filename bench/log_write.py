@@ -3,7 +3,8 @@
 1. MCAP: a drive's worth of data - 640x360 JPEG camera at 30 Hz, odometry at 100 Hz, CAN at
    100 Hz (a command frame and a status frame per tick, raw + decoded) - written through
    `bridge.record.log_writer.LogWriter` as fast as it goes, once per compression (zstd, the default, against lz4
-   and none), then once more at the data's real rate. Reported: MB/s of log data written, and
+   and none), then once more at the data's real rate, with the open part fdatasync'd every
+   second (the daemon's default) and without (the peer). Reported: MB/s of log data written, and
    the writer thread's CPU time per second of data (at the real rate: the share of one core it
    needs in a drive).
 2. Zenoh: camera frames (the same JPEGs) published at 30 Hz and received decoded on an asyncio
@@ -11,8 +12,9 @@
    process (with and without Zenoh's shared-memory transport). Loopback only.
 
 Usage: .venv/bin/python bench/log_write.py [--seconds 10] [--frames 200]
-Last line: write_mb_s=<n> (zstd, as fast as it goes) writer_cpu_pct=<n> (zstd, real rate)
-zenoh_frame_p99_ms=<n> (cross-process, shared memory).
+Last line: write_mb_s=<n> (zstd, as fast as it goes) writer_cpu_pct=<n> (zstd, real rate, 1 s
+fdatasync) writer_cpu_nosync_pct=<n> (the same without it) zenoh_frame_p99_ms=<n> (cross-process,
+shared memory).
 """
 
 from __future__ import annotations
@@ -99,11 +101,24 @@ def drive_items(jpegs: list[bytes], seconds: float) -> list[tuple[object, int]]:
 
 
 def write_drive(
-    items: list[tuple[object, int]], seconds: float, compression: str, log_dir: Path, *, realtime: bool = False
+    items: list[tuple[object, int]],
+    seconds: float,
+    compression: str,
+    log_dir: Path,
+    *,
+    realtime: bool = False,
+    sync_interval_s: float | None = 1.0,
 ) -> dict[str, float]:
     """Write the items as fast as the writer takes them (or at their own rate, `realtime`);
-    MB/s and the writer thread's CPU time per second of data."""
-    writer = LogWriter(log_dir, f"bench-{compression}", vehicle=PASSENGER_CAR, compression=compression)  # type: ignore[arg-type]
+    MB/s and the writer thread's CPU time per second of data. `sync_interval_s`: the open part's
+    fdatasync interval (the daemon's default 1 s; None: at a part's end only)."""
+    writer = LogWriter(
+        log_dir,
+        f"bench-{compression}",
+        vehicle=PASSENGER_CAR,
+        compression=compression,  # type: ignore[arg-type]
+        sync_interval_s=sync_interval_s,
+    )
     start = time.perf_counter()
     first_ns = items[0][1]
     for item, t_ns in items:
@@ -207,6 +222,10 @@ def main() -> None:
             mcap_rows[compression] = write_drive(items, args.seconds, compression, Path(tmp))
         print(f"writing {args.seconds:.0f} s of drive data at its real rate, zstd ...", flush=True)
         mcap_rows["zstd, real time"] = write_drive(items, args.seconds, "zstd", Path(tmp), realtime=True)
+        print(f"writing {args.seconds:.0f} s at its real rate, zstd, without the 1 s fdatasync (peer) ...", flush=True)
+        mcap_rows["zstd, rt, no sync"] = write_drive(
+            items, args.seconds, "zstd", Path(tmp), realtime=True, sync_interval_s=None
+        )
     zenoh_rows: dict[str, dict[str, float]] = {}
     for name, shm, cross in (
         ("in-process", True, False),
@@ -229,7 +248,11 @@ def main() -> None:
         print(f"{name:<18} {r['p50']:8.2f} {r['p99']:8.2f} {r['received']:9.0f}")
     print()
     burst, real, zen = mcap_rows["zstd"], mcap_rows["zstd, real time"], zenoh_rows["cross-process shm"]
-    print(f"write_mb_s={burst['mb_s']:.1f} writer_cpu_pct={real['cpu_pct']:.1f} zenoh_frame_p99_ms={zen['p99']:.2f}")
+    nosync = mcap_rows["zstd, rt, no sync"]
+    print(
+        f"write_mb_s={burst['mb_s']:.1f} writer_cpu_pct={real['cpu_pct']:.1f} "
+        f"writer_cpu_nosync_pct={nosync['cpu_pct']:.1f} zenoh_frame_p99_ms={zen['p99']:.2f}"
+    )
 
 
 if __name__ == "__main__":

@@ -88,6 +88,12 @@ class LogConfig(BaseModel):
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     raw_can: bool = Field(default=True, description="log every CAN frame sent and received")
     camera: bool = Field(default=True, description="log the camera frames (the bulk of a log)")
+    sync_interval_s: float | None = Field(
+        default=1.0,
+        gt=0,
+        description="s between fdatasyncs of the open log part (what a power loss can lose at most); "
+        "null: only when a part ends",
+    )
     required: bool = Field(
         default=True,
         description="a failed log writer (a full disk, an I/O error) is a fault: the car stops and engage "

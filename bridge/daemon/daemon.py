@@ -197,6 +197,7 @@ class Daemon(AsyncService):
                     vehicle=self.params,
                     weights_hash=self.weights_hash,
                     compression=s.log.compression,
+                    sync_interval_s=s.log.sync_interval_s,
                 )
                 stack.push_async_callback(core.log.aclose)
             session = stack.enter_context(open_session(s.zenoh))

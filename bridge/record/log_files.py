@@ -54,6 +54,11 @@ class FileSink:
     def flush(self) -> None:
         pass  # nothing is buffered here
 
+    def sync(self) -> None:
+        """The bytes written so far onto the disk (fdatasync): they survive a power loss."""
+        if self._fd >= 0:
+            os.fdatasync(self._fd)
+
     def close(self) -> None:
         if self._fd >= 0:
             os.close(self._fd)
@@ -71,6 +76,8 @@ class LogFile:
         self.schema_ids: dict[tuple[str, str, bytes], int] = {}
         self.opened = time.monotonic()
         self.unflushed_since: float | None = None  # monotonic time of the oldest unwritten message
+        self.synced = self.opened  # monotonic time of the last fdatasync
+        self.synced_bytes = 0  # the file's size then
 
     def register(self, spec: ChannelSpec) -> int:
         key = (spec.schema_name, spec.schema_encoding, spec.schema_data)

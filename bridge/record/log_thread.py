@@ -90,8 +90,10 @@ class LogThread:
         queue_items: int,
         queue_bytes: int,
         batch_interval_s: float,
+        sync_interval_s: float | None = None,
     ) -> None:
         self.run_dir = run_dir
+        self._sync_interval = sync_interval_s  # s between fdatasyncs of the open part; None: at its end only
         self.parts: list[Path] = []
         self._compression = compression
         self._chunk_size = chunk_size
@@ -121,6 +123,7 @@ class LogThread:
         # Writer-thread state (read by `stats` without a lock: ints and dict copies only).
         self._written: dict[str, int] = {}
         self._bytes_done = 0  # bytes of finished parts
+        self._synced_done = 0  # bytes of finished parts that were fdatasync'd at their end
         self._encode_errors = 0
         self._cpu_s = 0.0
 
@@ -227,6 +230,8 @@ class LogThread:
             deadlines.append(part.unflushed_since + self._chunk_interval - now)
         if self._max_part_duration is not None:
             deadlines.append(part.opened + self._max_part_duration - now)
+        if self._sync_interval is not None and part.sink.bytes > part.synced_bytes:
+            deadlines.append(part.synced + self._sync_interval - now)
         return min(deadlines) if deadlines else None
 
     def _check_timers(self) -> None:
@@ -243,6 +248,15 @@ class LogThread:
         ):
             untyped_mcap(part.writer).flush()
             part.unflushed_since = None
+        part = self._part
+        if (
+            part is not None
+            and self._sync_interval is not None
+            and now - part.synced >= self._sync_interval
+            and part.sink.bytes > part.synced_bytes
+        ):
+            part.sink.sync()  # the finished chunks so far survive a power loss, not only a crash
+            part.synced, part.synced_bytes = now, part.sink.bytes
 
     def _process(self, item: Item) -> None:
         if item.kind is ItemKind.FLUSH:
@@ -366,6 +380,9 @@ class LogThread:
             return
         try:
             untyped_mcap(part.writer).finish()
+            if self._sync_interval is not None:
+                part.sink.sync()
+                self._synced_done += part.sink.bytes
         finally:
             part.sink.close()
             self._bytes_done += part.sink.bytes

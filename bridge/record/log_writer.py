@@ -21,7 +21,9 @@ MCAP file with every schema, channel and metadata record. Sequence numbers conti
 Crash safety: every chunk goes straight to the OS in one write (no user-space buffer), so a
 process killed with SIGKILL loses only the chunk still being built (at most `chunk_size` bytes
 or `chunk_interval_s` seconds of data, whichever comes first) and whatever was still queued.
-The reader reads such a file back; `lvd log recover` rebuilds its index.
+A power loss loses what the OS had not written yet: the open part is fdatasync'd every
+`sync_interval_s` (1 s; None: only when a part ends) and every part when it ends, so at most
+that much more. The reader reads such a file back; `lvd log recover` rebuilds its index.
 """
 
 from __future__ import annotations
@@ -95,6 +97,7 @@ class LogStats:
     encode_errors: int  # items that could not be serialised (an event records each)
     writer_cpu_s: float  # CPU time of the writer thread
     error: str | None  # the I/O error that stopped the writer, if any
+    synced_bytes: int = 0  # bytes known to be on the disk (fdatasync'd): what survives a power loss
 
     @property
     def total_written(self) -> int:
@@ -134,6 +137,7 @@ class LogWriter(LogThread):
         queue_bytes: int = DEFAULT_QUEUE_BYTES,
         decode_can: bool = True,
         batch_interval_s: float = 0.02,
+        sync_interval_s: float | None = 1.0,
     ) -> None:
         if not _RUN_NAME.match(run_name):
             raise ValueError(f"run name {run_name!r}: use letters, digits, '.', '_' or '-' (at most 64)")
@@ -149,6 +153,8 @@ class LogWriter(LogThread):
             raise ValueError("chunk_interval_s must be positive (or None: chunks close by size only)")
         if batch_interval_s <= 0:
             raise ValueError("batch_interval_s must be positive")
+        if sync_interval_s is not None and sync_interval_s <= 0:
+            raise ValueError("sync_interval_s must be positive (or None: fdatasync at a part's end only)")
         self.run_name = run_name
         self.started = dt.datetime.now(dt.UTC)
         run_dir = make_run_dir(Path(log_dir), self.started, run_name)
@@ -167,6 +173,7 @@ class LogWriter(LogThread):
             queue_items=queue_items,
             queue_bytes=queue_bytes,
             batch_interval_s=batch_interval_s,
+            sync_interval_s=sync_interval_s,
         )
 
     # --- public API -------------------------------------------------------------------------
@@ -299,6 +306,7 @@ class LogWriter(LogThread):
             error = self._failed
         part = self._part
         current = part.sink.bytes if part is not None else 0
+        synced = self._synced_done + (part.synced_bytes if part is not None else 0)
         return LogStats(
             written=self._written.copy(),
             dropped=dropped,
@@ -309,6 +317,7 @@ class LogWriter(LogThread):
             encode_errors=self._encode_errors,
             writer_cpu_s=self._cpu_s,
             error=error,
+            synced_bytes=synced,
         )
 
     def __enter__(self) -> Self:

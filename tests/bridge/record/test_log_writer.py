@@ -203,3 +203,22 @@ def test_a_full_disk_stops_logging_without_raising_into_callers(small_disk: Path
     # what reached the disk before it filled up is still readable
     frames = [r.value for r in read_log(writer.parts[0], topics=["/lvd/camera/front"])]
     assert frames and frames == [samples.camera(i, 6000) for i in range(len(frames))]
+
+
+@pytest.mark.parametrize("interval", [0.1, None])
+def test_the_open_part_is_fdatasynced_every_interval(tmp_path: Path, interval: float | None) -> None:
+    """With `sync_interval_s` the finished chunks of the open part are on the disk within about
+    that long (what a power loss may lose); without, a part is synced only when it ends."""
+    writer = LogWriter(tmp_path, "sync", chunk_size=4096, chunk_interval_s=0.02, sync_interval_s=interval)
+    for i in range(40):
+        assert writer.write(samples.camera(i, 3000))
+        time.sleep(0.01)
+    time.sleep(0.3)  # the writer wakes for the chunk deadline and, with an interval, the sync
+    stats = writer.stats
+    assert stats.bytes_written > 100_000
+    if interval is None:
+        assert stats.synced_bytes == 0
+    else:
+        assert 0.8 * stats.bytes_written <= stats.synced_bytes <= stats.bytes_written
+    writer.close()
+    assert writer.stats.synced_bytes == (writer.stats.bytes_written if interval is not None else 0)
