@@ -175,6 +175,8 @@ async def _run(settings: DaemonSettings, duration: float | None) -> int:
     )
     try:
         await stop.wait()
+        # a car under control is stopped, not let go: Enable=0 would leave the ECUs holding its speed
+        await daemon.stop_vehicle("shutdown requested", settings.engage.shutdown_stop_s)
     finally:
         await daemon.close()
     log.info("lvd run: stopped cleanly")

@@ -77,6 +77,13 @@ class EngageConfig(BaseModel):
         "at start-up when every input is alive and the ECUs report (the demo). Re-engagement after a "
         "degrade is always explicit.",
     )
+    shutdown_stop_s: float = Field(
+        default=8.0,
+        ge=0,
+        description="on SIGTERM/SIGINT while the car moves under control: the minimum-risk stop runs for at "
+        "most this long (s) before the daemon disengages and exits (keep it below systemd's TimeoutStopSec, "
+        "10 s); 0: disengage at once",
+    )
 
 
 class LogConfig(BaseModel):

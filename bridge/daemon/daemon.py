@@ -42,6 +42,7 @@ import asyncio
 import collections
 import contextlib
 import gc
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -52,6 +53,7 @@ import zenoh
 from bridge.can.bus import open_bus
 from bridge.can.can_bridge import CanBridge
 from bridge.can.link import BusOpener
+from bridge.can.safety import EngagementState
 from bridge.daemon.camera_loop import CameraBookkeeping
 from bridge.daemon.camera_path import CameraPath
 from bridge.daemon.config import DaemonSettings, settings_json
@@ -75,6 +77,10 @@ from bridge.zenoh.pubsub import LatestSubscriber, Publisher
 from bridge.zenoh.session import open_session
 from control.policies.interface import ControlOutput, DrivingPolicy, PerceptionOutput
 from vehicle.params import VehicleParams
+
+# m/s: standing, for the stop before a shutdown (the powertrain's lag approaches 0 only
+# asymptotically: from 3 m/s it is ~2.5 s to this)
+STANDSTILL_MPS = 0.05
 
 
 class Daemon(AsyncService):
@@ -245,6 +251,27 @@ class Daemon(AsyncService):
             task.add_done_callback(self._task_done)
         self.event("info", "daemon", f"started: policy {self.policy.name}, {self.params.name}, CAN {s.can.describe()}")
         notify_ready(f"policy {self.policy.name}")
+
+    async def stop_vehicle(self, reason: str, timeout: float) -> bool:
+        """Before a shutdown: a car under control (engaged, or already stopping) runs the
+        minimum-risk stop to standstill, at most `timeout` s (the shutdown then disengages it
+        wherever it is). True when it stands (or was not under control)."""
+        bridge = self.bridge
+        if bridge.state is EngagementState.ENGAGED:
+            self.event("warning", "daemon", f"{reason}: minimum-risk stop before shutting down")
+            bridge.degrade(reason)
+        if bridge.state is not EngagementState.DEGRADED and bridge.state is not EngagementState.SAFE_STOP:
+            return True
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while loop.time() < deadline:
+            powertrain = bridge.status.powertrain
+            measured = powertrain.value if powertrain is not None else math.inf
+            if bridge.state is EngagementState.SAFE_STOP and abs(measured) <= STANDSTILL_MPS:
+                return True
+            await asyncio.sleep(0.02)
+        self.event("error", "daemon", f"{reason}: not at standstill after {timeout:g} s; disengaging anyway")
+        return False
 
     async def close(self) -> None:
         """Commands to neutral, a final disengaged heartbeat, the log flushed and closed, Zenoh closed."""
