@@ -187,7 +187,7 @@ def jpeg_size(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", PilImage.DecompressionBombWarning)
-            with PilImage.open(io.BytesIO(bytes(data))) as im:
+            with PilImage.open(io.BytesIO(data)) as im:  # bytes: shared, not copied
                 width, height = im.size
     except (PilImage.DecompressionBombError, PilImage.DecompressionBombWarning) as exc:
         raise ValueError(f"the image declares more than {PilImage.MAX_IMAGE_PIXELS} px: {exc}") from exc

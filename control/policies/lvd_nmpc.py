@@ -96,7 +96,7 @@ class LvdNmpcPolicy:
         self._speed_cmd: float | None = None  # the last commanded speed, m/s
         self._last: PerceptionOutput | None = None  # the last fresh vision output
         self._hint: float | None = None  # arc length of the vehicle's last projection on the route, m
-        self._allowed: dict[float, float] = {}  # frame stamp -> the candidates' level 1 (m/s) at that frame
+        self._allowed: tuple[float, float] | None = None  # (frame stamp, the candidates' level 1 there, m/s)
 
     def reset(self) -> None:
         self.perception.reset()
@@ -104,7 +104,7 @@ class LvdNmpcPolicy:
         self._speed_cmd = None
         self._last = None
         self._hint = None
-        self._allowed = {}
+        self._allowed = None
         self.chosen = None
         self._anchor = None
         if self.chooser is not None:
@@ -164,12 +164,15 @@ class LvdNmpcPolicy:
         cfg, chooser, p = self.candidates, self.chooser, self.params
         assert cfg is not None and chooser is not None and perception.scores is not None
         s0 = self._project(state, route)
-        top = self._allowed.get(perception.frame_stamp)
-        if top is None:  # level 1 of the candidates the frame's scores are for: once a frame, not a tick
+        if self._allowed is None or self._allowed[0] != perception.frame_stamp:
+            # level 1 of the candidates the frame's scores are for: once a frame, not a tick
             reach = p.max_speed**2 / (2.0 * cfg.brake_fraction * p.max_decel)  # m: braking from top speed
             limit = route.lowest_speed_limit(s0, s0 + reach)
-            top = allowed_speed(route.xy, state.pose, state.speed, limit, p, cfg, self.camera)
-            self._allowed = {perception.frame_stamp: top}
+            self._allowed = (
+                perception.frame_stamp,
+                allowed_speed(route.xy, state.pose, state.speed, limit, p, cfg, self.camera),
+            )
+        top = self._allowed[1]
         k = chooser.choose(perception.scores)
         offsets, levels = self._grid
         if w < STOP_WIDTH:  # that offset's stop

@@ -58,6 +58,15 @@ def _check_stop_on_the_wire(d: Drive, since: float) -> None:
         assert a.speed - b.speed <= d.params.stop_decel * max(b.time - a.time, 0.01) + 0.02, (a, b)
 
 
+async def _stops_for(d: Drive, reason: str) -> None:
+    """The minimum-risk stop starts, names `reason`, and runs to standstill under control."""
+    await d.wait_stopping(timeout=3)
+    since = asyncio.get_running_loop().time()
+    await d.wait_for(lambda: any(reason in r for r in d.daemon.reasons), 2, f"the reason {reason}")
+    await _standstill(d)
+    _check_stop_on_the_wire(d, since)
+
+
 def _counters(d: Drive) -> dict[str, int]:
     return d.daemon.status().counters
 
@@ -124,11 +133,7 @@ async def test_a_stuck_steering_actuator_is_an_ecu_fault_and_the_car_stops(tmp_p
         steering = d.sim.ecu_service.steering
         steering.angle = 0.2
         steering.params = steering.params.model_copy(update={"max_steer_rate": 1e-9})
-        await d.wait_stopping(timeout=3)
-        since = asyncio.get_running_loop().time()
-        await d.wait_for(lambda: any(STEERING_MISMATCH in r for r in d.daemon.reasons), 2, "the mismatch reason")
-        await _standstill(d)
-        _check_stop_on_the_wire(d, since)
+        await _stops_for(d, STEERING_MISMATCH)
         counters = _counters(d)
         assert counters["can.steering_mismatch"] >= 1
         assert counters[f"fault.{STEERING_MISMATCH}.latched"] == 1
@@ -142,11 +147,7 @@ async def test_ecu_status_values_outside_the_dbc_are_counted_and_the_car_stops(t
     async with drive(tmp_path) as d:
         await _engaged_moving(d)
         d.sim.ecu_service.steering.fault = 200  # type: ignore[assignment]
-        await d.wait_stopping(timeout=3)
-        since = asyncio.get_running_loop().time()
-        await d.wait_for(lambda: any(ECU_FAULT in r for r in d.daemon.reasons), 2, "the ECU reason")
-        await _standstill(d)
-        _check_stop_on_the_wire(d, since)
+        await _stops_for(d, ECU_FAULT)
         counters = _counters(d)
         assert counters[f"can.ecu_status_invalid.{STEERING_STATUS}.unknown_fault"] >= 10
         assert counters.get("can.bus_lost", 0) == 0
