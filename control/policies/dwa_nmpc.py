@@ -128,6 +128,7 @@ class DwaNmpcPolicy:
 
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
         t0 = time.perf_counter()
+        state = self.tracker.smoothed(state)
         if perception is None:
             return stop_output(state, perception, t0, "no detections yet")
         road = self.road(route, state)

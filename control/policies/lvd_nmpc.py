@@ -134,6 +134,7 @@ class LvdNmpcPolicy:
 
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
         t0 = time.perf_counter()
+        state = self.tracker.smoothed(state)
         if perception is None:
             return stop_output(state, perception, t0, "no vision output yet")
         if not (math.isfinite(perception.c) and math.isfinite(perception.w)):

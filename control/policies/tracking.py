@@ -8,16 +8,20 @@ import time
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
 from control.policies.interface import ControlOutput, FloatArray, PerceptionOutput, VehicleState
+from control.policies.pose_filter import PoseFilter, PoseFilterSettings
 from vehicle.params import VehicleParams
 
 
 class MpcTracker:
     """The MPC shared by LVD-NMPC and DWA-NMPC: tracks a desired trajectory in the map frame."""
 
-    def __init__(self, params: VehicleParams, settings: MpcSettings) -> None:
+    def __init__(
+        self, params: VehicleParams, settings: MpcSettings, pose_filter: PoseFilterSettings | None = None
+    ) -> None:
         self.params = params
         self.settings = settings
         self.mpc = Mpc(params, settings)
+        self.pose_filter = PoseFilter(params, pose_filter)  # the pose the MPC starts from
         self._lock = threading.Lock()  # one tick at a time (the daemon may call from a worker thread)
 
     @property
@@ -27,6 +31,12 @@ class MpcTracker:
     def reset(self) -> None:
         with self._lock:
             self.mpc.reset()
+            self.pose_filter.reset()
+
+    def smoothed(self, state: VehicleState) -> VehicleState:
+        """The state with the odometry's pose noise filtered: what the policy plans from."""
+        with self._lock:
+            return self.pose_filter.update(state)
 
     def track(
         self,

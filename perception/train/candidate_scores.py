@@ -8,7 +8,9 @@ them), and scored
     score = progress - COLLISION * hit - OFF_ROAD * off - CLEARANCE * exp(-gap / CLEARANCE_SCALE)
             - DEVIATION * |offset| / max |offset|
 
-with progress the arc length gained over what the allowed speed gains in the horizon (0..1);
+with progress the arc length gained over the most any candidate that stays clear of obstacles and
+on the road gains in the horizon (0..1; what the allowed speed gains where none does); a pass
+closer than HIT_MARGIN of the car's width to an obstacle counts as a hit;
 hit / off between 0.5 and 1 where the candidate meets an obstacle or leaves the road (1 at its
 first point, 0.5 at its last: the earlier, the heavier, and any hit costs more than all
 progress); gap the smallest lateral clearance to an obstacle alongside (m); the deviation term
@@ -44,6 +46,11 @@ CLEARANCE_SCALE = 0.5  # m: the clearance penalty falls by 1/e per half metre
 DEVIATION = 0.3  # lost at the widest offset: the lane centre wins, clearly at the softmax temperature
 TEMPERATURE = SCORE_TEMPERATURE  # of the softmax over scores
 DECISION_MARGIN = 0.3  # score units: where the lane centre at full speed is this much worse, a decision frame
+# of the car's width: a candidate passing an obstacle closer than this counts as hitting it. The
+# controller does not follow a candidate to the centimetre (the passenger car's closed loop: ~0.2 m
+# off it in a sidestep, and yawed, so its footprint is wider than its width); with a zero margin the
+# teacher ranked first passes that the car then grazed
+HIT_MARGIN = 0.15
 
 
 @dataclass(frozen=True)
@@ -138,25 +145,32 @@ def _score(
     half_road = 0.5 * world.road.width_at(cand.s)  # [K, n]
     beyond = np.abs(cand.lateral) + half_w > half_road
     seen = half_l + sight  # m beyond the car's centre (its arc length s0)
+    margin = HIT_MARGIN * p.width  # m, a closer pass counts as a hit
     for i in range(n):
         off = np.where(beyond[:, i] & ~np.isfinite(off), i, off)
         for sp in obstacles.spans(t + (i + 1) * dt, cand.s0, reach, seen=seen):
             s_i, d_i = cand.s[:, i], cand.lateral[:, i]
             alongside = (s_i + half_l >= sp.s_lo) & (s_i - half_l <= sp.s_hi)
-            clearance = np.maximum(sp.d_lo - (d_i + half_w), (d_i - half_w) - sp.d_hi)  # < 0: overlap
+            # beyond the margin (< 0: overlap, or a pass too close to be sure of)
+            clearance = np.maximum(sp.d_lo - (d_i + half_w), (d_i - half_w) - sp.d_hi) - margin
             overlap = alongside & (clearance < 0.0)
             hit = np.where(overlap & ~np.isfinite(hit), i, hit)
             gap = np.where(alongside & (clearance >= 0.0), np.minimum(gap, clearance), gap)
     for sp in obstacles.spans(t + n * dt, cand.s0, reach, moving=False, seen=seen):  # the stop after the horizon
         s_end, d_end = cand.s[:, -1], cand.lateral[:, -1]
         ahead = (s_end + tail + half_l >= sp.s_lo) & (s_end - half_l <= sp.s_hi)
-        on_line = np.maximum(sp.d_lo - (d_end + half_w), (d_end - half_w) - sp.d_hi) < 0.0
+        on_line = np.maximum(sp.d_lo - (d_end + half_w), (d_end - half_w) - sp.d_hi) < margin
         hit = np.where(ahead & on_line & ~np.isfinite(hit), n - 1, hit)
-    ideal = max(allowed_speed * n * dt, 1e-6)
     # progress counts only up to the first hit (standing short of a block beats driving into it)
     last = np.where(np.isfinite(hit), np.maximum(hit - 1, -1), n - 1).astype(int)
     gained = np.where(last >= 0, cand.s[np.arange(k_count), np.maximum(last, 0)] - cand.s0, 0.0)
-    progress = np.clip(gained / ideal, 0.0, 1.0)
+    # over the most a candidate that stays clear and on the road gains: from standstill every
+    # candidate gains little of what the allowed speed would (the acceleration limits them), and
+    # against that the stop and the start differed by less than the softmax's temperature (the
+    # learner stalled); the allowed speed's gain where no candidate stays clear
+    clear = ~np.isfinite(hit) & ~np.isfinite(off)
+    ideal = float(np.max(gained[clear])) if clear.any() else allowed_speed * n * dt
+    progress = np.clip(gained / max(ideal, 1e-6), 0.0, 1.0)
     weight_hit = np.where(np.isfinite(hit), 1.0 - 0.5 * np.nan_to_num(hit, posinf=n) / n, 0.0)
     weight_off = np.where(np.isfinite(off), 1.0 - 0.5 * np.nan_to_num(off, posinf=n) / n, 0.0)
     near = np.where(np.isfinite(gap), np.exp(-np.nan_to_num(gap, posinf=0.0) / CLEARANCE_SCALE), 0.0)

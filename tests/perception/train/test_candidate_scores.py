@@ -10,6 +10,7 @@ import torch
 from perception.candidates import Candidates, CandidateSettings, build_candidates, candidate_descriptors
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.train.candidate_scores import (
+    HIT_MARGIN,
     CandidateScorer,
     decision_weights,
     score_candidates,
@@ -67,6 +68,31 @@ def test_before_a_wall_the_stop_that_halts_short_scores_best() -> None:
     assert cand.level[best] == 0.0
     moving = cand.level == 1.0
     assert np.all(scores[moving] < scores[best] - 1.0)
+
+
+def test_a_pass_closer_than_the_margin_counts_as_a_hit() -> None:
+    # a box whose inner face is 0.1 m beyond the car's side when the car holds the lane centre:
+    # clear by geometry, too close for the controller to be sure of (HIT_MARGIN of the width)
+    half_w = 0.5 * P.width
+    assert HIT_MARGIN * P.width > 0.1
+    w = _world()
+    w.static.append(StaticObstacle(Box(50.0, half_w + 0.1 + 0.5, 0.0, 1.0, 1.0, 1.0), 50.0, 0.0, False))
+    scores, cand = _scores(w, 20.0, 12.0)
+    centre = cand.index(0.0, 1.0)
+    best = int(np.argmax(scores))
+    assert cand.offset[best] < 0.0  # away from the box
+    assert scores[centre] < scores[best] - 1.0
+
+
+def test_from_standstill_starting_beats_the_stop_by_all_the_progress() -> None:
+    # progress is over the best reachable gain: at standstill the start gains little of what the
+    # allowed speed would in 3 s, and still must outrank standing by far more than the temperature
+    scores, cand = _scores(_world(), 20.0, 0.0)
+    best = int(np.argmax(scores))
+    stop = cand.index(0.0, 0.0)
+    assert cand.level[best] > 0.0 and cand.offset[best] == 0.0
+    assert scores[best] - scores[stop] > 0.9
+    assert soft_targets(scores)[stop] < 0.05
 
 
 def test_offsets_beyond_the_road_edge_are_penalised() -> None:
