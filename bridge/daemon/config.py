@@ -66,6 +66,22 @@ class HealthConfig(BaseModel):
     control_invalid_steps: int = Field(
         default=5, ge=1, description="non-finite or failed control outputs in a row that degrade (the MPC's 5)"
     )
+    # a camera frame of the largest accepted size (4096 px a side, `bridge.wire.messages`) as JPEG
+    # is a few MB; a raw rgb8 frame of 1920 x 1080 6.2 MB
+    max_camera_bytes: int = Field(default=16 << 20, ge=1024, description="larger camera payloads are dropped, bytes")
+    max_odometry_bytes: int = Field(default=4096, ge=256, description="larger odometry payloads are dropped, bytes")
+    # a route is decoded (pydantic-core, holding the GIL throughout) on a Zenoh thread: 256 KiB is
+    # ~2200 waypoints with map data (the simulator's longest route: 274, 31 KB), ~16 ms of decoding
+    # on this machine under load; 10000 waypoints held the GIL for 116 ms, starving the CAN sender
+    max_route_bytes: int = Field(
+        default=256 << 10, ge=1024, description="larger route payloads are dropped, bytes (~2200 waypoints)"
+    )
+    max_stamp_lead_s: float | None = Field(
+        default=2.0,
+        gt=0,
+        description="camera and odometry stamps further ahead of their stream's own clock are rejected, s "
+        "(None: no bound; a replay faster than real time into a daemon needs None)",
+    )
 
 
 class EngageConfig(BaseModel):

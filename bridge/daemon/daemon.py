@@ -207,11 +207,27 @@ class Daemon(AsyncService):
                 )
                 stack.push_async_callback(core.log.aclose)
             session = stack.enter_context(open_session(s.zenoh))
+            h = s.health  # the inputs' size caps and stamp window
             sr.camera_sub = await stack.enter_async_context(
-                LatestSubscriber(session, s.vehicle, CameraFrame, on_thread=self.camera.frames.put)
+                LatestSubscriber(
+                    session,
+                    s.vehicle,
+                    CameraFrame,
+                    on_thread=self.camera.frames.put,
+                    max_payload=h.max_camera_bytes,
+                    max_lead_s=h.max_stamp_lead_s,
+                )
             )
-            sr.odometry_sub = await stack.enter_async_context(LatestSubscriber(session, s.vehicle, Odometry))
-            sr.route_sub = await stack.enter_async_context(LatestSubscriber(session, s.vehicle, Route))
+            sr.odometry_sub = await stack.enter_async_context(
+                LatestSubscriber(
+                    session, s.vehicle, Odometry, max_payload=h.max_odometry_bytes, max_lead_s=h.max_stamp_lead_s
+                )
+            )
+            sr.route_sub = await stack.enter_async_context(
+                LatestSubscriber(
+                    session, s.vehicle, Route, on_thread=self.inputs.on_route, max_payload=h.max_route_bytes
+                )
+            )
             self.control.plan_pub = stack.enter_context(Publisher(session, s.vehicle, Plan))
             sr.pub = stack.enter_context(Publisher(session, s.vehicle, Status))
             self._engage_sub = session.declare_subscriber(
@@ -240,7 +256,6 @@ class Daemon(AsyncService):
         assert sr.odometry_sub is not None and sr.route_sub is not None
         tasks = {
             "daemon:odometry": self.inputs.run_odometry(sr.odometry_sub),
-            "daemon:route": self.inputs.run_route(sr.route_sub),
             "daemon:control": self.control.run(),
             "daemon:supervise": self._run_supervision(),
             "daemon:status": sr.run(),

@@ -1,7 +1,8 @@
 """The daemon's odometry and route inputs: the latest of each and a short odometry history.
 
-Execution context: the event loop. The tasks `daemon:odometry` and `daemon:route` (`run_odometry`,
-`run_route`) take the subscribers' messages, feed the health monitor, log them and keep them. The
+Execution context: the event loop. The task `daemon:odometry` (`run_odometry`) takes the
+subscriber's messages, feeds the health monitor, logs them and keeps them; the route arrives on a
+Zenoh thread (`on_route`: decoded and its view built there, off the loop) and is kept on the loop. The
 perception and control threads read them through `latest()` and `odometry_at()`: the three
 values are written and read under one lock (`_lock`), so a thread never sees a torn update or a
 history being appended to.
@@ -10,6 +11,7 @@ history being appended to.
 from __future__ import annotations
 
 import collections
+import contextlib
 import threading
 import time
 
@@ -40,7 +42,8 @@ class Inputs:
         self._odometry: Odometry | None = None
         self._history: collections.deque[Odometry] = collections.deque(maxlen=ODOMETRY_HISTORY)
         self._route: RouteView | None = None
-        self._route_msg: Route | None = None  # loop only: the last message, to spot a change
+        self._route_msg: Route | None = None  # the last message, to spot a change (under _route_build_lock)
+        self._route_build_lock = threading.Lock()
 
     def latest(self) -> tuple[Odometry | None, RouteView | None]:
         """Any thread: the newest odometry and route."""
@@ -78,22 +81,38 @@ class Inputs:
             if core.log is not None:
                 core.log.write(msg)
 
-    async def run_route(self, sub: LatestSubscriber[Route]) -> None:
-        """Loop task `daemon:route`: a changed route replaces the one in use; a degenerate one is refused."""
-        core = self._core
-        while True:
-            msg = await sub.next()
-            if self._route_msg is None or msg.waypoints != self._route_msg.waypoints:
+    def on_route(self, msg: Route) -> None:
+        """The route subscriber's callback, on a Zenoh thread (`on_thread`): a changed route's
+        view is built here, off the event loop (a 1e5-waypoint route took 212 ms to build there,
+        starving the loop's CAN bookkeeping), and the result posted to the loop."""
+        route: RouteView | None = None
+        error: str | None = None
+        with self._route_build_lock:  # Zenoh may call back on more than one thread
+            last = self._route_msg
+            changed = last is None or msg.waypoints != last.waypoints
+            if changed:
                 try:
                     route = route_view(msg)
                 except ValueError as exc:
-                    core.health["route"].on_invalid("degenerate")
-                    core.event("warning", "route", f"route {msg.route_id!r} rejected: {exc}")
-                    continue
-                with self._lock:
-                    self._route = route
-                core.event("info", "route", f"route {msg.route_id!r}: {len(msg.waypoints)} waypoints")
-                if core.log is not None:
-                    core.log.write(msg)
-            self._route_msg = msg
-            core.health["route"].on_message(time.monotonic())
+                    error = str(exc)  # not remembered: its repeats are refused again
+            if error is None:
+                self._route_msg = msg
+        loop = self._core.loop
+        if loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: the daemon is shutting down
+                loop.call_soon_threadsafe(self._route_arrived, msg, changed, route, error)
+
+    def _route_arrived(self, msg: Route, changed: bool, route: RouteView | None, error: str | None) -> None:
+        """Loop: a route message (its view built on the Zenoh thread): the health, the log, the swap."""
+        core = self._core
+        if error is not None:
+            core.health["route"].on_invalid("degenerate")
+            core.event("warning", "route", f"route {msg.route_id!r} rejected: {error}")
+            return
+        if changed and route is not None:
+            with self._lock:
+                self._route = route
+            core.event("info", "route", f"route {msg.route_id!r}: {len(msg.waypoints)} waypoints")
+            if core.log is not None:
+                core.log.write(msg)
+        core.health["route"].on_message(time.monotonic())

@@ -20,6 +20,7 @@ gaps and duplicates counted).
 from __future__ import annotations
 
 import struct
+import time
 from typing import Final, Literal, TypeVar, overload
 
 import pydantic_core
@@ -33,6 +34,9 @@ MAGIC: Final = b"LV"
 VERSION: Final = 1
 _PREFIX: Final = struct.Struct("<2sBBI")  # magic, version, kind, header length
 PREFIX_SIZE: Final = _PREFIX.size  # 8 bytes
+# rejected messages in a row that agree on a new clock before a stream follows it: 0.1 s of
+# odometry at 100 Hz, 0.5 s of camera at 20 Hz
+REBASE_AFTER: Final = 10
 
 Reason = Literal[
     "bad_buffer",  # not a byte buffer (a memoryview that cannot be cast to bytes)
@@ -45,6 +49,8 @@ Reason = Literal[
     "trailing_data",  # a binary part after the header of a message that has none
     "invalid",  # the model's validation failed (NaN/inf, ranges, image size, JPEG markers...)
     "stamp_backwards",  # StreamChecker: older than the stream's previous message
+    "stamp_ahead",  # StreamChecker: ahead of the stream's clock by more than its max_lead_s
+    "too_large",  # LatestSubscriber: a payload over the stream's size cap, dropped before decoding
 ]
 
 
@@ -147,28 +153,53 @@ class StreamChecker:
     """Per-stream checks on decoded messages, in arrival order.
 
     A message whose `stamp` is older than the previous accepted one is rejected (DecodeError
-    "stamp_backwards"; the state is not updated). `seq` is counted, never rejected: `lost` is the
-    number of messages missing in the gaps (`gaps` gap events), `duplicates` counts a repeated
-    `seq`, `restarts` a `seq` that went back with a stamp that did not (a restarted publisher).
+    "stamp_backwards"), and with `max_lead_s` one whose stamp runs ahead of the stream's own clock
+    (the previous accepted stamp plus the local time since it arrived) by more than `max_lead_s`
+    ("stamp_ahead": one sample stamped an hour ahead would otherwise make every later real sample
+    go backwards). A rejected message does not update the state. A publisher whose clock really
+    moved (restarted, re-based) sends stamps that agree with each other: after `rebase_after` such
+    rejected messages in a row (non-decreasing, none ahead of the previous one's clock by more
+    than `max_lead_s`) the stream follows the new clock (`rebased` counts it); an accepted message
+    in between ends the run, so a forger interleaved with the real publisher never re-bases it.
+    `seq` is counted, never rejected: `lost` is the number of messages missing in the gaps (`gaps`
+    gap events), `duplicates` counts a repeated `seq`, `restarts` a `seq` that went back with a
+    stamp that did not (a restarted publisher). `now` (the local clock, s) defaults to
+    `time.monotonic()`.
     """
 
-    def __init__(self, name: str = "") -> None:
+    def __init__(self, name: str = "", max_lead_s: float | None = None, rebase_after: int = REBASE_AFTER) -> None:
+        if max_lead_s is not None and not max_lead_s > 0:
+            raise ValueError(f"max_lead_s must be > 0 s or None, got {max_lead_s!r}")
+        if rebase_after < 1:
+            raise ValueError(f"rebase_after must be at least 1, got {rebase_after!r}")
         self.name = name
+        self.max_lead_s = max_lead_s
+        self.rebase_after = rebase_after
         self.accepted = 0
         self.gaps = 0
         self.lost = 0
         self.duplicates = 0
         self.restarts = 0
+        self.rebased = 0
         self.last_seq: int | None = None
         self.last_stamp: float | None = None
+        self.last_local: float | None = None  # the local clock when the last accepted message arrived, s
+        self._run: list[tuple[float, float]] = []  # (stamp, local) of the rejected messages in a row that agree
 
-    def check(self, msg: Message) -> None:
-        """Accept `msg` into the stream or raise DecodeError("stamp_backwards")."""
-        if self.last_stamp is not None and msg.stamp < self.last_stamp:
-            raise DecodeError(
-                "stamp_backwards",
-                f"{self.name or type(msg).__name__}: stamp {msg.stamp!r} < previous {self.last_stamp!r}",
-            )
+    def check(self, msg: Message, now: float | None = None) -> None:
+        """Accept `msg` into the stream or raise DecodeError ("stamp_backwards", "stamp_ahead")."""
+        local = time.monotonic() if now is None else now
+        if self.last_stamp is not None and self.last_local is not None:
+            reason: Reason | None = None
+            if msg.stamp < self.last_stamp:
+                reason = "stamp_backwards"
+            elif self._ahead(msg.stamp, local, self.last_stamp, self.last_local):
+                reason = "stamp_ahead"
+            if reason is not None and not self._rebases(msg.stamp, local):
+                what = "<" if reason == "stamp_backwards" else f"more than {self.max_lead_s} s ahead of"
+                name = self.name or type(msg).__name__
+                raise DecodeError(reason, f"{name}: stamp {msg.stamp!r} {what} previous {self.last_stamp!r}")
+        self._run.clear()
         if self.last_seq is not None:
             step = msg.seq - self.last_seq
             if step > 1:
@@ -180,4 +211,19 @@ class StreamChecker:
                 self.restarts += 1
         self.last_seq = msg.seq
         self.last_stamp = msg.stamp
+        self.last_local = local
         self.accepted += 1
+
+    def _ahead(self, stamp: float, local: float, ref_stamp: float, ref_local: float) -> bool:
+        return self.max_lead_s is not None and stamp - ref_stamp > max(0.0, local - ref_local) + self.max_lead_s
+
+    def _rebases(self, stamp: float, local: float) -> bool:
+        """Whether this rejected message completes a run that re-bases the stream (else it joins or starts one)."""
+        run = self._run
+        if run and (stamp < run[-1][0] or self._ahead(stamp, local, *run[-1])):
+            run.clear()
+        run.append((stamp, local))
+        if len(run) < self.rebase_after:
+            return False
+        self.rebased += 1
+        return True

@@ -27,7 +27,7 @@ from typing import Any, Generic, Self, TypeVar
 
 import zenoh
 
-from bridge.wire.codec import DecodeError, StreamChecker, decode, encode
+from bridge.wire.codec import PREFIX_SIZE, DecodeError, StreamChecker, decode, encode
 from bridge.wire.messages import Message, key_expr
 
 log = logging.getLogger(__name__)
@@ -102,8 +102,12 @@ class LatestSubscriber(Generic[M]):
     """The newest message of one stream, for asyncio. Use as `async with`; the Zenoh subscriber
     is declared on entry and undeclared on exit.
 
+    `max_payload` (bytes): a larger payload is dropped on the Zenoh thread before it is copied or
+    decoded (rejected "too_large"); `max_lead_s`: the StreamChecker's bound on a stamp running
+    ahead of the stream's clock (None: none).
+
     Counters: `received` valid messages accepted, `rejected` invalid payloads by DecodeError
-    reason (also "stamp_backwards" from the StreamChecker), `dropped` messages never consumed
+    reason (also "stamp_backwards"/"stamp_ahead" from the StreamChecker), `dropped` messages never consumed
     (`overwritten` by a newer one, or `overflowed` before reaching the loop), `last_receive_time`
     the `time.monotonic()` of the last accepted message (None before the first). `checker` holds
     the seq gap/duplicate counts.
@@ -118,12 +122,17 @@ class LatestSubscriber(Generic[M]):
         max_pending: int = DEFAULT_MAX_PENDING,
         reject_log_interval: float = REJECT_LOG_INTERVAL,
         on_thread: Callable[[M], object] | None = None,
+        max_payload: int | None = None,
+        max_lead_s: float | None = None,
     ) -> None:
         if max_pending < 1:
             raise ValueError("max_pending must be at least 1")
+        if max_payload is not None and max_payload < PREFIX_SIZE:
+            raise ValueError(f"max_payload must be at least {PREFIX_SIZE} bytes, got {max_payload}")
         self.message_type = message_type
         self.key = key_expr(vehicle, message_type)
-        self.checker = StreamChecker(self.key)
+        self.checker = StreamChecker(self.key, max_lead_s)
+        self.max_payload = max_payload
         self.received = 0
         self.rejected: Counter[str] = Counter()
         self.overwritten = 0  # accepted, then replaced by a newer one before it was consumed
@@ -213,6 +222,15 @@ class LatestSubscriber(Generic[M]):
         try:
             loop = self._loop
             if loop is None or self._closed:
+                return
+            size = len(sample.payload)
+            if self.max_payload is not None and size > self.max_payload:
+                exc = DecodeError("too_large", f"{size} bytes, the cap is {self.max_payload}")
+                if self._on_thread is not None:
+                    with self._lock:  # where this subscriber's other rejections are counted
+                        self._reject(exc)
+                else:
+                    loop.call_soon_threadsafe(self._reject, exc)
                 return
             if self._on_thread is not None:
                 self._deliver_on_thread(sample.payload.to_bytes(), self._on_thread)

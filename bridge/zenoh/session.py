@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "[::1]"})
 _ENDPOINT = re.compile(r"(?P<proto>[a-z][a-z0-9-]*)/(?P<address>[^?#]+)(?P<rest>[?#].*)?", re.DOTALL)
 _HOST_PORT = re.compile(r"(?P<host>\[[^\]]*\]|[^:\[\]]+):(?P<port>[0-9]{1,5})")
+MAX_MESSAGE_SIZE = 32 << 20  # bytes, the largest message Zenoh accepts (the camera's cap is 16 MiB)
 # Keys that have their own field (or are forced) and may not be set through `extra`.
 _RESERVED_KEYS = (
     "mode",
@@ -138,6 +139,10 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     config.insert_json5("listen/endpoints", json.dumps(settings.listen))
     config.insert_json5("connect/endpoints", json.dumps(settings.connect))
     config.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
+    # Zenoh's own cap on one message (its default 1 GiB): above the daemon's per-key caps, so a
+    # peer cannot make the transport buffer a huge payload before a subscriber sees it
+    if "transport/link/rx/max_message_size" not in settings.extra:
+        config.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_SIZE))
     return config
 
 

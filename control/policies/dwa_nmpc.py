@@ -85,6 +85,7 @@ class DwaNmpcPolicy:
         self._tracked = np.zeros((0, 5))
         self._tracked_stamp: float | None = None
         self._hint: float | None = None
+        self._route: RouteView | None = None  # the route the hint is on
         self._command: tuple[float, float] | None = None  # the last planned (v, omega)
 
     def reset(self) -> None:
@@ -93,6 +94,7 @@ class DwaNmpcPolicy:
         self._tracked = np.zeros((0, 5))
         self._tracked_stamp = None
         self._hint = None
+        self._route = None
         self._command = None
 
     def skip(self, frame_stamp: float) -> PerceptionOutput | None:
@@ -129,6 +131,8 @@ class DwaNmpcPolicy:
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
         t0 = time.perf_counter()
         state = self.tracker.smoothed(state)
+        if route is not self._route:  # a new route: its projection is searched afresh
+            self._route, self._hint = route, None
         if perception is None:
             return stop_output(state, perception, t0, "no detections yet")
         road = self.road(route, state)

@@ -96,6 +96,7 @@ class LvdNmpcPolicy:
         self._speed_cmd: float | None = None  # the last commanded speed, m/s
         self._last: PerceptionOutput | None = None  # the last fresh vision output
         self._hint: float | None = None  # arc length of the vehicle's last projection on the route, m
+        self._route: RouteView | None = None  # the route the hint and the anchor are on
         self._allowed: tuple[float, float] | None = None  # (frame stamp, the candidates' level 1 there, m/s)
 
     def reset(self) -> None:
@@ -104,6 +105,7 @@ class LvdNmpcPolicy:
         self._speed_cmd = None
         self._last = None
         self._hint = None
+        self._route = None
         self._allowed = None
         self.chosen = None
         self._anchor = None
@@ -135,6 +137,8 @@ class LvdNmpcPolicy:
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
         t0 = time.perf_counter()
         state = self.tracker.smoothed(state)
+        if route is not self._route:  # a new route: its projection and the move are searched afresh
+            self._route, self._hint, self._anchor = route, None, None
         if perception is None:
             return stop_output(state, perception, t0, "no vision output yet")
         if not (math.isfinite(perception.c) and math.isfinite(perception.w)):

@@ -98,3 +98,21 @@ def test_a_lateral_move_keeps_its_start_while_its_target_holds() -> None:
     np.testing.assert_allclose(second[:, 1], np.interp(second[:, 0], first[:, 0], first[:, 1]), atol=0.02)
     fresh = build_candidates(XY, moved.pose, 12.0, 20.0, P, CFG)  # what a restarted move would ask
     assert abs(fresh.lateral[k, 5] - y_at) < abs(second[5, 1] - y_at)  # flatter at the car than the plan
+
+
+def test_a_new_route_starts_the_lateral_move_afresh_at_the_car() -> None:
+    """The route swapped under a car that has just started a move to +1.75 m: the new route starts
+    200 m further back, so the car's arc length on it is 500 m where the move began at 300 m on the
+    old one. Kept, the move's start would lie 200 m behind the car on the new route, the move long
+    over: the desired path would jump to the target at once instead of ramping from the car."""
+    policy = _policy()
+    offsets, levels = candidate_grid(CFG)
+    k = int(np.flatnonzero((offsets == 1.75) & (levels == 1.0))[0])
+    at = VehicleState(stamp=1.0, x=300.0, y=0.0, heading=0.0, speed=12.0)
+    policy.control(at, ROUTE, _perception(_scores(k)))
+    xy2 = np.stack((np.linspace(-200.0, 700.0, 451), np.zeros(451)), axis=1)
+    route2 = RouteView.from_points("replanned", xy2, width=np.full(451, 7.0), speed_limit=np.full(451, 25.0))
+    on = VehicleState(stamp=1.02, x=300.24, y=0.0, heading=0.0, speed=12.0)
+    out = policy.control(on, route2, _perception(_scores(k)))
+    assert abs(out.desired[0, 1]) < 0.2  # the ramp starts at the car, flat
+    assert out.desired[-1, 1] > 1.0  # towards the target

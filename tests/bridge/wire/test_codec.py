@@ -337,6 +337,41 @@ def test_stream_checker_rejects_stamps_going_backwards() -> None:
     assert (checker.gaps, checker.lost) == (1, 1)  # seq 1 was rejected: counted as lost
 
 
+def test_a_stamp_far_ahead_of_the_streams_clock_is_rejected_and_leaves_it_as_it_was() -> None:
+    checker = StreamChecker("odometry", max_lead_s=1.0)
+    checker.check(_odo(0, 100.0), now=0.0)
+    checker.check(_odo(1, 100.5), now=0.01)  # 0.49 s ahead of the stream's clock: within 1 s
+    with pytest.raises(DecodeError) as info:
+        checker.check(_odo(2, 3700.0), now=0.02)  # an hour ahead
+    assert info.value.reason == "stamp_ahead"
+    assert (checker.last_seq, checker.last_stamp) == (1, 100.5)
+    checker.check(_odo(3, 100.52), now=0.03)  # the real publisher goes on, not "backwards"
+    checker.check(_odo(4, 105.0), now=4.0)  # 4.5 s later by stamp, 3.97 s by the clock: within 1 s
+    assert checker.accepted == 4 and checker.rebased == 0
+
+
+def test_a_publisher_whose_clock_moved_is_followed_after_a_run_that_agrees() -> None:
+    checker = StreamChecker("odometry", max_lead_s=1.0, rebase_after=10)
+    checker.check(_odo(0, 100.0), now=0.0)
+    for k in range(9):  # restarted with its clock at 0: backwards, 9 times in a row
+        with pytest.raises(DecodeError):
+            checker.check(_odo(k, 0.01 * k), now=0.01 * (k + 1))
+    checker.check(_odo(9, 0.09), now=0.1)  # the 10th agrees with the run: the stream follows
+    assert checker.rebased == 1 and checker.last_stamp == 0.09
+    checker.check(_odo(10, 0.1), now=0.11)
+
+
+def test_a_forger_interleaved_with_the_real_publisher_never_rebases_the_stream() -> None:
+    checker = StreamChecker("odometry", max_lead_s=1.0, rebase_after=3)
+    checker.check(_odo(0, 10.0), now=0.0)
+    for k in range(1, 40):
+        with pytest.raises(DecodeError) as info:
+            checker.check(_odo(1000 + k, 5000.0 + 0.01 * k), now=0.01 * k)  # the forger's future samples
+        assert info.value.reason == "stamp_ahead"
+        checker.check(_odo(k, 10.0 + 0.01 * k), now=0.01 * k + 0.001)  # the real one in between
+    assert checker.rebased == 0 and checker.last_stamp == pytest.approx(10.39)
+
+
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
 
 

@@ -1,0 +1,148 @@
+"""Inputs that are valid messages but implausible or oversized, while the real daemon drives the
+simulated vehicle (loopback Zenoh, a python-can virtual bus, the simulated ECUs): odometry
+stamped an hour ahead, camera and route payloads over their caps, a route of many waypoints.
+For each: counted by reason on the status, the daemon keeps driving on the real inputs, the
+commands on the wire stay within the envelope and the CAN commands keep their cycle."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+from pathlib import Path
+
+import pytest
+
+from bridge.can.safety import EngagementState
+from bridge.sim.vehicle import route_message
+from bridge.wire.codec import encode
+from bridge.wire.messages import Route, Waypoint
+from tests.bridge.daemon.harness import Drive, check_envelope, drive
+from vehicle.sim.routes import road
+
+pytestmark = [pytest.mark.timeout(120), pytest.mark.realtime]
+
+CONTROL_HZ = 50
+MAX_TICK_GAP_S = 0.020  # s, the CAN command cycle (10 ms) may stretch at most to this
+
+
+def _counter(d: Drive, name: str) -> int:
+    return int(d.daemon.status().counters.get(name, 0))
+
+
+def _largest_gap(d: Drive, since: float, until: float = float("inf")) -> float:
+    times = [c.time for c in d.tap.steering if since <= c.time <= until]
+    assert len(times) > 10
+    return max(b - a for a, b in itertools.pairwise(times))
+
+
+async def _engaged(d: Drive) -> float:
+    """Engaged and moving; then the CAN cycle's largest gap over a quiet second, s (the bound on a
+    loaded machine: a test sharing two cores with others sees 20-30 ms gaps without any input)."""
+    await d.wait_engaged()
+    await d.wait_for(lambda: d.sim.ecu_service.powertrain.speed > 1.0, 30, "the car moving")
+    start = time.monotonic()
+    await asyncio.sleep(1.0)
+    return _largest_gap(d, start)
+
+
+def _check_cycle(d: Drive, since: float, quiet_gap: float) -> None:
+    """The CAN cycle during the hostile input: under 20 ms, or under twice a quiet second's worst
+    on a loaded machine (a GIL held by a big decode shows as 100s of ms)."""
+    assert _largest_gap(d, since) < max(MAX_TICK_GAP_S, 2.0 * quiet_gap)
+
+
+async def test_odometry_stamped_an_hour_ahead_is_refused_and_the_real_stream_goes_on(tmp_path: Path) -> None:
+    async with drive(tmp_path) as d:
+        quiet = await _engaged(d)
+        since = time.monotonic()
+        good = d.daemon.inputs.odometry
+        session = d.sim.session
+        assert good is not None and session is not None
+        future = good.model_copy(update={"stamp": good.stamp + 3600.0, "seq": good.seq + 1})
+        for _ in range(3):  # fewer than the re-base run: a forger, not a publisher's new clock
+            session.put(f"lvd/{d.daemon.settings.vehicle}/odometry", encode(future))
+            await asyncio.sleep(0.05)
+        await d.wait_for(
+            lambda: _counter(d, "odometry.invalid.wire.stamp_ahead") >= 3, 5, "the future odometry counted"
+        )
+        before = d.daemon.inputs.odometry
+        assert before is not None and before.stamp < good.stamp + 60.0
+        await d.wait_for(
+            lambda: (o := d.daemon.inputs.odometry) is not None and o.stamp > before.stamp + 0.5, 5, "real odometry"
+        )
+        assert d.daemon.bridge.state is EngagementState.ENGAGED  # one forged sample is no fault
+        check_envelope(d.tap, d.params)
+        _check_cycle(d, since, quiet)
+
+
+async def test_payloads_over_their_caps_are_dropped_unread_and_counted(tmp_path: Path) -> None:
+    # a route of 1e5 waypoints (6 MB): decoding it held the GIL for over a second. Encoded before
+    # the drive: it takes that long here too, in the daemon's process
+    big = Route(
+        stamp=time.time(),
+        seq=10**6,
+        route_id="huge",
+        waypoints=tuple(Waypoint(x=0.1 * i, y=0.0, s=0.1 * i) for i in range(100_000)),
+    )
+    payload = encode(big)
+    # the camera's cap lowered to 256 KiB (a frame here is ~30 KB): a 16 MiB put takes seconds to cross
+    async with drive(tmp_path, overrides=("health.max_camera_bytes=262144",)) as d:
+        quiet = await _engaged(d)
+        since = time.monotonic()
+        session = d.sim.session
+        assert session is not None
+        key = f"lvd/{d.daemon.settings.vehicle}"
+        h = d.daemon.settings.health
+        # puts off the loop: a big put blocks its caller while Zenoh sends it (here the simulator's
+        # loop, whose ECUs would miss their heartbeats)
+        await asyncio.to_thread(session.put, f"{key}/camera/front", b"LV" + b"\x00" * (h.max_camera_bytes + 1))
+        await asyncio.to_thread(session.put, f"{key}/odometry", b"LV" + b"\x00" * (h.max_odometry_bytes + 1))
+        assert len(payload) > h.max_route_bytes
+        await asyncio.to_thread(session.put, f"{key}/route", payload)
+        for name in ("camera", "odometry", "route"):
+            await d.wait_for(lambda n=name: _counter(d, f"{n}.invalid.wire.too_large") >= 1, 5, f"the {name} cap")
+        await asyncio.sleep(0.5)
+        assert d.daemon.bridge.state is EngagementState.ENGAGED
+        check_envelope(d.tap, d.params)
+        _check_cycle(d, since, quiet)
+
+
+async def test_a_long_route_under_the_cap_is_taken_off_the_loop_without_stalling_the_can_cycle(
+    tmp_path: Path,
+) -> None:
+    async with drive(tmp_path) as d:
+        quiet = await _engaged(d)
+        since = time.monotonic()
+        session = d.sim.session
+        assert session is not None
+        # the driven route itself, densified to ~1500 waypoints (under the 256 KiB cap): a route swap
+        # to the same geometry, built on the Zenoh thread and swapped in on the loop
+        rd = road("straight")
+        base = route_message(rd, d.params, time.time(), 10**6)
+        steps = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+        between = [
+            Waypoint(
+                x=a.x + f * (b.x - a.x),
+                y=a.y + f * (b.y - a.y),
+                s=a.s + f * (b.s - a.s),
+                width=a.width,
+                speed_limit=a.speed_limit,
+            )
+            for a, b in itertools.pairwise(base.waypoints)
+            for f in steps
+        ]
+        dense = Route(
+            stamp=base.stamp, seq=base.seq, route_id="straight-dense", waypoints=(*between, base.waypoints[-1])
+        )
+        payload = encode(dense)
+        assert len(dense.waypoints) > 1000 and len(payload) < d.daemon.settings.health.max_route_bytes
+        d.sim.publish_route = False  # the simulator's own route would swap it back
+        await asyncio.to_thread(session.put, f"lvd/{d.daemon.settings.vehicle}/route", payload)
+        await d.wait_for(
+            lambda: (r := d.daemon.inputs.latest()[1]) is not None and r.route_id == "straight-dense", 5, "the swap"
+        )
+        await asyncio.sleep(1.0)
+        assert d.daemon.bridge.state is EngagementState.ENGAGED, d.daemon.reasons
+        check_envelope(d.tap, d.params)
+        _check_cycle(d, since, quiet)
