@@ -87,6 +87,7 @@ class CameraBookkeeping:
             self._perception_failed(f"non-finite output c={out.c} w={out.w}")
             return
         self._failures = 0
+        core.health["vision"].on_message(time.monotonic())
         if core.log is not None:  # before the plan made from it: a re-run reads them in this order
             core.log.write_json(PERCEPTION_TOPIC, "lvd.Perception", perception_record(frame, state, out, done))
         if not out.fresh:  # a frame the network skipped (it runs at its trained rate) changes nothing

@@ -55,6 +55,12 @@ class HealthConfig(BaseModel):
     route_stale_s: float | None = Field(
         default=5.0, gt=0, description="the route is stale after this long, s (None: an on-change route, never stale)"
     )
+    vision_stale_s: float = Field(
+        default=0.5,
+        gt=0,
+        description="the vision output is stale this long after the last frame perceived, s (frames that fail "
+        "to decode or perceive keep the camera's arrival rate up, not the vision)",
+    )
     min_rate_fraction: float = Field(default=0.5, gt=0, le=1, description="freq_ok below this fraction of the rate")
     startup_grace_s: float = Field(default=10.0, ge=0, description="inputs may be absent this long at start-up, s")
     control_timeout_periods: float = Field(

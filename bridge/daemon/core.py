@@ -28,7 +28,7 @@ log = logging.getLogger("bridge.daemon.daemon")  # one logger name for the daemo
 
 
 def input_monitors(settings: DaemonSettings) -> HealthMonitor:
-    """The health monitor of the three inputs, from the settings."""
+    """The health monitor of the three inputs and the vision output, from the settings."""
     h, r = settings.health, settings.rates
     return HealthMonitor(
         [
@@ -39,6 +39,9 @@ def input_monitors(settings: DaemonSettings) -> HealthMonitor:
                 "odometry", r.odometry_hz, stale_periods=h.stale_periods, min_rate_fraction=h.min_rate_fraction
             ),
             InputMonitor("route", None, stale_after_s=h.route_stale_s),
+            # the perception's output, fed by every frame perceived (fresh or skipped by the
+            # network's rate): garbage frames keep the camera arriving, not the vision
+            InputMonitor("vision", None, stale_after_s=h.vision_stale_s),
         ]
     )
 

@@ -11,7 +11,14 @@ from typing import Any
 import can
 
 from bridge.can.safety import EngagementState
-from control.policies.interface import ControlOutput, DrivingPolicy, PerceptionOutput, RouteView, VehicleState
+from control.policies.interface import (
+    ControlOutput,
+    DrivingPolicy,
+    Image,
+    PerceptionOutput,
+    RouteView,
+    VehicleState,
+)
 from tests.bridge.daemon.harness import Drive
 from vehicle.can_db import FrameEncoder, frame_spec
 
@@ -50,11 +57,17 @@ class FaultyPolicy:
         self.params = inner.params
         self.nan = False
         self.hang = False
+        self.hang_perception = False  # perceive blocks (a wedged network) until `release`
         self.hung = threading.Event()  # set while a control call is blocked
         self._release = threading.Event()
 
-    def __getattr__(self, item: str) -> Any:  # skip, decode_scale, perceive, reset
+    def __getattr__(self, item: str) -> Any:  # skip, decode_scale, reset
         return getattr(self.inner, item)
+
+    def perceive(self, image: Image, frame_stamp: float, state: VehicleState, route: RouteView) -> PerceptionOutput:
+        if self.hang_perception:
+            self._release.wait(HANG_BOUND_S)
+        return self.inner.perceive(image, frame_stamp, state, route)
 
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
         if self.hang:
@@ -67,7 +80,7 @@ class FaultyPolicy:
         return out
 
     def release(self) -> None:
-        self.hang = False
+        self.hang = self.hang_perception = False
         self._release.set()
 
 

@@ -2,7 +2,8 @@
 simulated vehicle (loopback Zenoh, a python-can virtual bus, the simulated ECUs): odometry
 stamped an hour ahead, camera and route payloads over their caps, a route of many waypoints.
 For each: counted by reason on the status, the daemon keeps driving on the real inputs, the
-commands on the wire stay within the envelope and the CAN commands keep their cycle."""
+commands on the wire stay within the envelope and the CAN commands keep their cycle. And a wedged
+network, whose frames keep arriving while its output ages: the vision's own age stops the car."""
 
 from __future__ import annotations
 
@@ -11,14 +12,18 @@ import itertools
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bridge.can.safety import EngagementState
+from bridge.sim.demo import demo_settings
 from bridge.sim.vehicle import route_message
 from bridge.wire.codec import encode
-from bridge.wire.messages import Route, Waypoint
-from tests.bridge.daemon.harness import Drive, check_envelope, drive
-from vehicle.sim.routes import road
+from bridge.wire.messages import CameraFrame, Route, Waypoint
+from perception.frames import encode_jpeg
+from tests.bridge.daemon.harness import TEST_OVERRIDES, Drive, check_envelope, drive, random_lvd_policy
+from tests.security.hostile import FaultyPolicy, at_standstill
+from vehicle.sim.routes import params_for, road
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.realtime]
 
@@ -146,3 +151,59 @@ async def test_a_long_route_under_the_cap_is_taken_off_the_loop_without_stalling
         assert d.daemon.bridge.state is EngagementState.ENGAGED, d.daemon.reasons
         check_envelope(d.tap, d.params)
         _check_cycle(d, since, quiet)
+
+
+async def test_a_wedged_network_stops_the_car_while_frames_still_arrive(tmp_path: Path) -> None:
+    """The network stops returning (a wedged perception) while the camera keeps sending and the
+    control steps keep running on the last vision output: the car stops."""
+    params = params_for("straight")
+    mpc = demo_settings("lvd-nmpc", "straight", "tcp/127.0.0.1:1", "unused", tmp_path, TEST_OVERRIDES).mpc
+    policy = FaultyPolicy(random_lvd_policy(params, mpc))
+    try:
+        async with drive(tmp_path, policy=policy) as d:  # type: ignore[arg-type]
+            await _engaged(d)
+            policy.hang_perception = True
+            await d.wait_stopping(timeout=3)
+            # the camera's health counts the frames the perception thread takes: a wedged one stales it
+            assert any(r.startswith(("camera: stale", "vision: stale")) for r in d.daemon.reasons), d.daemon.reasons
+            policy.release()
+            await d.wait_for(lambda: at_standstill(d), 8, "the standstill")
+            check_envelope(d.tap, d.params)
+    finally:
+        policy.release()
+
+
+def _undecodable_jpeg() -> bytes:
+    """A real 640 x 360 JPEG whose scan names a component the frame does not have: its header (the
+    size the daemon checks before decoding) is right, the decoder gives up on it."""
+    jpeg = bytearray(encode_jpeg(np.full((360, 640, 3), 90, dtype=np.uint8)))
+    sos = jpeg.index(b"\xff\xda")
+    jpeg[sos + 5] = 0x77  # the first scan component's id
+    return bytes(jpeg)
+
+
+async def test_frames_that_arrive_but_never_decode_stop_the_car_on_the_vision_age(tmp_path: Path) -> None:
+    """The camera node goes on sending frames whose JPEG header is valid but whose data does not
+    decode: the perception thread takes every frame (the camera's health is fine), the vision
+    output freezes at its last value; its age is what stops the car."""
+    data = _undecodable_jpeg()
+    async with drive(tmp_path) as d:
+        await _engaged(d)
+        session = d.sim.session
+        assert session is not None
+        d.sim.publish_camera = False
+        key = f"lvd/{d.daemon.settings.vehicle}/camera/front"
+        sub = d.daemon.status_report.camera_sub
+        assert sub is not None and sub.checker.last_stamp is not None
+        t0 = sub.checker.last_stamp  # the simulator's clock
+        for i in range(60):  # 3 s at 20 Hz
+            frame = CameraFrame(stamp=t0 + 0.05 * (i + 1), seq=10**6 + i, width=640, height=360, data=data)
+            session.put(key, encode(frame))
+            await asyncio.sleep(0.05)
+            if d.daemon.bridge.state is not EngagementState.ENGAGED:
+                break
+        await d.wait_stopping(timeout=2)
+        assert any(r.startswith("vision: stale") for r in d.daemon.reasons), d.daemon.reasons
+        assert d.daemon.status().inputs["camera"].alive  # the camera itself did not go quiet
+        assert _counter(d, "camera.undecodable") > 0
+        check_envelope(d.tap, d.params)
