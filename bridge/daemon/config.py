@@ -128,6 +128,13 @@ class LogConfig(BaseModel):
         description="a failed log writer (a full disk, an I/O error) is a fault: the car stops and engage "
         "is refused until a restart; false: drive on unlogged (the status still says why logging stopped)",
     )
+    retain_bytes: int | None = Field(
+        default=None,
+        ge=0,
+        description="the runs in the log directory are kept to this total: the oldest deleted first, the "
+        "running one never (checked at start and every retention_check_s); null: nothing is deleted",
+    )
+    retention_check_s: float = Field(default=60.0, gt=0, description="s between retention passes")
 
 
 class PolicyConfig(BaseModel):

@@ -64,6 +64,7 @@ from bridge.daemon.health import HealthMonitor
 from bridge.daemon.inputs import Inputs
 from bridge.daemon.latency import CanTicks, LatencyStats
 from bridge.daemon.liveness import ControlLiveness
+from bridge.daemon.log_retention import run_retention
 from bridge.daemon.perception_process import PerceptionProcess
 from bridge.daemon.status import StatusReport
 from bridge.daemon.supervisor import ENGAGE_SUFFIX, Supervisor
@@ -261,6 +262,8 @@ class Daemon(AsyncService):
             "daemon:status": sr.run(),
             "daemon:watchdog": run_watchdog(self._stop_watchdog, healthy=self._alive),
         }
+        if core.log is not None and s.log.retain_bytes is not None:
+            tasks["daemon:retention"] = run_retention(core, core.log.run_dir)
         self._tasks = [core.loop.create_task(coro, name=name) for name, coro in tasks.items()]
         for task in self._tasks:
             task.add_done_callback(self._task_done)
