@@ -77,6 +77,11 @@ class CanBridge(AsyncService):
         with self.sender.lock:
             self.envelope.degrade(reason)
 
+    def steer_stop(self, angle: float | None) -> None:
+        """The minimum-risk stop's steering target (rad; None: hold), used while it runs."""
+        with self.sender.lock:
+            self.envelope.steer_stop(angle)
+
     @property
     def state(self) -> EngagementState:
         return self.envelope.state

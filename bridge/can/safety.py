@@ -26,8 +26,10 @@ States (the integer values go on CAN):
 - ENGAGED: requests are clamped to the actuator limits, then rate-limited. A missing request
   (None) holds the last output. A request with a non-finite field means the controller is broken:
   it is rejected and the envelope degrades on the same tick.
-- DEGRADED: the minimum-risk stop. Requests are ignored, steering is held, speed ramps down by
-  ``stop_decel * dt`` per tick; the tick that reaches 0 emits SAFE_STOP. The stop latches: an
+- DEGRADED: the minimum-risk stop. Requests are ignored; speed ramps down by ``stop_decel * dt``
+  per tick, the tick that reaches 0 emits SAFE_STOP. Steering moves, rate-limited and clamped, to
+  the stop's own target (:meth:`SafetyEnvelope.steer_stop`: the daemon's pure pursuit along the
+  route), and is held where there is none (a non-finite target counts as none). The stop latches: an
   engage is refused, and a disengage too (Enable=0 would leave the ECUs holding their speed)
   unless forced (the daemon's shutdown).
 - SAFE_STOP: standstill after a degrade; speed 0, steering held, until an explicit engage or
@@ -55,7 +57,7 @@ class EngagementState(enum.IntEnum):
 
     DISENGAGED = 0
     ENGAGED = 1
-    DEGRADED = 2  # minimum-risk stop in progress: steering held, decelerating at <= params.stop_decel
+    DEGRADED = 2  # minimum-risk stop in progress: steering to the stop's target, decelerating at <= stop_decel
     SAFE_STOP = 3  # standstill reached after a degrade; holds until an explicit engage or disengage
 
 
@@ -95,6 +97,7 @@ COUNTER_NAMES: tuple[str, ...] = (
     "clamped_speed",  # speed clamped to [0, max_speed] (requests and engage measurements)
     "rate_limited_steer",  # steering change cut to max_steer_rate * period
     "rate_limited_speed",  # speed change cut to max_accel * period or max_decel * period
+    "stop_steered",  # DEGRADED ticks that moved the steering towards the stop's target
 )
 
 
@@ -134,6 +137,7 @@ class SafetyEnvelope:
         self._steer = 0.0  # reference steering: last output, or the measured value at an engage edge, rad
         self._speed = 0.0  # reference speed: last output, or the measured value at an engage edge, m/s
         self._engage_edge = False  # True between a successful engage() and the next step()
+        self._stop_steer: float | None = None  # DEGRADED: the steering target of the stop, rad (None: hold)
         self._counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
 
     @property
@@ -197,6 +201,11 @@ class SafetyEnvelope:
         else:
             self._counters["degrade_ignored"] += 1
 
+    def steer_stop(self, angle: float | None) -> None:
+        """The steering target of the minimum-risk stop (rad; None or non-finite: hold the angle).
+        Used only while DEGRADED; every degrade starts from holding, until a target is given."""
+        self._stop_steer = _as_finite(angle) if angle is not None else None
+
     def step(self, request: ActuatorRequest | None, elapsed: float | None = None) -> EnvelopeOutput:
         """One tick: apply ``request`` (or hold, when None) according to the state; the CAN output.
 
@@ -210,6 +219,13 @@ class SafetyEnvelope:
             self._counters["ignored_requests"] += 1
         # ENGAGED has been handled (and may have degraded on this very tick); the others follow.
         if self._state is EngagementState.DEGRADED:
+            target = self._stop_steer
+            if target is not None and not self._engage_edge:
+                step = self._steer_step * frac
+                steered = self._rate_limit(self._clamp_steer(target), self._steer, -step, step, "rate_limited_steer")
+                if steered != self._steer:
+                    self._counters["stop_steered"] += 1
+                self._steer = steered
             self._speed = max(0.0, self._speed - self._stop_step * frac)
             if self._speed == 0.0:
                 self._transition(EngagementState.SAFE_STOP, f"standstill ({self._reason})", "safe_stops")
@@ -280,6 +296,8 @@ class SafetyEnvelope:
         return clamped
 
     def _transition(self, state: EngagementState, reason: str, counter: str) -> None:
+        if state is EngagementState.DEGRADED:
+            self._stop_steer = None  # a new stop holds until the daemon gives its target
         self._state = state
         self._reason = reason
         self._counters[counter] += 1

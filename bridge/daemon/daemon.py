@@ -28,7 +28,7 @@ newest odometry and vision output. The event loop never runs inference or the MP
 Safety: the daemon engages only on an explicit request (`lvd/<vehicle>/engage`, payload
 `engage` / `disengage`), or once at start-up with `engage.mode = "auto"` (the demo). While
 engaged, any health problem (stale or invalid input, failing MPC, an ECU that stops answering or
-reports a fault, a lost CAN bus) starts the safety envelope's minimum-risk stop (steering held,
+reports a fault, a lost CAN bus) starts the safety envelope's minimum-risk stop (steering along the route,
 deceleration <= the preset's stop_decel) and latches; re-engagement needs an explicit engage. No
 non-finite or out-of-envelope command reaches CAN: the envelope clamps and rate-limits every tick.
 
@@ -67,6 +67,7 @@ from bridge.daemon.liveness import ControlLiveness
 from bridge.daemon.log_retention import run_retention
 from bridge.daemon.perception_process import PerceptionProcess
 from bridge.daemon.status import StatusReport
+from bridge.daemon.stop_steering import StopSteering
 from bridge.daemon.supervisor import ENGAGE_SUFFIX, Supervisor
 from bridge.record.log_writer import LogWriter
 from bridge.runtime.aio import TASK_CANCEL_TIMEOUT, cancel_and_wait
@@ -101,6 +102,7 @@ class Daemon(AsyncService):
         self.settings, self.policy, self.params, self.weights_hash = settings, policy, params, weights_hash
         bridge = CanBridge(settings.can, params, opener=can_opener)
         self.core = core = Core(settings, policy, params, bridge, input_monitors(settings))
+        self._stop_steering = StopSteering(params)  # the minimum-risk stop's steering along the route
         self.gc_monitor = GcPauseMonitor()
         # the components, each on its own execution context (see the module docstring)
         self.can_ticks = CanTicks(core.latency)  # CAN sender thread
@@ -329,6 +331,17 @@ class Daemon(AsyncService):
         while True:
             await asyncio.sleep(period)
             self.supervisor.watch()
+            if self.bridge.state is EngagementState.DEGRADED:
+                self.bridge.steer_stop(self._stop_angle())
+
+    def _stop_angle(self) -> float | None:
+        """The stop's steering along the route, from fresh odometry and the route (else None: hold)."""
+        odo, route = self.inputs.latest()
+        now = time.monotonic()
+        health = self.core.health
+        if odo is None or route is None or not health["odometry"].check(now).alive:
+            return None
+        return self._stop_steering.angle(odo.x, odo.y, odo.heading, odo.speed, route)
 
     def _alive(self) -> bool:
         """For the systemd watchdog: the 100 Hz sender thread is still ticking and the control path

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -32,6 +33,7 @@ _operation = st.one_of(
     st.tuples(st.just("engage"), _any_float, _any_float),
     st.tuples(st.just("disengage"), st.sampled_from(["", "driver override"]), st.booleans()),
     st.tuples(st.just("degrade"), st.sampled_from(["", "stale camera"])),
+    st.tuples(st.just("steer_stop"), st.one_of(st.none(), _any_float)),
 )
 
 
@@ -56,6 +58,7 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
     ref_steer, ref_speed = 0.0, 0.0  # the previous output, or the measured state at an engage edge
     edge = False
     model = S.DISENGAGED  # the state the rules predict
+    stop_target: float | None = None  # the stop's steering target (None: hold)
 
     for op in operations:
         if op[0] == "engage":
@@ -78,6 +81,10 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
             env.degrade(op[1])
             if model is S.ENGAGED:
                 model = S.DEGRADED
+                stop_target = None  # every stop starts holding
+        elif op[0] == "steer_stop":
+            env.steer_stop(op[1])
+            stop_target = op[1] if op[1] is not None and math.isfinite(op[1]) else None
         else:
             request, repeats, share = op[1], op[2], op[3]
             elapsed = None if share is None else share * period
@@ -86,6 +93,7 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
             accel_step = params.max_accel * period * frac
             decel_step = params.max_decel * period * frac
             for _ in range(repeats):
+                was_stopping = model is S.DEGRADED  # this tick runs the stop (it may end in SAFE_STOP)
                 out = env.step(request, elapsed)
                 # finite, within limits, within rate limits of the reference
                 assert math.isfinite(out.steer_angle) and math.isfinite(out.speed)
@@ -99,12 +107,20 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
                 # the state machine follows the rules
                 if model is S.ENGAGED and request is not None and not _finite_request(request):
                     model = S.DEGRADED
+                    stop_target = None
                 if model is S.DEGRADED and out.speed == 0.0:
                     model = S.SAFE_STOP
                 assert out.state is model
                 # per-state behaviour
+                stopping = was_stopping
                 if out.state in (S.DEGRADED, S.SAFE_STOP, S.DISENGAGED):
                     assert out.speed <= ref_speed  # never speeds up
+                if stopping and stop_target is not None and not edge:
+                    # towards the stop's clamped target, reaching it when within one step
+                    target = _clamp(stop_target, -params.max_steer, params.max_steer)
+                    moved = _clamp(target, ref_steer - steer_step, ref_steer + steer_step)
+                    assert out.steer_angle == pytest.approx(moved, abs=TOL)
+                elif out.state in (S.DEGRADED, S.SAFE_STOP, S.DISENGAGED):
                     assert out.steer_angle == ref_steer  # steering held
                 if out.state is S.SAFE_STOP:
                     assert out.speed == 0.0

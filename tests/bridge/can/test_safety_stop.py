@@ -192,3 +192,46 @@ def test_disengaged_ignores_requests() -> None:
     out = env.step(req(math.nan, math.inf))
     assert out == EnvelopeOutput(False, 0.0, 0.0, S.DISENGAGED, "")
     assert delta(env, before) == {"ignored_requests": 2, "ticks": 2}
+
+
+def test_the_stop_steers_to_its_target_at_the_rate_limit_and_holds_without_one() -> None:
+    env = engaged(0.3, 1.0)  # turning left into a bend
+    env.degrade("stale camera")
+    held = env.step(None)
+    assert held.steer_angle == 0.3  # no target yet: held
+    env.steer_stop(0.0)  # the route runs straight on
+    step = MODEL_CAR.max_steer_rate * DT
+    out = env.step(None)
+    assert out.steer_angle == pytest.approx(0.3 - step)
+    for _ in range(20):  # 0.3 rad at 0.04 rad a tick: there in 8; the stop from 1 m/s takes 50
+        out = env.step(req(-0.4, 3.0))  # requests are still ignored
+    assert out.state is S.DEGRADED and out.steer_angle == 0.0
+    assert env.counters["stop_steered"] == 8
+    env2 = engaged(0.3, 1.0)
+    env2.degrade("x")
+    env2.steer_stop(math.nan)  # a non-finite target: held
+    assert env2.step(None).steer_angle == 0.3
+    env2.steer_stop(5.0)  # beyond the lock: towards the clamped target
+    assert env2.step(None).steer_angle == pytest.approx(min(MODEL_CAR.max_steer, 0.3 + step))
+
+
+def test_every_stop_starts_holding_whatever_an_earlier_stop_steered_to() -> None:
+    env = engaged(0.2, 0.5)
+    env.degrade("first")
+    env.steer_stop(-0.4)
+    while env.step(None).state is S.DEGRADED:
+        pass
+    assert env.engage(env.step(None).steer_angle, 0.5)
+    env.step(None)  # the engage edge
+    env.step(req(0.1, 0.5))
+    env.degrade("second")
+    before = env.step(None).steer_angle
+    assert env.step(None).steer_angle == before  # the old target is gone
+
+
+def test_a_stop_right_after_an_engage_holds_the_measured_angle() -> None:
+    env = make()
+    assert env.engage(0.25, 1.0)
+    env.degrade("at once")
+    env.steer_stop(0.0)
+    assert env.step(None).steer_angle == 0.25  # the engage edge: the measured state itself

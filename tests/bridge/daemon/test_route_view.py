@@ -15,7 +15,7 @@ from bridge.sim.vehicle import route_message
 from bridge.wire.messages import Route, Waypoint
 from control.policies.dwa_nmpc import DwaNmpcPolicy
 from control.policies.interface import FloatArray, Image, RouteView, VehicleState
-from vehicle.model import steer_to_slip, step
+from vehicle.model import heading_rate, steer_to_slip, step
 from vehicle.params import PASSENGER_CAR
 from vehicle.sim.routes import ROUTES, road
 
@@ -93,7 +93,8 @@ def _drive(msg: Route, box: Box, road_width: float, seconds: float = 12.0) -> tu
     dt = 0.02  # s, the control period
     perception = None
     for k in range(int(seconds / dt)):
-        state = VehicleState(k * dt, float(z[0]), float(z[1]), float(z[2]), speed, 0.0, steer)
+        yaw_rate = float(heading_rate(speed, steer_to_slip(steer, p), p.cg_to_rear))  # what odometry measures
+        state = VehicleState(k * dt, float(z[0]), float(z[1]), float(z[2]), speed, yaw_rate, steer)
         if k % 5 == 0:
             perception = policy.perceive(np.zeros((1, 1, 3), np.uint8), k * dt, state, view)
         out = policy.control(state, view, perception)
