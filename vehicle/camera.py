@@ -74,6 +74,11 @@ class CameraGeometry:
         return cls(intrinsics or Intrinsics.from_fov(), Mount.for_vehicle(params))
 
     @property
+    def axes(self) -> FloatArray:
+        """[3, 3] rows: the camera's x, y, z axes in the vehicle frame (the mount's rotation)."""
+        return self._rot.copy()
+
+    @property
     def horizon_row(self) -> float:
         k = self.intrinsics
         return k.cy - k.fy * math.tan(self.mount.pitch)

@@ -17,6 +17,7 @@ from bridge.daemon.config import ConfigError, DaemonSettings, load_settings, set
 from bridge.daemon.perception_process import PerceptionProcessError
 from bridge.daemon.policy_setup import build_daemon
 from bridge.daemon.supervisor import ENGAGE_SUFFIX
+from bridge.record.live_view import DEFAULT_ENDPOINT as LIVE_VIEW_ENDPOINT
 from bridge.runtime.log_lines import configure_logging
 from bridge.runtime.periodic import prefer_timely_threads
 from bridge.runtime.stop_signal import stop_event
@@ -60,6 +61,7 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
     run.add_argument("--no-log", action="store_true", help="do not write an MCAP log")
     run.add_argument("--engage", choices=["manual", "auto"], default=None, help="engage mode (default manual)")
     run.add_argument("--duration", type=float, default=None, help="s; default: until SIGINT/SIGTERM")
+    _add_foxglove(run)
     _add_daemon_overrides(run)
     add_can_arguments(run, default_interface=None)
 
@@ -84,7 +86,20 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
     demo.add_argument(
         "--listen", default=None, help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:<free port>)"
     )
+    _add_foxglove(demo)
     demo.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+
+def _add_foxglove(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=LIVE_VIEW_ENDPOINT,
+        default=None,
+        metavar="HOST:PORT",
+        help=f"serve the logged channels live to Foxglove (Open connection > Foxglove WebSocket) on "
+        f"HOST:PORT (default {LIVE_VIEW_ENDPOINT}; loopback only)",
+    )
 
 
 def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
@@ -94,6 +109,8 @@ def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
         "vehicle": args.vehicle,
         "log.directory": None if args.log_dir is None else str(args.log_dir),
         "log.enabled": False if args.no_log else None,
+        "foxglove.enabled": None if args.foxglove is None else True,
+        "foxglove.endpoint": args.foxglove,
         "engage.mode": args.engage,
         "can.interface": args.interface,
         "can.channel": args.channel,
@@ -159,6 +176,9 @@ async def _run(settings: DaemonSettings, duration: float | None) -> int:
     except CanSetupError as exc:
         print(f"lvd run: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the live view's port taken
+        print(f"lvd run: {exc}", file=sys.stderr)
+        return 2
     except zenoh.ZError as exc:
         print(f"lvd run: Zenoh: {exc} (endpoints {settings.zenoh.listen or settings.zenoh.connect})", file=sys.stderr)
         return 2
@@ -173,6 +193,8 @@ async def _run(settings: DaemonSettings, duration: float | None) -> int:
         settings.engage.mode,
         f", log {daemon.log.run_dir}" if daemon.log is not None else "",
     )
+    if daemon.live_view is not None:
+        print(f"lvd run: live view on {daemon.live_view.url} (Foxglove: Open connection > Foxglove WebSocket)")
     try:
         await stop.wait()
         # a car under control is stopped, not let go: Enable=0 would leave the ECUs holding its speed
@@ -208,10 +230,11 @@ def _demo(args: argparse.Namespace) -> int:
                 out=args.out,
                 endpoint=args.listen,
                 overrides=tuple(args.overrides),
+                foxglove=args.foxglove,
                 report=lambda line: print(line, flush=True),
                 stop=stop,
             )
-        except (PolicyError, ConfigError) as exc:
+        except (PolicyError, ConfigError, OSError) as exc:
             print(f"lvd demo: {exc}", file=sys.stderr)
             return 2
         print(format_summary(result), flush=True)

@@ -20,6 +20,8 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from bridge.can.bus import CanSettings
 from bridge.daemon.perception_process import PerceptionSpec
+from bridge.record.live_view import DEFAULT_ENDPOINT as LIVE_VIEW_ENDPOINT
+from bridge.record.live_view import parse_endpoint
 from bridge.zenoh.session import ZenohSettings
 from control.dwa import DwaSettings
 from control.mpc.settings import MpcSettings
@@ -108,6 +110,23 @@ class LogConfig(BaseModel):
     )
 
 
+class LiveViewConfig(BaseModel):
+    """The live view (`lvd run --foxglove`): the log's channels over Foxglove's WebSocket protocol."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = Field(default=False, description="serve the logged channels live to Foxglove (ws://endpoint)")
+    endpoint: str = Field(default=LIVE_VIEW_ENDPOINT, description="HOST:PORT to serve on (port 0: any free one)")
+    allow_non_loopback: bool = Field(
+        default=False, description="allow a host other than loopback; deployments must opt in explicitly"
+    )
+
+    @model_validator(mode="after")
+    def _check_endpoint(self) -> LiveViewConfig:
+        parse_endpoint(self.endpoint, allow_non_loopback=self.allow_non_loopback)  # ValueError: a clear one
+        return self
+
+
 class PolicyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -170,10 +189,13 @@ class DaemonSettings(BaseSettings):
     dwa: DwaSettings = DwaSettings()
     models: PolicyConfig = PolicyConfig()
     log: LogConfig = LogConfig()
+    foxglove: LiveViewConfig = LiveViewConfig()
 
     @model_validator(mode="after")
     def _check_policy(self) -> DaemonSettings:
         assert self.policy in POLICY_NAMES
+        if self.foxglove.enabled and not self.log.enabled:
+            raise ValueError("foxglove: the live view serves what the log writes; it needs log.enabled")
         return self
 
     @classmethod

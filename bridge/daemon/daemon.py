@@ -67,6 +67,7 @@ from bridge.daemon.liveness import ControlLiveness
 from bridge.daemon.perception_process import PerceptionProcess
 from bridge.daemon.status import StatusReport
 from bridge.daemon.supervisor import ENGAGE_SUFFIX, Supervisor
+from bridge.record.live_view import LiveView
 from bridge.record.log_writer import LogWriter
 from bridge.runtime.aio import TASK_CANCEL_TIMEOUT, cancel_and_wait
 from bridge.runtime.gc_pauses import GcPauseMonitor, freeze_startup_heap
@@ -123,6 +124,7 @@ class Daemon(AsyncService):
             core, self.inputs, self.control, self.supervisor, self.gc_monitor, lambda: self.camera.frames.overwritten
         )
         self._stack = contextlib.AsyncExitStack()
+        self.live_view: LiveView | None = None  # foxglove.enabled: set at start-up
         self._engage_sub: Any = None  # zenoh.Subscriber (its callback: the supervisor's)
         self._tasks: list[asyncio.Task[Any]] = []
         self._stop_watchdog = asyncio.Event()
@@ -195,6 +197,9 @@ class Daemon(AsyncService):
         core, s, stack, sr = self.core, self.settings, self._stack, self.status_report
         core.loop = self.camera.posts.loop = asyncio.get_running_loop()
         try:
+            if s.foxglove.enabled:  # before the log: its writer mirrors every record to the view
+                self.live_view = LiveView.open(s.foxglove.endpoint, allow_non_loopback=s.foxglove.allow_non_loopback)
+                stack.callback(self.live_view.close)  # after the log's close (LIFO): its last records go out
             if s.log.enabled:
                 core.log = self.can_ticks.log = LogWriter(
                     s.log.directory,
@@ -204,6 +209,7 @@ class Daemon(AsyncService):
                     weights_hash=self.weights_hash,
                     compression=s.log.compression,
                     sync_interval_s=s.log.sync_interval_s,
+                    sink=self.live_view,
                 )
                 stack.push_async_callback(core.log.aclose)
             session = stack.enter_context(open_session(s.zenoh))

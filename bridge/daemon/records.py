@@ -11,11 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from bridge.record.log_format import LATENCY_TOPIC, PERCEPTION_TOPIC  # defined with the log's channels
 from bridge.wire.messages import CameraFrame, PathPoint, Plan, SolverStats, StateSample
 from control.policies.interface import ControlOutput, PerceptionOutput, VehicleState
 
-PERCEPTION_TOPIC = "/perception"  # per camera frame: the state it used and the vision output
-LATENCY_TOPIC = "/latency"  # per camera frame that reached CAN: the stage latencies
+__all__ = ["LATENCY_TOPIC", "PERCEPTION_TOPIC", "mpc_record", "perception_record", "plan_message", "state_sample"]
 
 
 def state_sample(state: VehicleState) -> StateSample:

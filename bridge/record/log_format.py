@@ -34,12 +34,15 @@ from functools import cache
 from typing import Any, Final
 
 import can
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.schema import build_file_descriptor_set
@@ -80,6 +83,17 @@ CAN_RX_TOPIC: Final = "/can/rx"
 CAN_DECODED_PREFIX: Final = "/can/decoded/"
 EVENTS_TOPIC: Final = "/events"
 SOLVER_TOPIC: Final = "/mpc/solver"  # reserved for MPC solve statistics (via `write_json`)
+PERCEPTION_TOPIC: Final = "/perception"  # per camera frame: the state it used and the vision output
+LATENCY_TOPIC: Final = "/latency"  # per camera frame that reached CAN: the stage latencies
+# the scene (bridge.record.scene): derived on the writer thread from the records above
+SCENE_MAP_TOPIC: Final = "/scene/map"  # foxglove.SceneUpdate: route and road edges
+SCENE_PLAN_TOPIC: Final = "/scene/plan"  # desired and predicted trajectories, vehicle footprint
+SCENE_DETECTED_TOPIC: Final = "/scene/obstacles/detected"  # the policy's obstacles
+SCENE_TRUTH_TOPIC: Final = "/scene/obstacles/true"  # the simulator's obstacles (sim runs)
+CALIBRATION_TOPIC: Final = "/camera/front/calibration"  # foxglove.CameraCalibration
+TF_STATIC_TOPIC: Final = "/tf_static"  # foxglove.FrameTransform base_link -> camera_front
+LOG_TOPIC: Final = "/log"  # foxglove.Log: /events for Foxglove's Log panel
+CAMERA_FRAME: Final = "camera_front"
 
 EVENT_LEVELS: Final = ("debug", "info", "warning", "error")
 
@@ -381,6 +395,13 @@ def static_channels() -> dict[str, ChannelSpec]:
         json_channel(CAN_TX_TOPIC, "lvd.CanFrame", CAN_FRAME_SCHEMA),
         json_channel(CAN_RX_TOPIC, "lvd.CanFrame", CAN_FRAME_SCHEMA),
         json_channel(EVENTS_TOPIC, "lvd.Event", EVENT_SCHEMA),
+        protobuf_channel(LOG_TOPIC, Log),
+        protobuf_channel(CALIBRATION_TOPIC, CameraCalibration),
+        protobuf_channel(TF_STATIC_TOPIC, FrameTransform),
+        protobuf_channel(SCENE_MAP_TOPIC, SceneUpdate),
+        protobuf_channel(SCENE_PLAN_TOPIC, SceneUpdate),
+        protobuf_channel(SCENE_DETECTED_TOPIC, SceneUpdate),
+        protobuf_channel(SCENE_TRUTH_TOPIC, SceneUpdate),
     ]
     specs += list(decoded_channels().values())
     return {spec.topic: spec for spec in specs}
@@ -393,6 +414,8 @@ def channel_table() -> list[tuple[str, str, str, str]]:
 
 __all__ = [
     "BASE_FRAME",
+    "CALIBRATION_TOPIC",
+    "CAMERA_FRAME",
     "CAN_DECODED_PREFIX",
     "CAN_FRAME_SCHEMA",
     "CAN_RX_TOPIC",
@@ -406,15 +429,23 @@ __all__ = [
     "FORMAT_VERSION",
     "GENERIC_JSON_SCHEMA",
     "IMAGE_TOPIC",
+    "LATENCY_TOPIC",
+    "LOG_TOPIC",
     "MAP_FRAME",
     "MESSAGE_TYPES",
     "MODEL_METADATA",
+    "PERCEPTION_TOPIC",
     "POSE_TOPIC",
     "PREDICTED_PATH_TOPIC",
     "PROFILE",
     "RAW_IMAGE_TOPIC",
     "RECOVERY_METADATA",
+    "SCENE_DETECTED_TOPIC",
+    "SCENE_MAP_TOPIC",
+    "SCENE_PLAN_TOPIC",
+    "SCENE_TRUTH_TOPIC",
     "SOLVER_TOPIC",
+    "TF_STATIC_TOPIC",
     "TF_TOPIC",
     "TYPE_BY_SCHEMA",
     "TYPE_BY_TOPIC",

@@ -18,7 +18,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Final, cast
+from typing import IO, Any, Final, Protocol, cast
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 from mcap.writer import Writer as McapWriter
@@ -45,6 +45,7 @@ from bridge.record.log_format import (
     static_channels,
     transform_message,
 )
+from bridge.record.scene import SceneMirror
 from bridge.wire.messages import CameraFrame, Message, Odometry, Plan
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,14 @@ class ItemKind(enum.IntEnum):
     EVENT = 4
     JSON = 5
     FLUSH = 6
+    SCENE = 7  # the simulator's obstacles (`write_scene_truth`)
+
+
+class RecordSink(Protocol):
+    """Something that is given every record the writer writes, on the writer thread (the live view).
+    It must not block: it runs between the writer's MCAP writes."""
+
+    def write(self, spec: ChannelSpec, log_time: int, payload: bytes) -> None: ...
 
 
 @dataclass(slots=True)
@@ -91,8 +100,13 @@ class LogThread:
         queue_bytes: int,
         batch_interval_s: float,
         sync_interval_s: float | None = None,
+        scene: SceneMirror | None = None,
+        sink: RecordSink | None = None,
     ) -> None:
         self.run_dir = run_dir
+        self._scene = scene or SceneMirror(None)
+        self._sink = sink
+        self._sink_failed = False
         self._sync_interval = sync_interval_s  # s between fdatasyncs of the open part; None: at its end only
         self.parts: list[Path] = []
         self._compression = compression
@@ -295,7 +309,7 @@ class LogThread:
                 predicted = path_message(message.stamp, message.predicted_path)
                 records.append((DESIRED_PATH_TOPIC, seq, publish, desired.SerializeToString()))
                 records.append((PREDICTED_PATH_TOPIC, seq, publish, predicted.SerializeToString()))
-            return records
+            return records + self._scene.for_message(message, seq, item.log_time)
         if item.kind is ItemKind.CAN:
             fields, name, decoded_seq = item.payload
             publish = seconds_to_ns(fields["timestamp"])
@@ -315,14 +329,19 @@ class LogThread:
             signals, stamp = item.payload
             return [(item.primary, seq, seconds_to_ns(stamp), encode_json(signals))]
         if item.kind is ItemKind.EVENT:
-            return [(item.primary, seq, item.log_time, encode_json(item.payload))]
+            mirror = self._scene.for_event(item.payload, seq, item.log_time)
+            return [(item.primary, seq, item.log_time, encode_json(item.payload)), mirror]
         if item.kind is ItemKind.JSON:
             spec, payload, publish_ns = item.payload
             part = self._part
             if part is not None and spec.topic not in part.channel_ids:
                 part.register(spec)
             publish = item.log_time if publish_ns is None else publish_ns
-            return [(item.primary, seq, publish, encode_json(payload))]
+            scene = self._scene.for_json(spec.topic, payload, item.log_time)
+            return [(item.primary, seq, publish, encode_json(payload)), *scene]
+        if item.kind is ItemKind.SCENE:
+            boxes, stamp = item.payload
+            return [self._scene.for_truth(boxes, seconds_to_ns(stamp), item.log_time)]
         raise AssertionError(f"unknown item kind {item.kind}")
 
     def _add(self, topic: str, log_time: int, publish_time: int, sequence: int, payload: bytes) -> None:
@@ -332,10 +351,22 @@ class LogThread:
         before = part.sink.bytes
         part.writer.add_message(part.channel_ids[topic], log_time, payload, publish_time, sequence)
         self._written[topic] = self._written.get(topic, 0) + 1
+        if self._sink is not None and not self._sink_failed:
+            self._mirror(topic, log_time, payload)
         if part.sink.bytes != before:
             part.unflushed_since = None  # the chunk (with this message in it) went to the file
         elif part.unflushed_since is None:
             part.unflushed_since = time.monotonic()
+
+    def _mirror(self, topic: str, log_time: int, payload: bytes) -> None:
+        spec = static_channels().get(topic) or self._dynamic.get(topic)
+        if spec is None or self._sink is None:
+            return
+        try:
+            self._sink.write(spec, log_time, payload)
+        except Exception:  # the live view must never stop the log
+            self._sink_failed = True
+            log.exception("the live view failed; the log goes on without it")
 
     def _add_event(self, level: str, text: str, data: Mapping[str, Any] | None = None) -> None:
         """An event from the writer itself (on the writer thread, not through the queue)."""
@@ -346,6 +377,11 @@ class LogThread:
             event["data"] = dict(data)
         now = time.time_ns()
         self._add(EVENTS_TOPIC, now, now, seq, encode_json(event))
+        self._add(*self._mirror_event(event, seq, now))
+
+    def _mirror_event(self, event: Mapping[str, Any], seq: int, now: int) -> tuple[str, int, int, int, bytes]:
+        topic, sequence, publish, payload = self._scene.for_event(event, seq, now)
+        return topic, now, publish, sequence, payload
 
     def _write_drop_event(self, drops: Mapping[str, int]) -> None:
         total = sum(drops.values())

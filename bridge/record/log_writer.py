@@ -34,7 +34,7 @@ import logging
 import os
 import re
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -43,8 +43,10 @@ from typing import Any, Final, Literal, Self
 import can
 from mcap.writer import CompressionType
 
+from bridge.record.json_records import record_schema
 from bridge.record.log_files import build_metadata, make_run_dir
 from bridge.record.log_format import (
+    CALIBRATION_TOPIC,
     DESIRED_PATH_TOPIC,
     EVENT_LEVELS,
     EVENTS_TOPIC,
@@ -53,6 +55,7 @@ from bridge.record.log_format import (
     POSE_TOPIC,
     PREDICTED_PATH_TOPIC,
     RAW_IMAGE_TOPIC,
+    SCENE_TRUTH_TOPIC,
     TF_TOPIC,
     can_fields,
     can_topic,
@@ -62,7 +65,8 @@ from bridge.record.log_format import (
     lvd_topic,
     static_channels,
 )
-from bridge.record.log_thread import Item, ItemKind, LogThread
+from bridge.record.log_thread import Item, ItemKind, LogThread, RecordSink
+from bridge.record.scene import Box, SceneMirror
 from bridge.wire.messages import CameraFrame, ImageEncoding, Message, Odometry, Plan
 from vehicle.can_db import database
 from vehicle.params import VehicleParams
@@ -138,7 +142,9 @@ class LogWriter(LogThread):
         decode_can: bool = True,
         batch_interval_s: float = 0.02,
         sync_interval_s: float | None = 1.0,
+        sink: RecordSink | None = None,
     ) -> None:
+        """`sink`: also given every record written (the live view, `bridge.record.live_view`)."""
         if not _RUN_NAME.match(run_name):
             raise ValueError(f"run name {run_name!r}: use letters, digits, '.', '_' or '-' (at most 64)")
         if compression not in COMPRESSION_TYPES:
@@ -174,6 +180,8 @@ class LogWriter(LogThread):
             queue_bytes=queue_bytes,
             batch_interval_s=batch_interval_s,
             sync_interval_s=sync_interval_s,
+            scene=SceneMirror(vehicle),
+            sink=sink,
         )
 
     # --- public API -------------------------------------------------------------------------
@@ -183,7 +191,8 @@ class LogWriter(LogThread):
         topic = lvd_topic(type(message))
         if isinstance(message, CameraFrame):
             image = RAW_IMAGE_TOPIC if message.encoding is ImageEncoding.RGB8 else IMAGE_TOPIC
-            return self._submit(ItemKind.MESSAGE, topic, (topic, image), message, log_time_ns, len(message.data) + 256)
+            topics = (topic, image) if message.intrinsics is None else (topic, image, CALIBRATION_TOPIC)
+            return self._submit(ItemKind.MESSAGE, topic, topics, message, log_time_ns, len(message.data) + 256)
         if isinstance(message, Odometry):
             return self._submit(ItemKind.MESSAGE, topic, _ODOMETRY_TOPICS, message, log_time_ns, 512)
         if isinstance(message, Plan):
@@ -250,18 +259,28 @@ class LogWriter(LogThread):
         log_time_ns: int | None = None,
     ) -> bool:
         """Log a JSON object on a channel of its own (e.g. /mpc/solver). The channel is created on
-        first use with `schema` (default: any object); later calls must use the same name."""
+        first use with `schema` (default: the model's of a `json_records` name, else any object);
+        later calls must use the same name."""
         with self._cond:
             spec = self._dynamic.get(topic)
             if spec is None:
                 if topic in static_channels():
                     raise ValueError(f"{topic} is a fixed channel of the log format; use its own write method")
-                spec = json_channel(topic, schema_name, schema if schema is not None else GENERIC_JSON_SCHEMA)
+                if schema is None:  # the model's schema for our named records, else any object
+                    schema = record_schema(schema_name) or GENERIC_JSON_SCHEMA
+                spec = json_channel(topic, schema_name, schema)
                 self._dynamic[topic] = spec
             elif spec.schema_name != schema_name:
                 raise ValueError(f"{topic} already has schema {spec.schema_name}, not {schema_name}")
         item = (spec, dict(payload), publish_time_ns)
         return self._submit(ItemKind.JSON, topic, (topic,), item, log_time_ns, 512)
+
+    def write_scene_truth(self, boxes: Sequence[Box], *, stamp: float, log_time_ns: int | None = None) -> bool:
+        """Log the simulator's obstacles at `stamp` (s): oriented boxes (x, y, heading, length, width,
+        height; m, rad, map frame) on /scene/obstacles/true. Sim runs only: a vehicle has no truth."""
+        copied = [(float(x), float(y), float(h), float(ln), float(w), float(z)) for x, y, h, ln, w, z in boxes]
+        size = 256 + 64 * len(copied)
+        return self._submit(ItemKind.SCENE, SCENE_TRUTH_TOPIC, (SCENE_TRUTH_TOPIC,), (copied, stamp), log_time_ns, size)
 
     def flush(self, timeout: float | None = 5.0) -> bool:
         """Write everything queued so far and close the current chunk. Blocks (not for the loop)."""

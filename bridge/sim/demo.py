@@ -25,6 +25,7 @@ from bridge.daemon.config import DaemonSettings, load_settings
 from bridge.daemon.daemon import Daemon
 from bridge.daemon.policy_setup import build_daemon
 from bridge.daemon.status import status_line
+from bridge.record.log_writer import LogWriter
 from bridge.runtime.aio import wait_event
 from bridge.sim.service import SimService
 from bridge.zenoh.session import ZenohSettings, free_loopback_port
@@ -39,6 +40,7 @@ DEFAULT_SEED = 1_000_002  # an evaluation seed (obstacles the networks never saw
 DEFAULT_POLICY = "dwa-nmpc"
 REPORT_PERIOD = 1.0  # s between status lines
 SAMPLE_PERIOD = 0.05  # s between trajectory samples for the summary
+TRUTH_EVERY = 4  # samples between the simulator's obstacles in the log (5 Hz: they move slowly)
 SETTLE_S = 0.5  # s the demo runs on after the goal or a crash, so the log shows the stop
 MAX_REENGAGEMENTS = 2  # the demo's operator engages again after a minimum-risk stop at most this often
 REENGAGE_PERIOD_S = 1.0  # s between its tries while the daemon refuses (an input still unhealthy)
@@ -83,13 +85,22 @@ DEMO_HEALTH = {"health.min_rate_fraction": 0.25, "health.stale_periods": 20.0}
 
 
 def demo_settings(
-    policy: str, route: str, endpoint: str, can_channel: str, out: Path, overrides: tuple[str, ...] = ()
+    policy: str,
+    route: str,
+    endpoint: str,
+    can_channel: str,
+    out: Path,
+    overrides: tuple[str, ...] = (),
+    foxglove: str | None = None,
 ) -> DaemonSettings:
-    """The daemon's configuration for the demo: the embedded defaults plus the demo's wiring."""
+    """The daemon's configuration for the demo: the embedded defaults plus the demo's wiring
+    (`foxglove`: HOST:PORT of the live view, None: off)."""
     preset = params_for(route).name
+    live = {} if foxglove is None else {"foxglove.enabled": True, "foxglove.endpoint": foxglove}
     return load_settings(
         overrides=overrides,
         cli={
+            **live,
             "policy": policy,
             "vehicle_preset": preset,
             "zenoh": {"listen": [], "connect": [endpoint]},
@@ -160,11 +171,13 @@ async def run_demo(
     report: Callable[[str], None] | None = None,
     stop: asyncio.Event | None = None,
     camera_hz: float = 20.0,
+    foxglove: str | None = None,
 ) -> DemoResult:
-    """Drive `route` until the goal, a crash, `duration` s or `stop`; the summary."""
+    """Drive `route` until the goal, a crash, `duration` s or `stop`; the summary. `foxglove`:
+    HOST:PORT of a live view of the daemon's log (None: none)."""
     endpoint = endpoint or f"tcp/127.0.0.1:{free_loopback_port()}"
     channel = f"lvd-demo-{os.getpid()}-{time.monotonic_ns()}"
-    settings = demo_settings(policy, route, endpoint, channel, out, overrides)
+    settings = demo_settings(policy, route, endpoint, channel, out, overrides, foxglove)
     params = params_for(route)
     sim = demo_sim(settings, route, seed, endpoint, channel, camera_hz)
     say = report or (lambda _line: None)
@@ -176,6 +189,8 @@ async def run_demo(
         async with daemon:
             if daemon.log is not None:
                 say(f"lvd demo: logging to {daemon.log.run_dir}")
+            if daemon.live_view is not None:
+                say(f"lvd demo: live view on {daemon.live_view.url} (Foxglove: Open connection > Foxglove WebSocket)")
             t_end: float | None = None
             t_start = sim.sim_time  # the daemon took this long to start (the perception process loads torch)
             operator = _Operator(say)
@@ -184,6 +199,8 @@ async def run_demo(
                 await wait_event(stop or asyncio.Event(), SAMPLE_PERIOD)
                 pose, v = sim.plant.pose, sim.plant.speed
                 samples.append((sim.sim_time, *pose, v))
+                if daemon.log is not None and len(samples) % TRUTH_EVERY == 0:
+                    _log_truth(daemon.log, sim)
                 if daemon.perception is not None:
                     curv.append((sim.sim_time, daemon.perception.c))
                 if time.monotonic() >= next_report:
@@ -230,6 +247,12 @@ async def run_demo(
     )
 
 
+def _log_truth(writer: LogWriter, sim: SimService) -> None:
+    """The simulator's obstacles now, in the daemon's log (the scene's truth beside its detections)."""
+    boxes = [(b.x, b.y, b.heading, b.length, b.width, b.height) for b in sim.world.boxes(sim.sim_time)]
+    writer.write_scene_truth(boxes, stamp=time.time())
+
+
 def _errors(sim: SimService, traj: np.ndarray, curv: np.ndarray) -> tuple[float | None, float | None]:
     """e_xy and e_c against the expert's drive of the same world (None when unavailable)."""
     if len(traj) < 3:
@@ -266,7 +289,8 @@ def format_summary(result: DemoResult) -> str:
             f"  log            {result.log_dir}",
             "",
             "Open the log in Foxglove: File > Open local file... and pick the .mcap files in that folder",
-            "(camera, poses, paths, CAN and events use Foxglove's own schemas).",
+            "(camera, poses, paths, the scene and the log panel use Foxglove's own schemas; "
+            "the rest is JSON with its schema).",
             f"Inspect it:  lvd log info {result.log_dir}",
             f"Replay it:   lvd replay play {result.log_dir}   (to a daemon started with `lvd run`)",
         ]

@@ -13,10 +13,11 @@ times, the field path and both values.
 
 Fields that legitimately differ between two runs of the same inputs are ignored by default
 (`DEFAULT_IGNORE`: wall-clock stamps of outputs and CAN frames, latencies and solve times, input
-ages and rates measured by the daemon), and so is the `/events` channel (writer drops, faults
-with wall-clock text). The software version, run name and start times are metadata, which is not
-compared. `Tolerances(ignore=...)` / `--ignore TOPIC:FIELD` adds patterns (fnmatch); a pattern
-without `TOPIC:` matches the field on every channel.
+ages and rates measured by the daemon, the scene entities' stamps), and so are the `/events`
+channel (writer drops, faults with wall-clock text) and its Foxglove mirror `/log`. The software
+version, run name and start times are metadata, which is not compared. `Tolerances(ignore=...)` /
+`--ignore TOPIC:FIELD` adds patterns (fnmatch); a pattern without `TOPIC:` matches the field on
+every channel.
 """
 
 from __future__ import annotations
@@ -43,13 +44,14 @@ DEFAULT_IGNORE: Final[tuple[str, ...]] = (
     "/lvd/status:stamp",
     "/can/*:timestamp",  # python-can receive/send time (wall clock)
     "/plan/*:timestamp",  # the Foxglove paths carry the plan's stamp
+    "/scene/*:entities.*.timestamp",  # so do the scene's entities (the plan's, the log time's)
     "latencies_ms",
     "latencies_ms.*",
     "*solve_time_ms",
     "inputs.*.age_s",
     "inputs.*.rate_hz",
 )
-DEFAULT_IGNORE_TOPICS: Final[tuple[str, ...]] = ("/events",)
+DEFAULT_IGNORE_TOPICS: Final[tuple[str, ...]] = ("/events", "/log")  # /log: the events for Foxglove
 MAX_LISTED: Final = 5  # divergences kept per channel (the first is always kept)
 
 

@@ -18,7 +18,7 @@ from tests.samples import stream_item
 
 CHUNK_SIZE = 16 * 1024
 LOG_TIME_BASE_NS = 1_760_000_000_000_000_000
-RECORDS_PER_KIND = {"camera": 2, "odometry": 3, "status": 1, "can": 2}
+RECORDS_PER_KIND = {"camera": 3, "odometry": 3, "status": 1, "can": 2}  # camera: meta, image, calibration
 
 
 def log_time(j: int) -> int:

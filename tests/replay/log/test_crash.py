@@ -230,7 +230,8 @@ def test_a_file_cut_at_any_byte_reads_every_complete_chunk(tmp_path: Path) -> No
         complete = sum(count for end, count in chunks if end <= cut)
         assert len(raw) >= complete, cut  # every complete chunk read
         assert raw == raw_expected[: len(raw)], cut
-        assert 0 <= reader.unreadable_bytes < 4096 + 2048, cut  # at most one cut-off chunk
+        # at most one cut-off chunk; the first one holds every schema too (about 22 kB, 8 kB compressed)
+        assert 0 <= reader.unreadable_bytes < max(4096, chunks[0][0]) + 2048, cut
     # recover a cut inside the data: the result is indexed and holds the same messages
     cut = chunks[len(chunks) // 2][0] + 17
     cut_file.write_bytes(data[:cut])
