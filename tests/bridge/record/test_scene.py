@@ -114,4 +114,6 @@ def test_the_log_format_document_names_every_fixed_channel() -> None:
         if topic.startswith(fmt.CAN_DECODED_PREFIX):
             continue  # one row for them all: /can/decoded/<Frame>
         assert f"`{topic}`" in table, topic
-        assert schema.split(".")[-1] in table or schema.startswith("lvd.can."), schema
+        if topic.startswith(fmt.TOPIC_PREFIX):
+            continue  # one row for them all: `lvd.<Model>`
+        assert f"`{schema}`" in table, schema
