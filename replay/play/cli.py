@@ -23,12 +23,15 @@ from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from typing import Any, TextIO
 
+from bridge.record.live_view import DEFAULT_ENDPOINT as LIVE_VIEW_ENDPOINT
+from bridge.record.live_view import LiveView
 from bridge.record.log_format import LogFormatError
 from bridge.runtime.periodic import prefer_timely_threads
 from bridge.runtime.stop_signal import stop_event
 from bridge.zenoh.session import ZenohSettings
 from replay.log.cli_support import run_subcommand, standalone_main
 from replay.log.diff import DEFAULT_IGNORE, DEFAULT_IGNORE_TOPICS, Tolerances, diff_logs
+from replay.play.live import LiveMirror
 from replay.play.player import (
     INPUT_TOPICS,
     MAX_RATE,
@@ -66,6 +69,15 @@ def add_replay_commands(subparsers: Any) -> argparse.ArgumentParser:
         "--wait-for-subscribers", type=float, default=0.0, metavar="S", help="wait up to S s for a subscriber"
     )
     play.add_argument("--quiet", action="store_true", help="no progress line")
+    play.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=LIVE_VIEW_ENDPOINT,
+        default=None,
+        metavar="HOST:PORT",
+        help=f"also serve every channel of the log live to Foxglove at the playback's pace "
+        f"(default {LIVE_VIEW_ENDPOINT}; loopback only)",
+    )
     zenoh = play.add_argument_group("Zenoh (loopback only, multicast scouting off)")
     zenoh.add_argument("--zenoh-listen", action="append", default=None, help=f"default {DEFAULT_ZENOH_LISTEN}")
     zenoh.add_argument("--zenoh-connect", action="append", default=None)
@@ -192,22 +204,38 @@ async def _play_async(args: argparse.Namespace, options: PlayOptions, settings: 
     for line in player.damage_report():
         print(f"lvd replay play: warning: {line}", file=sys.stderr)
     stop = stop_event()
-    async with player:
-        keys = ", ".join(player.keys)
-        hint = "; space/Enter pauses and resumes" if sys.stdin.isatty() else ""
-        print(
-            f"lvd replay play: {args.log} -> {keys} (listen={settings.listen} connect={settings.connect}){hint}",
-            file=out,
-        )
-        with _pause_keys(sys.stdin, player):
-            done = asyncio.ensure_future(player.wait())
-            stopped = asyncio.ensure_future(stop.wait())
-            await asyncio.wait({done, stopped}, return_when=asyncio.FIRST_COMPLETED)
-            stopped.cancel()
-            if done.done():
-                done.result()  # re-raise what stopped playback
-            else:
-                done.cancel()
+    view = None if args.foxglove is None else LiveView.open(args.foxglove)  # ValueError/OSError: exit 2
+    mirror = None if view is None else LiveMirror(player, view)
+    try:
+        async with player:
+            if view is not None and mirror is not None:
+                mirror.start()
+                print(
+                    f"lvd replay play: live view on {view.url} (Foxglove: Open connection > Foxglove WebSocket)",
+                    file=out,
+                )
+            keys = ", ".join(player.keys)
+            hint = "; space/Enter pauses and resumes" if sys.stdin.isatty() else ""
+            print(
+                f"lvd replay play: {args.log} -> {keys} (listen={settings.listen} connect={settings.connect}){hint}",
+                file=out,
+            )
+            with _pause_keys(sys.stdin, player):
+                done = asyncio.ensure_future(player.wait())
+                stopped = asyncio.ensure_future(stop.wait())
+                await asyncio.wait({done, stopped}, return_when=asyncio.FIRST_COMPLETED)
+                stopped.cancel()
+                if mirror is not None:  # its last records first (it ends after the pass), then the server
+                    await asyncio.to_thread(mirror.close, 2.0 if done.done() else 0.0)
+                if view is not None:
+                    view.close()
+                if done.done():
+                    done.result()  # re-raise what stopped playback
+                else:
+                    done.cancel()
+    finally:
+        if view is not None:
+            view.close()  # idempotent: also when the player did not start
     if tty_out and not args.quiet:
         out.write("\n")
     p = player.progress

@@ -173,6 +173,10 @@ class Player(AsyncService):
         self._paused_total = 0.0
         self._last_report = 0.0
         self.reader = reader
+        # where playback is: the log time of the last record published in pass `pass_index` (None
+        # before the first); read by the live view's mirror thread (`replay.play.live`)
+        self.position_ns: int | None = None
+        self.pass_index = 0
 
     # -- lifecycle ------------------------------------------------------------------------------
 
@@ -237,7 +241,9 @@ class Player(AsyncService):
             shift_s = k * (self.progress.duration_s + LOOP_GAP_S)
             if k > 0:
                 await asyncio.sleep(0 if self.options.fast else LOOP_GAP_S / self.options.rate)
+            self.pass_index, self.position_ns = k, None
             await self._pass(shift_s)
+            self.position_ns = self.segment_end_ns  # the pass is over: the mirror may serve its end
             self.progress.passes += 1
             self._report(force=True)
             if not self.options.loop:
@@ -266,6 +272,7 @@ class Player(AsyncService):
                         if not self.options.fast:
                             await self._until(t0, offset_s / rate)
                         self._publish(record, shift_s)
+                        self.position_ns = record.log_time_ns
                         self.progress.position_s = offset_s
                         self._report()
                 finally:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import struct
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +27,7 @@ class Received:
     topic: str
     log_time: int
     payload: bytes
+    at: float = field(default_factory=time.monotonic)  # s, when the client read it
 
 
 @dataclass
