@@ -15,22 +15,28 @@ that frame (p50/p99), the per-stage latencies (frame stamp -> vision out -> MPC 
 and missed ticks, the event-triggered sends, the process CPU %, the host's steal time (CPU the
 hypervisor gave to other guests: a slow spell that is not ours), and RSS growth after a warm-up
 (a soak: the route is driven again from the start whenever it ends).
+With `--foxglove`, the peers are the default with the live view off and the same with the live
+view on (`foxglove.enabled`, a loopback port) and a Foxglove client connected and subscribed to
+every channel (`bench/live_view_client.py`, in a process of its own), each for `--minutes`: the
+issue's target is camera -> CAN p99 with the view on within 1 ms of off.
 Targets (docs/architecture.md, "Timing budget"): camera -> CAN p99 <= 15 ms, tick jitter p99 <= 2 ms with no
 missed ticks, RSS growth < 20 MB over a 10-minute soak.
 
-Usage: .venv/bin/python bench/latency.py [--minutes 10] [--policy lvd-nmpc] [--route straight]
+Usage: .venv/bin/python bench/latency.py [--minutes 10] [--policy lvd-nmpc] [--route straight] [--foxglove]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import math
 import os
 import resource
 import sys
 import tempfile
 import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,6 +73,7 @@ class Row:
     missed_total: int  # missed ticks including the warm-up
     stops: int  # minimum-risk stops the daemon made (a stop during the soak is a finding, not noise)
     steal_pct: float  # % of the host's CPU time its hypervisor gave to others during the drive (/proc/stat)
+    viewer: str = ""  # the live view's client: its last `received MESSAGES BYTES` line
 
 
 def _cpu_counters() -> tuple[float, float]:
@@ -84,8 +91,13 @@ def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
-async def _drive(name: str, policy: str, route: str, seconds: float, overrides: tuple[str, ...], out: Path) -> Row:
+async def _drive(
+    name: str, policy: str, route: str, seconds: float, overrides: tuple[str, ...], out: Path, view: bool = False
+) -> Row:
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    view_port = free_loopback_port()
+    if view:
+        overrides = (*overrides, "foxglove.enabled=true", f'foxglove.endpoint="127.0.0.1:{view_port}"')
     channel = f"lvd-bench-latency-{os.getpid()}-{name.replace(' ', '-')}"
     settings = demo_settings(policy, route, endpoint, channel, out, overrides)
     params = params_for(route)
@@ -122,7 +134,7 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
 
     daemon.can_ticks.on_sent = on_sent
 
-    async with sim, daemon:
+    async with sim, daemon, _viewer(view_port if view else None) as viewer:
         daemon.bridge.sender.on_tick = on_tick  # after start(), which installs the daemon's own
         t0 = time.monotonic()
         cpu0 = proc.cpu_times()
@@ -183,7 +195,43 @@ async def _drive(name: str, policy: str, route: str, seconds: float, overrides: 
         missed_total=int(missed_total),
         stops=stops,
         steal_pct=100.0 * (steal1[0] - steal0[0]) / max(steal1[1] - steal0[1], 1.0),
+        viewer=viewer.last,
     )
+
+
+@dataclass
+class _Viewer:
+    process: asyncio.subprocess.Process | None = None
+    last: str = ""  # its last line
+
+    async def _read(self) -> None:
+        assert self.process is not None and self.process.stdout is not None
+        async for line in self.process.stdout:
+            self.last = line.decode().strip()
+
+
+@contextlib.asynccontextmanager
+async def _viewer(port: int | None) -> AsyncIterator[_Viewer]:
+    """A Foxglove client process subscribed to everything on the live view at `port` (None: none)."""
+    viewer = _Viewer()
+    if port is None:
+        yield viewer
+        return
+    client = Path(__file__).with_name("live_view_client.py")
+    viewer.process = await asyncio.create_subprocess_exec(
+        sys.executable, str(client), f"ws://127.0.0.1:{port}", stdout=asyncio.subprocess.PIPE
+    )
+    reader = asyncio.ensure_future(viewer._read())
+    try:
+        while not viewer.last.startswith("subscribed"):  # connected and subscribed before the clock starts
+            if viewer.process.returncode is not None:
+                raise RuntimeError("the live view's client exited")
+            await asyncio.sleep(0.1)
+        yield viewer
+    finally:
+        viewer.process.terminate()  # ours, by its handle
+        await viewer.process.wait()
+        reader.cancel()
 
 
 async def _main(args: argparse.Namespace) -> int:
@@ -192,20 +240,22 @@ async def _main(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="lvd-latency-") as tmp:
         rows = []
         peer_s = min(120.0, 0.5 * seconds)
-        peers = (
-            ("default", (), seconds),
-            ("cyclic CAN only", ("can.event_send=false",), peer_s),
-            ("fixed 50 Hz MPC", ("rates.control_on_vision=false", "can.event_send=false"), peer_s),
+        peers: tuple[tuple[str, tuple[str, ...], float, bool], ...] = (
+            ("default", (), seconds, False),
+            ("cyclic CAN only", ("can.event_send=false",), peer_s, False),
+            ("fixed 50 Hz MPC", ("rates.control_on_vision=false", "can.event_send=false"), peer_s, False),
         )
-        for name, overrides, length in peers:
+        if args.foxglove:  # view off vs on, the same length each
+            peers = (("view off", (), seconds, False), ("view on + client", (), seconds, True))
+        for name, overrides, length, view in peers:
             print(f"driving {name} for {length:.0f} s ...", flush=True)
-            r = await _drive(name, args.policy, args.route, length, overrides, Path(tmp))
+            r = await _drive(name, args.policy, args.route, length, overrides, Path(tmp), view)
             rows.append(r)
             print(
                 f"  {name}: camera_to_can p50/p99 {_pct(r.camera_to_can, 50):.2f}/{_pct(r.camera_to_can, 99):.2f} ms, "
                 f"jitter p99 "
                 f"{r.jitter_p99_ms:.3f} ms, missed {r.missed} ({r.missed_total} with the warm-up), "
-                f"minimum-risk stops {r.stops}",
+                f"minimum-risk stops {r.stops}" + (f"; viewer {r.viewer}" if r.viewer else ""),
                 flush=True,
             )
     print()
@@ -243,6 +293,9 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=10.0, help="soak of the default peer, min (default 10)")
     parser.add_argument("--policy", default="lvd-nmpc")
     parser.add_argument("--route", default="straight")
+    parser.add_argument(
+        "--foxglove", action="store_true", help="peers: the live view off, then on with a client subscribed to all"
+    )
     args = parser.parse_args()
     return asyncio.run(_main(args))
 
