@@ -76,7 +76,7 @@ def add_replay_commands(subparsers: Any) -> argparse.ArgumentParser:
         default=None,
         metavar="HOST:PORT",
         help=f"also serve every channel of the log live to Foxglove at the playback's pace "
-        f"(default {LIVE_VIEW_ENDPOINT}; loopback only)",
+        f"(default {LIVE_VIEW_ENDPOINT}; loopback only; after LOG, or --foxglove=HOST:PORT)",
     )
     zenoh = play.add_argument_group("Zenoh (loopback only, multicast scouting off)")
     zenoh.add_argument("--zenoh-listen", action="append", default=None, help=f"default {DEFAULT_ZENOH_LISTEN}")

@@ -41,8 +41,10 @@ from bridge.sim.demo import run_demo
 from bridge.sim.vehicle import route_message
 from bridge.zenoh.session import free_loopback_port
 from replay.log.reader import read_log
+from replay.log.tools import log_info
 from tests import samples
 from tests.bridge.record.foxglove_client import FoxgloveClient
+from tests.bridge.record.test_layout import layout_topics, load_layout
 from vehicle.params import PASSENGER_CAR
 from vehicle.sim.routes import params_for, road
 
@@ -173,8 +175,8 @@ async def test_a_demo_drive_is_watched_live(tmp_path: Path) -> None:
                 except OSError:
                     await asyncio.sleep(0.2)
         await client.wait_for_channels(set(watched))
-        await client.subscribe(watched)
-        got = await client.collect(dict.fromkeys(watched, 3), 60.0)
+        await client.subscribe([*watched, "/lvd/status"])
+        got = await client.collect(dict.fromkeys(watched, 3) | {"/lvd/status": 1}, 60.0)
     finally:
         stop.set()
         if client is not None:
@@ -218,5 +220,9 @@ def _check_demo_log(run_dir: Path) -> None:
                 if model is not None:
                     model.model_validate_json(message.data)
     assert all(counts.values()), counts
+    # the shipped layout opens on it: every channel it names has messages
+    layout_needs = set(layout_topics(load_layout()))
+    present = {c.topic for c in log_info(run_dir).channels if c.messages}
+    assert layout_needs <= present, sorted(layout_needs - present)
     static = [r.value for r in read_log(run_dir, topics=["/tf_static"])]
     assert static[0].child_frame_id == "camera_front" and static[0].parent_frame_id == "base_link"
