@@ -244,6 +244,7 @@ class SceneMirror:
         self._map_key: tuple[Any, ...] | None = None
         self._route: Route | None = None  # the last route, repeated with the plans (a route comes on change only)
         self._detected_shown = False
+        self._mounts: dict[str, FrameTransform] = {}  # camera frame id -> base_link -> camera transform
 
     def _due(self, topic: str, log_time: int, period_s: float) -> bool:
         last = self._last.get(topic)
@@ -263,7 +264,10 @@ class SceneMirror:
             if calibration is not None:
                 out.append((CALIBRATION_TOPIC, sequence, publish, calibration.SerializeToString()))
             if self.params is not None and self._due(TF_STATIC_TOPIC, log_time, STATIC_TF_PERIOD_S):
-                tf = camera_transform(self.params, message.frame_id, publish)
+                tf = self._mounts.get(message.frame_id)
+                if tf is None:  # the mount is fixed: computed once per camera (0.2 ms)
+                    tf = self._mounts[message.frame_id] = camera_transform(self.params, message.frame_id, 0)
+                tf.timestamp.CopyFrom(_stamp(publish))
                 out.append(self._record(TF_STATIC_TOPIC, log_time, publish, tf.SerializeToString()))
             return out
         if isinstance(message, Plan):

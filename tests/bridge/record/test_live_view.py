@@ -7,6 +7,8 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import os
+import signal
 import subprocess
 import sys
 import threading
@@ -23,6 +25,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2
 from mcap.reader import make_reader
 
+from bridge.can.bus import CanSettings
 from bridge.daemon.config import ConfigError, load_settings
 from bridge.record.json_records import RECORD_MODELS
 from bridge.record.live_view import LiveView, parse_endpoint
@@ -38,8 +41,9 @@ from bridge.record.log_format import (
 )
 from bridge.record.log_writer import LogWriter
 from bridge.sim.demo import run_demo
+from bridge.sim.service import SimService
 from bridge.sim.vehicle import route_message
-from bridge.zenoh.session import free_loopback_port
+from bridge.zenoh.session import ZenohSettings, free_loopback_port
 from replay.log.reader import read_log
 from replay.log.tools import log_info
 from tests import samples
@@ -226,3 +230,45 @@ def _check_demo_log(run_dir: Path) -> None:
     assert layout_needs <= present, sorted(layout_needs - present)
     static = [r.value for r in read_log(run_dir, topics=["/tf_static"])]
     assert static[0].child_frame_id == "camera_front" and static[0].parent_frame_id == "base_link"
+
+
+@pytest.mark.realtime
+@pytest.mark.timeout(150)
+async def test_lvd_run_serves_the_live_view_at_the_address_it_prints(tmp_path: Path) -> None:
+    """`lvd run --foxglove 127.0.0.1:PORT` as a process, driven by the simulator over Zenoh: a client
+    at the printed address gets the camera, the pose and the status; SIGTERM still exits 0."""
+    endpoint, port = f"tcp/127.0.0.1:{free_loopback_port()}", free_loopback_port()
+    sim = SimService(
+        ZenohSettings(listen=[endpoint]), CanSettings(interface="virtual", channel=f"live-{os.getpid()}"),
+        "straight", 1_000_003, camera_hz=10.0,
+    )  # fmt: skip
+    cmd = [sys.executable, "-m", "bridge.cli.main", "run", "--policy", "dwa-nmpc", "--connect", endpoint,
+           "--channel", f"lvd-live-{os.getpid()}", "--log-dir", str(tmp_path),
+           "--foxglove", f"127.0.0.1:{port}"]  # fmt: skip
+    watched = [IMAGE_TOPIC, POSE_TOPIC, "/lvd/status"]
+    async with sim:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+        try:
+            assert proc.stdout is not None
+            printed = ""
+            async with asyncio.timeout(90):  # start-up
+                while f"live view on ws://127.0.0.1:{port}" not in printed:
+                    line = await asyncio.to_thread(proc.stdout.readline)
+                    assert line, f"lvd run exited: {printed}"
+                    printed += line
+            client = await FoxgloveClient.connect(f"ws://127.0.0.1:{port}")
+            await client.wait_for_channels(set(watched))
+            await client.subscribe(watched)
+            got = await client.collect(dict.fromkeys(watched, 1), 30.0)
+            await client.close()
+            proc.send_signal(signal.SIGTERM)  # ours, by its handle
+            out, _ = await asyncio.to_thread(proc.communicate, timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 0, printed + out
+    for topic in watched:
+        assert got[topic], (topic, {t: len(v) for t, v in got.items()})
+    assert PoseInFrame.FromString(got[POSE_TOPIC][0].payload).frame_id == "map"
+    assert json.loads(got["/lvd/status"][0].payload)["state"]
