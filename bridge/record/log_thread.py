@@ -377,11 +377,8 @@ class LogThread:
             event["data"] = dict(data)
         now = time.time_ns()
         self._add(EVENTS_TOPIC, now, now, seq, encode_json(event))
-        self._add(*self._mirror_event(event, seq, now))
-
-    def _mirror_event(self, event: Mapping[str, Any], seq: int, now: int) -> tuple[str, int, int, int, bytes]:
-        topic, sequence, publish, payload = self._scene.for_event(event, seq, now)
-        return topic, now, publish, sequence, payload
+        topic, sequence, publish, payload = self._scene.for_event(event, seq, now)  # its /log mirror
+        self._add(topic, now, publish, sequence, payload)
 
     def _write_drop_event(self, drops: Mapping[str, int]) -> None:
         total = sum(drops.values())
