@@ -38,6 +38,7 @@ CONTROL_STALE = "control_stale"  # the CAN sender's request outlived its maximum
 CONTROL_INVALID = "control_invalid"  # consecutive non-finite or failed control outputs
 CONTROL_HUNG = "control_hung"  # a control step (or the control task) has not finished in time
 LOG_FAILED = "log_failed"  # the log writer thread failed: nothing is recorded any more
+SPEED_MISMATCH = "odometry_speed_mismatch"  # odometry's speed off the powertrain ECU's (odometry_checks)
 
 # a fault's cause, checked at an engage: the present problem, or None once it is gone
 FaultCause = Callable[[], str | None]

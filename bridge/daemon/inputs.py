@@ -10,6 +10,7 @@ history being appended to.
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import contextlib
 import threading
@@ -17,10 +18,13 @@ import time
 
 from bridge.can.ecu_status import EcuStatusMonitor
 from bridge.daemon.core import Core
+from bridge.daemon.health import SPEED_MISMATCH
+from bridge.daemon.odometry_checks import OdometryChecks, SpeedCrossCheck
 from bridge.daemon.route_view import route_view
 from bridge.wire.messages import Odometry, Route
 from bridge.zenoh.pubsub import LatestSubscriber
 from control.policies.interface import RouteView, VehicleState
+from vehicle.can_db import POWERTRAIN_STATUS
 
 ODOMETRY_HISTORY = 64  # odometry messages kept to pair a frame with the state at its stamp
 
@@ -44,6 +48,8 @@ class Inputs:
         self._route: RouteView | None = None
         self._route_msg: Route | None = None  # the last message, to spot a change (under _route_build_lock)
         self._route_build_lock = threading.Lock()
+        self._checks = OdometryChecks()  # loop only: reverse and teleport
+        self._speed_check = SpeedCrossCheck()  # loop only: against the powertrain ECU's speed
 
     def latest(self) -> tuple[Odometry | None, RouteView | None]:
         """Any thread: the newest odometry and route."""
@@ -74,12 +80,25 @@ class Inputs:
     async def run_odometry(self, sub: LatestSubscriber[Odometry]) -> None:
         """Loop task `daemon:odometry`."""
         core = self._core
+        loop = asyncio.get_running_loop()
         while True:
             msg = await sub.next()
-            core.health["odometry"].on_message(time.monotonic())
+            reason = self._checks.check(msg)
+            if reason is not None:  # counted, and it does not refresh the input: a stream of them goes stale
+                core.health["odometry"].on_invalid(reason)
+                core.event("warning", "odometry", f"odometry {msg.seq} rejected: {reason}")
+                continue
+            now = time.monotonic()
+            core.health["odometry"].on_message(now)
             self.set_odometry(msg)
             if core.log is not None:
                 core.log.write(msg)
+            ecus = core.bridge.status
+            powertrain = ecus.powertrain
+            alive = powertrain is not None and ecus.alive(POWERTRAIN_STATUS, loop.time())
+            detail = self._speed_check.update(now, msg.speed, powertrain.value if alive and powertrain else None)
+            if detail is not None:
+                core.health.raise_fault(SPEED_MISMATCH, now, detail)
 
     def on_route(self, msg: Route) -> None:
         """The route subscriber's callback, on a Zenoh thread (`on_thread`): a changed route's

@@ -207,3 +207,25 @@ async def test_frames_that_arrive_but_never_decode_stop_the_car_on_the_vision_ag
         assert d.daemon.status().inputs["camera"].alive  # the camera itself did not go quiet
         assert _counter(d, "camera.undecodable") > 0
         check_envelope(d.tap, d.params)
+
+
+async def test_teleports_and_reverse_odometry_are_refused_and_the_car_drives_on(tmp_path: Path) -> None:
+    async with drive(tmp_path) as d:
+        quiet = await _engaged(d)
+        since = time.monotonic()
+        session = d.sim.session
+        key = f"lvd/{d.daemon.settings.vehicle}/odometry"
+        assert session is not None
+        for k in range(6):  # each just after the newest real sample (an older stamp goes "backwards")
+            good = d.daemon.inputs.odometry
+            assert good is not None
+            change = {"x": good.x + 500.0} if k % 2 == 0 else {"speed": -8.0}
+            session.put(key, encode(good.model_copy(update={"stamp": good.stamp + 5e-4, "seq": good.seq, **change})))
+            await asyncio.sleep(0.1)
+        await d.wait_for(lambda: _counter(d, "odometry.invalid.teleport") >= 1, 5, "the teleports counted")
+        await d.wait_for(lambda: _counter(d, "odometry.invalid.reverse") >= 1, 5, "the reverse speeds counted")
+        odo = d.daemon.inputs.odometry
+        assert odo is not None and odo.speed >= 0.0 and abs(odo.x - good.x) < 50.0
+        assert d.daemon.bridge.state is EngagementState.ENGAGED
+        check_envelope(d.tap, d.params)
+        _check_cycle(d, since, quiet)
