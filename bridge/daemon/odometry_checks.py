@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+from bridge.runtime.sustained import Sustained
 from bridge.wire.messages import Odometry
 
 MAX_REVERSE = 1.0  # m/s: the passenger car's odometry noise is 0.15 m/s (sigma)
@@ -63,19 +64,15 @@ class SpeedCrossCheck:
     """Odometry's speed against the powertrain's measured speed, over time (loop only)."""
 
     def __init__(self) -> None:
-        self._since: float | None = None  # when they started to disagree (time.monotonic())
+        self._apart = Sustained(MISMATCH_S)
 
     def update(self, now: float, odometry_speed: float, ecu_speed: float | None) -> str | None:
         """The fault's detail once they have disagreed for MISMATCH_S, else None."""
         if ecu_speed is None or not math.isfinite(ecu_speed):
-            self._since = None
+            self._apart.reset()
             return None
         tolerance = max(SPEED_TOLERANCE, SPEED_SHARE * max(abs(odometry_speed), abs(ecu_speed)))
-        if abs(odometry_speed - ecu_speed) <= tolerance:
-            self._since = None
+        held = self._apart.update(now, abs(odometry_speed - ecu_speed) > tolerance)
+        if held is None:
             return None
-        if self._since is None:
-            self._since = now
-        if now - self._since < MISMATCH_S:
-            return None
-        return f"odometry {odometry_speed:.2f} m/s, powertrain {ecu_speed:.2f} m/s for {now - self._since:.1f} s"
+        return f"odometry {odometry_speed:.2f} m/s, powertrain {ecu_speed:.2f} m/s for {held:.1f} s"
