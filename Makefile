@@ -49,7 +49,7 @@ TEST_TIMEOUT ?= 1800
 COVERED_TESTS := tests/bridge/can/test_safety.py tests/bridge/can/test_safety_stop.py \
 	tests/bridge/can/test_safety_property.py
 
-# The safety envelope is held to 100% line coverage by its own tests; measured apart, because
+# The safety envelope is held to 100% line and branch coverage by its own tests; measured apart, because
 # tracing the whole suite slows the real-time tests until their starved simulator trips the
 # daemon's input-rate checks
 test: venv
