@@ -25,6 +25,14 @@ class VehicleParams(BaseModel):
     max_steer_rate: float = Field(gt=0, description="front-wheel angle rate limit, rad/s")
     steer_time_constant: float = Field(gt=0, description="first-order lag of the steering actuator, s")
     speed_time_constant: float = Field(gt=0, description="first-order lag of the speed loop, s")
+    # the safety envelope's speed-dependent steering caps (ISO 11270's style: a lateral acceleration
+    # and a lateral jerk the steering may not ask for at the speed); None: the fixed limits only
+    max_lateral_accel: float | None = Field(
+        default=None, gt=0, description="v^2 tan(delta) / L cap of the commanded steering, m/s^2"
+    )
+    max_lateral_jerk: float | None = Field(
+        default=None, gt=0, description="v^2 d(delta)/dt / L cap of the commanded steering rate, m/s^3"
+    )
 
     @model_validator(mode="after")
     def _check_geometry(self) -> VehicleParams:
@@ -56,6 +64,8 @@ MODEL_CAR = VehicleParams(
     max_steer_rate=4.0,  # rad/s, hobby servo ~0.1 s / 24 deg
     steer_time_constant=0.05,  # s, servo response
     speed_time_constant=0.25,  # s, ESC + motor
+    max_lateral_accel=4.0,  # m/s^2, the hall floor's grip (its max_decel)
+    max_lateral_jerk=100.0,  # m/s^3: binds above ~2.9 m/s only, below the servo's own rate
 )
 
 # A full-size passenger car of the VW Passat B8 class.
@@ -73,6 +83,10 @@ PASSENGER_CAR = VehicleParams(
     max_steer_rate=0.5,  # rad/s road wheel (~430 deg/s at the wheel, ratio 15); EPS faults above this
     steer_time_constant=0.1,  # s, EPS position loop
     speed_time_constant=0.6,  # s, powertrain + brake response
+    # ~0.6 g: above what any planner here asks (2.5 m/s^2 on curves, sidesteps to ~4), below the
+    # tyres' ~0.9 g; ISO 11270's 3 m/s^2 is a lane keeper's comfort limit, not an evasive one's
+    max_lateral_accel=6.0,  # m/s^2
+    max_lateral_jerk=40.0,  # m/s^3: the steering rate cap binds above 15 m/s (0.5 rad/s there)
 )
 
 PRESETS: dict[str, VehicleParams] = {p.name: p for p in (MODEL_CAR, PASSENGER_CAR)}

@@ -5,6 +5,12 @@ owns the engagement state machine and guarantees, for every :class:`EnvelopeOutp
 
 - every value is a finite ``float``;
 - ``|steer_angle| <= max_steer`` and ``0 <= speed <= max_speed`` (no reverse);
+- at speed, the steering a request or the stop moves to is capped further by the preset's
+  ``max_lateral_accel`` (``|steer| <= atan(a L / v^2)``) and its rate by ``max_lateral_jerk``
+  (``|d steer / dt| <= j L / v^2``), with ``v`` the larger of the last output's speed and this
+  one's: an angle the tyres cannot hold at that speed, or a swerve, never goes out
+  (``speed_limited_steer``). An angle already beyond the cap (picked up at an engage) is only
+  moved towards it, at the rate limit, never jumped;
 - the change from the reference output is within the rate limits:
   ``|d steer_angle| <= max_steer_rate * dt`` and
   ``-max_decel * dt <= d speed <= max_accel * dt``, with ``dt`` the tick's ``elapsed`` time
@@ -48,6 +54,8 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 from vehicle.params import VehicleParams
+
+CAP_MIN_SPEED = 0.1  # m/s: below it the speed caps are far beyond the lock (and v^2 may underflow)
 
 __all__ = ["COUNTER_NAMES", "ActuatorRequest", "EngagementState", "EnvelopeOutput", "SafetyEnvelope"]
 
@@ -98,6 +106,7 @@ COUNTER_NAMES: tuple[str, ...] = (
     "rate_limited_steer",  # steering change cut to max_steer_rate * period
     "rate_limited_speed",  # speed change cut to max_accel * period or max_decel * period
     "stop_steered",  # DEGRADED ticks that moved the steering towards the stop's target
+    "speed_limited_steer",  # steering target or rate cut by the lateral acceleration or jerk cap at the speed
 )
 
 
@@ -221,8 +230,9 @@ class SafetyEnvelope:
         if self._state is EngagementState.DEGRADED:
             target = self._stop_steer
             if target is not None and not self._engage_edge:
-                step = self._steer_step * frac
-                steered = self._rate_limit(self._clamp_steer(target), self._steer, -step, step, "rate_limited_steer")
+                step = self._steer_step_at(self._speed) * frac
+                capped = self._speed_capped(self._clamp_steer(target), self._speed)
+                steered = self._rate_limit(capped, self._steer, -step, step, "rate_limited_steer")
                 if steered != self._steer:
                     self._counters["stop_steered"] += 1
                 self._steer = steered
@@ -263,13 +273,15 @@ class SafetyEnvelope:
             return
         if self._engage_edge:
             return  # the first output after an engage is the measured state itself
-        target_steer = self._clamp_steer(steer)
         target_speed = self._clamp_speed(speed)
-        steer_step = self._steer_step * frac
-        self._steer = self._rate_limit(target_steer, self._steer, -steer_step, steer_step, "rate_limited_steer")
+        last_speed = self._speed
         self._speed = self._rate_limit(
-            target_speed, self._speed, -self._decel_step * frac, self._accel_step * frac, "rate_limited_speed"
+            target_speed, last_speed, -self._decel_step * frac, self._accel_step * frac, "rate_limited_speed"
         )
+        v = max(last_speed, self._speed)  # m/s: the faster end of this tick
+        target_steer = self._speed_capped(self._clamp_steer(steer), v)
+        steer_step = self._steer_step_at(v) * frac
+        self._steer = self._rate_limit(target_steer, self._steer, -steer_step, steer_step, "rate_limited_steer")
 
     def _rate_limit(self, target: float, last: float, down: float, up: float, counter: str) -> float:
         """``target`` if within ``[last + down, last + up]``, else the nearer bound.
@@ -288,6 +300,25 @@ class SafetyEnvelope:
         if clamped != steer:
             self._counters["clamped_steer"] += 1
         return clamped
+
+    def _speed_capped(self, steer: float, speed: float) -> float:
+        """`steer` within the lateral-acceleration cap at `speed` (m/s)."""
+        a = self._params.max_lateral_accel
+        if a is None or speed < CAP_MIN_SPEED:
+            return steer
+        cap = math.atan(a * self._params.wheelbase / (speed * speed))
+        if abs(steer) <= cap:
+            return steer
+        self._counters["speed_limited_steer"] += 1
+        return math.copysign(cap, steer)
+
+    def _steer_step_at(self, speed: float) -> float:
+        """The largest steering change of a full tick at `speed` (m/s): the rate limit, or the
+        lateral-jerk cap's where that is lower, rad."""
+        j = self._params.max_lateral_jerk
+        if j is None or speed < CAP_MIN_SPEED:
+            return self._steer_step
+        return min(self._steer_step, j * self._params.wheelbase / (speed * speed) * self._period)
 
     def _clamp_speed(self, speed: float) -> float:
         clamped = _clamp(speed, 0.0, self._params.max_speed) + 0.0  # + 0.0 turns -0.0 into 0.0

@@ -266,10 +266,39 @@ def test_engaged_clamps_speed_to_zero_and_max() -> None:
 
 
 def test_engaged_passenger_car_limits() -> None:
-    env = engaged(0.0, 20.0, params=PASSENGER_CAR)
+    env = engaged(0.0, 5.0, params=PASSENGER_CAR)
     out = env.step(req(0.55, 30.0))
     assert out.steer_angle == pytest.approx(PASSENGER_CAR.max_steer_rate * DT)  # 0.005 rad
-    assert out.speed == pytest.approx(20.0 + PASSENGER_CAR.max_accel * DT)
+    assert out.speed == pytest.approx(5.0 + PASSENGER_CAR.max_accel * DT)
+
+
+def test_at_speed_the_steering_is_capped_by_lateral_acceleration_and_jerk() -> None:
+    p = PASSENGER_CAR
+    assert p.max_lateral_accel is not None and p.max_lateral_jerk is not None
+    v = 20.0
+    env = engaged(0.0, v, params=p)
+    out = env.step(req(0.55, v))
+    rate = p.max_lateral_jerk * p.wheelbase / v**2  # rad/s: 0.28, under the 0.5 of the actuator
+    assert out.steer_angle == pytest.approx(rate * DT)
+    for _ in range(200):
+        out = env.step(req(0.55, v))
+    cap = math.atan(p.max_lateral_accel * p.wheelbase / v**2)  # 0.042 rad: 6 m/s^2 at 20 m/s
+    assert out.steer_angle == pytest.approx(cap)
+    assert v**2 * math.tan(out.steer_angle) / p.wheelbase == pytest.approx(p.max_lateral_accel)
+    assert env.counters["speed_limited_steer"] > 0
+    slow = engaged(0.0, 2.0, params=p)  # at 2 m/s neither cap binds: the actuator's rate and lock
+    for _ in range(200):
+        out = slow.step(req(0.55, 2.0))
+    assert out.steer_angle == pytest.approx(p.max_steer)
+    assert slow.counters["speed_limited_steer"] == 0
+
+
+def test_an_angle_beyond_the_cap_is_brought_back_at_the_rate_limit_not_jumped() -> None:
+    p = PASSENGER_CAR
+    env = engaged(0.3, 15.0, params=p)  # picked up turning hard at 15 m/s
+    out = env.step(req(0.3, 15.0))
+    rate = min(p.max_steer_rate, p.max_lateral_jerk * p.wheelbase / 15.0**2)  # type: ignore[operator]
+    assert out.steer_angle == pytest.approx(0.3 - rate * DT)
 
 
 @pytest.mark.parametrize(

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bridge.can.safety import ActuatorRequest, SafetyEnvelope
+from bridge.can.safety import CAP_MIN_SPEED, ActuatorRequest, SafetyEnvelope
 from tests.bridge.can.envelopes import DT, TOL, S, state_of
 from vehicle.params import MODEL_CAR, PASSENGER_CAR, VehicleParams
 
@@ -39,6 +39,22 @@ _operation = st.one_of(
 
 def _clamp(x: float, low: float, high: float) -> float:
     return min(max(x, low), high)
+
+
+def _cap(params: VehicleParams, v: float) -> float:
+    """The steering the lateral-acceleration cap allows at v (m/s), within the lock."""
+    a = params.max_lateral_accel
+    if a is None or v < CAP_MIN_SPEED:
+        return params.max_steer
+    return min(params.max_steer, math.atan(a * params.wheelbase / v**2))
+
+
+def _steer_step(params: VehicleParams, v: float, full_step: float, period: float, frac: float) -> float:
+    """The steering change a tick allows at v: the rate limit's, or the lateral-jerk cap's if lower."""
+    j = params.max_lateral_jerk
+    if j is None or v < CAP_MIN_SPEED:
+        return full_step
+    return min(full_step, j * params.wheelbase / v**2 * period * frac)
 
 
 def _finite_request(r: ActuatorRequest) -> bool:
@@ -116,9 +132,11 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
                 if out.state in (S.DEGRADED, S.SAFE_STOP, S.DISENGAGED):
                     assert out.speed <= ref_speed  # never speeds up
                 if stopping and stop_target is not None and not edge:
-                    # towards the stop's clamped target, reaching it when within one step
-                    target = _clamp(stop_target, -params.max_steer, params.max_steer)
-                    moved = _clamp(target, ref_steer - steer_step, ref_steer + steer_step)
+                    # towards the stop's target within the caps at the speed, at most one step
+                    cap = _cap(params, ref_speed)
+                    target = _clamp(stop_target, -cap, cap)
+                    step = _steer_step(params, ref_speed, steer_step, period, frac)
+                    moved = _clamp(target, ref_steer - step, ref_steer + step)
                     assert out.steer_angle == pytest.approx(moved, abs=TOL)
                 elif out.state in (S.DEGRADED, S.SAFE_STOP, S.DISENGAGED):
                     assert out.steer_angle == ref_steer  # steering held
@@ -127,14 +145,19 @@ def test_every_output_is_finite_within_limits_and_rate_limits(
                 if out.state is S.ENGAGED and edge:
                     assert (out.steer_angle, out.speed) == (ref_steer, ref_speed)
                 elif out.state is S.ENGAGED and request is not None:
-                    # moves towards the clamped request, reaching it when within one step
+                    # moves towards the clamped request (the steering within the caps at the
+                    # tick's faster speed), reaching it when within one step
+                    v = max(ref_speed, out.speed)
+                    cap = _cap(params, v)
+                    step = _steer_step(params, v, steer_step, period, frac)
+                    assert abs(out.steer_angle) <= max(cap, abs(ref_steer)) + TOL  # never further past the cap
                     for value, ref, target, down, up in (
                         (
                             out.steer_angle,
                             ref_steer,
-                            _clamp(request.steer_angle, -params.max_steer, params.max_steer),
-                            steer_step,
-                            steer_step,
+                            _clamp(_clamp(request.steer_angle, -params.max_steer, params.max_steer), -cap, cap),
+                            step,
+                            step,
                         ),
                         (
                             out.speed,
