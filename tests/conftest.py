@@ -8,6 +8,8 @@ import socket
 
 import pytest
 
+from tests.operator_keys import OperatorKey
+
 VCAN_CHANNEL = os.environ.get("LVD_VCAN_CHANNEL", "vcan0")
 
 
@@ -75,3 +77,9 @@ def pytest_unconfigure(config: pytest.Config) -> None:
     import sys
 
     faulthandler.dump_traceback_later(EXIT_GRACE_S, exit=True, file=sys.__stderr__)
+
+
+@pytest.fixture
+def operator_key(tmp_path_factory: pytest.TempPathFactory) -> OperatorKey:
+    """A fresh operator key pair (files in a temporary folder), to sign engage-key commands."""
+    return OperatorKey.create(tmp_path_factory.mktemp("operator-key"))

@@ -1,4 +1,4 @@
-"""`lvd run` (the vehicle daemon), `lvd engage` and `lvd demo`."""
+"""`lvd run` (the vehicle daemon) and `lvd demo` (`lvd engage`: bridge.cli.engage)."""
 
 from __future__ import annotations
 
@@ -16,12 +16,10 @@ from bridge.can.bus import CanSetupError
 from bridge.daemon.config import ConfigError, DaemonSettings, load_settings, settings_json
 from bridge.daemon.perception_process import PerceptionProcessError
 from bridge.daemon.policy_setup import build_daemon
-from bridge.daemon.supervisor import ENGAGE_SUFFIX
 from bridge.runtime.log_lines import configure_logging
 from bridge.runtime.periodic import prefer_timely_threads
 from bridge.runtime.stop_signal import stop_event
 from bridge.sim.demo import DEFAULT_POLICY, DEFAULT_ROUTE, DEFAULT_SEED, format_summary, run_demo
-from bridge.zenoh.session import ZenohSettings, open_session
 from control.policies.factory import PolicyError
 from control.policies.interface import POLICY_NAMES
 from perception.weight_files import WeightsError, verify
@@ -63,11 +61,6 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
     _add_daemon_overrides(run)
     add_can_arguments(run, default_interface=None)
 
-    engage = subparsers.add_parser("engage", help="ask a running daemon to engage (or --off: disengage)")
-    engage.add_argument("--off", action="store_true", help="disengage instead")
-    engage.add_argument("--vehicle", default="sim")
-    engage.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the daemon's Zenoh endpoint")
-
     demo = subparsers.add_parser(
         "demo", help="the closed-loop demo: simulator + daemon in one process, over loopback Zenoh and virtual CAN"
     )
@@ -107,8 +100,6 @@ def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run_run_command(args: argparse.Namespace) -> int:
-    if args.command == "engage":
-        return _engage(args)
     if args.command == "demo":
         return _demo(args)
     try:
@@ -180,18 +171,6 @@ async def _run(settings: DaemonSettings, duration: float | None) -> int:
     finally:
         await daemon.close()
     log.info("lvd run: stopped cleanly")
-    return 0
-
-
-def _engage(args: argparse.Namespace) -> int:
-    try:
-        settings = ZenohSettings(connect=[args.connect])
-    except ValueError as exc:
-        print(f"lvd engage: {exc}", file=sys.stderr)
-        return 2
-    with open_session(settings) as session:
-        session.put(f"lvd/{args.vehicle}/{ENGAGE_SUFFIX}", b"disengage" if args.off else b"engage")
-    print(f"lvd engage: sent {'disengage' if args.off else 'engage'} to lvd/{args.vehicle}/{ENGAGE_SUFFIX}")
     return 0
 
 

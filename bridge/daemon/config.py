@@ -15,11 +15,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from bridge.can.bus import CanSettings
 from bridge.daemon.perception_process import PerceptionSpec
+from bridge.wire.signed import KeyId, load_public_key
 from bridge.zenoh.session import ZenohSettings
 from control.dwa import DwaSettings
 from control.mpc.settings import MpcSettings
@@ -73,9 +75,22 @@ class EngageConfig(BaseModel):
 
     mode: Literal["manual", "auto"] = Field(
         default="manual",
-        description="manual: engage only on an explicit request on lvd/<vehicle>/engage; auto: engage once "
-        "at start-up when every input is alive and the ECUs report (the demo). Re-engagement after a "
+        description="manual: engage only on an explicit, signed request on lvd/<vehicle>/engage; auto: engage "
+        "once at start-up when every input is alive and the ECUs report (the demo). Re-engagement after a "
         "degrade is always explicit.",
+    )
+    operator_keys: dict[KeyId, str] = Field(
+        default_factory=dict,
+        description="key id -> an operator's Ed25519 public key: the path of a PEM file (`lvd keygen` writes "
+        "one) or the raw 32-byte key in base64. Commands on lvd/<vehicle>/engage must be signed by one of "
+        "them; none configured: every remote engage and disengage is refused (docs/security.md)",
+    )
+    command_max_validity_s: float = Field(
+        default=30.0,
+        gt=0,
+        le=3600,
+        description="a signed command that expires later than this from now is refused (s); it also bounds "
+        "how long a command captured before a daemon restart can be replayed (counters are not persisted)",
     )
     shutdown_stop_s: float = Field(
         default=8.0,
@@ -84,6 +99,23 @@ class EngageConfig(BaseModel):
         "most this long (s) before the daemon disengages and exits (keep it below systemd's TimeoutStopSec, "
         "10 s); 0: disengage at once",
     )
+
+    @field_validator("operator_keys")
+    @classmethod
+    def _check_keys(cls, keys: dict[str, str]) -> dict[str, str]:
+        problems = []
+        for key_id, spec in keys.items():
+            try:
+                load_public_key(spec)
+            except ValueError as exc:
+                problems.append(f"operator key {key_id!r}: {exc}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return keys
+
+    def public_keys(self) -> dict[str, Ed25519PublicKey]:
+        """The operator keys, loaded (validated at start-up already)."""
+        return {key_id: load_public_key(spec) for key_id, spec in self.operator_keys.items()}
 
 
 class LogConfig(BaseModel):

@@ -25,8 +25,9 @@ Threads share state only through named, typed hand-offs (`bridge.runtime.handoff
 the newest camera frame when it is free (older ones are dropped and counted), the control task the
 newest odometry and vision output. The event loop never runs inference or the MPC.
 
-Safety: the daemon engages only on an explicit request (`lvd/<vehicle>/engage`, payload
-`engage` / `disengage`), or once at start-up with `engage.mode = "auto"` (the demo). While
+Safety: the daemon engages only on an explicit request (`lvd/<vehicle>/engage`, a command signed
+by an operator key: `bridge.daemon.operator_commands`, docs/security.md), or once at start-up with
+`engage.mode = "auto"` (the demo). While
 engaged, any health problem (stale or invalid input, failing MPC, an ECU that stops answering or
 reports a fault, a lost CAN bus) starts the safety envelope's minimum-risk stop (steering held,
 deceleration <= the preset's stop_decel) and latches; re-engagement needs an explicit engage. No
@@ -66,7 +67,7 @@ from bridge.daemon.latency import CanTicks, LatencyStats
 from bridge.daemon.liveness import ControlLiveness
 from bridge.daemon.perception_process import PerceptionProcess
 from bridge.daemon.status import StatusReport
-from bridge.daemon.supervisor import ENGAGE_SUFFIX, Supervisor
+from bridge.daemon.supervisor import ENGAGE_SUFFIX, STANDSTILL_MPS, Supervisor
 from bridge.record.log_writer import LogWriter
 from bridge.runtime.aio import TASK_CANCEL_TIMEOUT, cancel_and_wait
 from bridge.runtime.gc_pauses import GcPauseMonitor, freeze_startup_heap
@@ -77,10 +78,6 @@ from bridge.zenoh.pubsub import LatestSubscriber, Publisher
 from bridge.zenoh.session import open_session
 from control.policies.interface import ControlOutput, DrivingPolicy, PerceptionOutput
 from vehicle.params import VehicleParams
-
-# m/s: standing, for the stop before a shutdown (the powertrain's lag approaches 0 only
-# asymptotically: from 3 m/s it is ~2.5 s to this)
-STANDSTILL_MPS = 0.05
 
 
 class Daemon(AsyncService):
@@ -122,6 +119,7 @@ class Daemon(AsyncService):
         self.status_report = StatusReport(
             core, self.inputs, self.control, self.supervisor, self.gc_monitor, lambda: self.camera.frames.overwritten
         )
+        self.supervisor.on_command = self.status_report.publish  # confirm each command at once
         self._stack = contextlib.AsyncExitStack()
         self._engage_sub: Any = None  # zenoh.Subscriber (its callback: the supervisor's)
         self._tasks: list[asyncio.Task[Any]] = []
@@ -250,6 +248,8 @@ class Daemon(AsyncService):
         for task in self._tasks:
             task.add_done_callback(self._task_done)
         self.event("info", "daemon", f"started: policy {self.policy.name}, {self.params.name}, CAN {s.can.describe()}")
+        if not s.engage.operator_keys:
+            self.event("info", "daemon", "no operator keys (engage.operator_keys): remote engage/disengage refused")
         notify_ready(f"policy {self.policy.name}")
 
     async def stop_vehicle(self, reason: str, timeout: float) -> bool:

@@ -55,12 +55,17 @@ class StatusReport:
         period = 1.0 / core.settings.rates.status_hz
         while True:
             await asyncio.sleep(period)
-            status = self.status()
-            if self.pub is not None:
-                self.pub.publish(status)
-            if core.log is not None:
-                core.log.write(status)
-            notify_status(status_line(status))
+            self.publish()
+
+    def publish(self) -> None:
+        """One status now: on Zenoh, in the log and to systemd (also right after an engage-key
+        command, so that `lvd engage` has its answer without waiting for the next period)."""
+        status = self.status()
+        if self.pub is not None:
+            self.pub.publish(status)
+        if self._core.log is not None:
+            self._core.log.write(status)
+        notify_status(status_line(status))
 
     def status(self) -> Status:
         core = self._core
@@ -105,6 +110,7 @@ class StatusReport:
             policy=core.policy.name,
             reasons=tuple(self._supervisor.reasons),
             values={k: v for k, v in values.items() if math.isfinite(v)},
+            commands=tuple(self._supervisor.commands),
         )
 
     def _sync_rejections(self) -> None:

@@ -3,7 +3,9 @@
 Execution context: the event loop. `supervise` runs before every control step's bookkeeping;
 `request_engage` is called on the loop (the engage topic's handler, tests, the demo's operator);
 the re-arm's engage is a loop timer. The one exception is `on_engage_sample`, the engage topic's
-Zenoh callback: it only decodes the text and hands it to the loop (`call_soon_threadsafe`).
+Zenoh callback: it only copies the key and the bytes and hands them to the loop
+(`call_soon_threadsafe`), where `handle_command` checks them (`CommandGate`: signed by an operator
+key, addressed to this vehicle, fresh, not replayed) before obeying.
 
 It owns the engage bookkeeping (`reasons`, the re-arm timer, the last engage time, whether the
 start-up auto engage happened, the CAN bus-lost count acted on). It reads the count of Enable=0
@@ -14,7 +16,9 @@ Safety: while engaged, any health problem starts the minimum-risk stop and latch
 envelope's DEGRADED, then SAFE_STOP); re-engagement needs an explicit engage. An ECU in its safe
 state leaves it only on an enable edge: an engage from a standstill sends Enable=0 first.
 
-The stop runs to standstill: an engage or a disengage during it is refused with the reason. An
+The stop runs to standstill: an engage or a disengage during it is refused with the reason; a
+disengage while engaged and moving starts it (Enable=0 at speed would leave the ECUs holding the
+speed). An
 engage clears only the latched faults whose cause is gone (`causes`: the bus connected, the ECUs
 reporting, no foreign frame for a while, the steering following, the control path alive); the
 others stay latched and are the refusal's reasons, on the status too.
@@ -26,10 +30,13 @@ the control steps: a control step that never returns is noticed (`CONTROL_HUNG`)
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import functools
+import math
 import time
 from collections.abc import Callable
+from typing import Literal
 
 import zenoh
 
@@ -48,9 +55,14 @@ from bridge.daemon.health import (
 )
 from bridge.daemon.latency import CanTicks
 from bridge.daemon.liveness import ControlLiveness
+from bridge.daemon.operator_commands import CommandGate
+from bridge.wire.messages import CommandResult
 from vehicle.can_db import POWERTRAIN_STATUS, STEERING_STATUS, EcuState
 
-ENGAGE_SUFFIX = "engage"  # lvd/<vehicle>/engage: b"engage" | b"disengage"
+ENGAGE_SUFFIX = "engage"  # lvd/<vehicle>/engage: a signed command (bridge.wire.signed)
+COMMAND_RESULTS = 8  # the latest command results on the status
+# m/s: standing (the powertrain's lag approaches 0 only asymptotically: from 3 m/s ~2.5 s to this)
+STANDSTILL_MPS = 0.05
 ECU_REARM_TICKS = 5  # Enable=0 command ticks sent before the enable edge that clears an ECU safe state
 ECU_ENGAGE_GRACE_S = 0.25  # s after an engage for the ECUs to report ACTIVE (status every 10-20 ms)
 
@@ -81,6 +93,11 @@ class Supervisor:
             LOG_FAILED: self._log_failure,
         }
         self._engaged_at: float | None = None  # loop time of the last engage
+        engage = core.settings.engage
+        self._gate = CommandGate(core.settings.vehicle, engage.public_keys(), engage.command_max_validity_s)
+        self.commands: collections.deque[CommandResult] = collections.deque(maxlen=COMMAND_RESULTS)
+        self.on_command: Callable[[], None] | None = None  # after each command (the status goes out at once)
+        self._last_action = ""  # what the last accepted engage/disengage did
         self._rearm: asyncio.TimerHandle | None = None  # the engage that follows a re-arm
 
     @property
@@ -249,37 +266,78 @@ class Supervisor:
 
     def request_engage(self, engage: bool, why: str = "request") -> bool:
         """An explicit engage or disengage (from the engage topic or a caller on the loop). A
-        disengage during the minimum-risk stop is refused (False): the stop runs to standstill."""
+        disengage during the minimum-risk stop is refused (False): the stop runs to standstill. A
+        disengage while engaged and moving starts that stop (True) instead of dropping Enable at
+        speed, which would leave the ECUs holding the speed; at standstill it disengages."""
         if engage:
             if self._rearm is not None:
-                return False  # an engage after re-arming the ECUs is on its way
-            return self._engage(why)
+                self._last_action = "an engage after re-arming the ECUs is on its way"
+                return False
+            done = self._engage(why)
+            if done:
+                self._last_action = "engaged"
+            elif self._rearm is not None:
+                self._last_action = "re-arming the ECUs in their safe state (Enable=0), then engaging"
+            else:
+                self._last_action = "; ".join(self.reasons) or "engage refused by the envelope"
+            return done
         if self._rearm is not None:
             self._rearm.cancel()
             self._rearm = None
-        if not self._core.bridge.disengage(why):
+        bridge = self._core.bridge
+        powertrain = bridge.status.powertrain
+        speed = abs(powertrain.value) if powertrain is not None else math.inf  # m/s; unknown: moving
+        if bridge.state is EngagementState.ENGAGED and speed > STANDSTILL_MPS:
+            bridge.degrade(f"{why}: minimum-risk stop to standstill")
+            self._last_action = f"moving at {speed:.2f} m/s: minimum-risk stop to standstill, then disengage again"
+            self._core.event("info", "safety", f"{why} while moving: {self._last_action}")
+            return True
+        if not bridge.disengage(why):
             self._core.counters["disengage.refused"] += 1
+            self._last_action = "disengage refused: the minimum-risk stop runs to standstill"
             self._core.event("warning", "safety", f"disengage refused ({why}): the minimum-risk stop continues")
             return False
+        self._last_action = "disengaged"
         self._core.event("info", "safety", f"disengaged ({why})")
         return True
 
     def on_engage_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh thread: hand the request to the loop."""
+        """Zenoh thread: hand the command (its key and bytes, checked on the loop) to the loop."""
         try:
-            text = sample.payload.to_bytes().decode("utf-8", "replace").strip().lower()
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
         except Exception:  # never raise into Zenoh
             return
         loop = self._core.loop
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._handle_engage_text, text)
+                loop.call_soon_threadsafe(self.handle_command, key, payload)
 
-    def _handle_engage_text(self, text: str) -> None:
-        if text in ("engage", "1", "on"):
-            self.request_engage(True, "engage request on Zenoh")
-        elif text in ("disengage", "0", "off"):
-            self.request_engage(False, "disengage request on Zenoh")
+    def handle_command(self, key: str, payload: bytes) -> CommandResult:
+        """A command from the engage key: obeyed when the gate accepts it, else refused, counted
+        (`engage.refused.<reason>`) and logged; the result goes on the status at once."""
+        verdict = self._gate.check(key, payload)
+        command = verdict.command
+        outcome: Literal["accepted", "refused", "pending"]
+        if verdict.reason is not None:
+            self._core.counters[f"engage.refused.{verdict.reason}"] += 1
+            outcome, reason = "refused", f"{verdict.reason}: {verdict.detail}"
+            self._core.event("warning", "safety", f"engage topic: command refused ({reason})", reason=verdict.reason)
         else:
-            self._core.counters["engage.invalid"] += 1
-            self._core.event("warning", "safety", f"engage topic: unknown request {text[:40]!r}")
+            assert command is not None
+            why = f"{command.command} by operator {command.key_id} (counter {command.counter})"
+            done = self.request_engage(command.command == "engage", why)
+            pending = not done and command.command == "engage" and self._rearm is not None  # re-arming first
+            outcome = "accepted" if done else "pending" if pending else "refused"
+            reason = self._last_action
+        result = CommandResult(
+            stamp=time.time(),
+            key_id="" if command is None else command.key_id,
+            counter=0 if command is None else command.counter,
+            command="" if command is None else command.command,
+            outcome=outcome,
+            reason=reason,
+        )
+        self.commands.append(result)
+        if self.on_command is not None:
+            self.on_command()
+        return result

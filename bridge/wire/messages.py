@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import enum
 import itertools
-from typing import Annotated, Any, ClassVar, Self
+from typing import Annotated, Any, ClassVar, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer, model_validator
 
@@ -215,8 +215,21 @@ class InputHealth(BaseModel):
     dropped: int = Field(default=0, ge=0)  # stale samples dropped by a slow consumer
 
 
+class CommandResult(BaseModel):
+    """What the daemon did with one command on `lvd/<vehicle>/engage` (`lvd engage` waits for it)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    stamp: float = Field(ge=0.0)  # s since the UNIX epoch, when the daemon handled it
+    key_id: str = ""  # the key it named ("" when it named none: unsigned, unreadable)
+    counter: int = Field(default=0, ge=0)
+    command: str = ""  # engage | disengage ("" when unreadable)
+    outcome: Literal["accepted", "refused", "pending"]  # pending: an engage after re-arming the ECUs
+    reason: str = ""  # refused: `<reason>: <detail>` (operator_commands.REFUSALS) or the supervisor's reasons
+
+
 class Status(Message):
-    """Daemon health, published at 1 Hz."""
+    """Daemon health, published at 1 Hz (and at once after each command on the engage key)."""
 
     kind: ClassVar[int] = 5
     topic: ClassVar[str] = "status"
@@ -228,6 +241,14 @@ class Status(Message):
     policy: str = ""
     reasons: tuple[str, ...] = ()  # why the daemon is degraded (empty when healthy)
     values: dict[str, float] = {}  # live values: speed (m/s), c (1/m), w, steer (rad), ...
+    commands: tuple[CommandResult, ...] = ()  # the latest engage-key commands, newest last (left out when none)
+
+    @model_serializer(mode="wrap")
+    def _without_no_commands(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)
+        if not out.get("commands", True):
+            del out["commands"]
+        return out
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (CameraFrame, Odometry, Route, Plan, Status)

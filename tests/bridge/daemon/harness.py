@@ -12,6 +12,7 @@ import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import can
 import torch
@@ -135,11 +136,14 @@ async def drive(
     policy_name: str = "lvd-nmpc",
     overrides: tuple[str, ...] = (),
     camera_hz: float = 20.0,
+    engage_mode: Literal["auto", "manual"] = "auto",
 ) -> AsyncIterator[Drive]:
+    """The demo's daemon engages at start-up; with `engage_mode="manual"` only on a request."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     channel = f"lvd-test-{os.getpid()}-{next(_counter)}"
     params = params_for(route)
     settings = demo_settings(policy_name, route, endpoint, channel, tmp_path, TEST_OVERRIDES + overrides)
+    settings = settings.model_copy(update={"engage": settings.engage.model_copy(update={"mode": engage_mode})})
     if policy is None:
         if policy_name == "lvd-nmpc":
             policy = random_lvd_policy(params, settings.mpc)

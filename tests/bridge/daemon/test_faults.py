@@ -118,7 +118,7 @@ async def test_garbage_and_nan_payloads_are_rejected_and_counted(tmp_path: Path)
             session.put(f"{key}/camera/front", b"LVD1" + b"\x00" * 40)
             await asyncio.sleep(0.02)  # pacing the burst, as a sensor would
         await d.wait_for(lambda: _counted(d, "odometry.invalid") >= 40, 10, "the invalid odometry counted")
-        await d.wait_for(lambda: _counted(d, "engage.invalid") >= 20, 10, "the invalid engage requests counted")
+        await d.wait_for(lambda: _counted(d, "engage.refused.unsigned") >= 20, 10, "the unsigned commands counted")
         await d.wait_for(lambda: _counted(d, "route.invalid") >= 20, 10, "the invalid routes counted")
         await d.wait_for(
             lambda: _counted(d, "camera.invalid") + _counted(d, "camera.dropped") >= 20, 10, "the camera garbage"
@@ -130,7 +130,7 @@ async def test_garbage_and_nan_payloads_are_rejected_and_counted(tmp_path: Path)
         assert camera_invalid >= 1
         assert camera_invalid + status.counters["camera.dropped"] >= 20
         assert sum(v for k, v in status.counters.items() if k.startswith("route.invalid")) >= 20
-        assert status.counters.get("engage.invalid", 0) >= 20
+        assert status.counters.get("engage.refused.unsigned", 0) >= 20
         # valid traffic goes on: still engaged, no non-finite command went out
         assert d.daemon.bridge.state is EngagementState.ENGAGED
         check_envelope(d.tap, d.params)
