@@ -24,6 +24,7 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
+from bridge.daemon.config import ConfigError, read_config_file
 from bridge.wire.messages import CommandResult, Status, key_expr
 from bridge.wire.signed import (
     CommandFields,
@@ -52,7 +53,14 @@ def add_engage_commands(subparsers: Any) -> None:
     )
     engage.add_argument("--off", action="store_true", help="disengage instead (moving: a minimum-risk stop)")
     engage.add_argument("--vehicle", default="sim")
-    engage.add_argument("--connect", default=DEFAULT_CONNECT, help="the daemon's Zenoh endpoint")
+    engage.add_argument("--connect", default=None, help=f"the daemon's Zenoh endpoint (default {DEFAULT_CONNECT})")
+    engage.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="TOML or JSON file whose [zenoh] table is this client's session (mutual TLS: tls.*); "
+        "--connect replaces its endpoints",
+    )
     engage.add_argument("--key", type=Path, default=None, help="the operator's private key (PEM; lvd keygen)")
     engage.add_argument(
         "--key-id", default=None, help="its id in the daemon's engage.operator_keys (default: file stem)"
@@ -105,7 +113,7 @@ def engage(args: argparse.Namespace) -> int:
     try:
         key = load_private_key(args.key)
         topic = key_expr(args.vehicle, Status).removesuffix(Status.topic) + "engage"
-        settings = ZenohSettings(mode="client", connect=[args.connect])
+        settings = _zenoh_settings(args)
         fields = CommandFields(
             vehicle=args.vehicle,
             command=name,
@@ -125,6 +133,20 @@ def engage(args: argparse.Namespace) -> int:
         return asyncio.run(_send_and_wait(settings, args, topic, payload, fields))
     except KeyboardInterrupt:
         return 130
+
+
+def _zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
+    """A client session: the `[zenoh]` table of `--config` (if any), `--connect` over its endpoints."""
+    table: dict[str, Any] = {"mode": "client"}
+    if args.config is not None:
+        try:
+            table |= read_config_file(args.config).get("zenoh", {})
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+    if args.connect is not None or not table.get("connect"):
+        table["connect"] = [args.connect or DEFAULT_CONNECT]
+    args.connect = ", ".join(table["connect"])
+    return ZenohSettings(**table)
 
 
 async def _send_and_wait(

@@ -7,6 +7,13 @@ switches multicast and gossip scouting off and always sets `listen/endpoints` an
 unset would listen on [::]. Endpoints must be loopback (`tcp/127.0.0.1:<port>`,
 `tcp/localhost:<port>`, `tcp/[::1]:<port>`, the same with `tls/`, or `unix-socket/<path>`)
 unless `allow_non_loopback` is set.
+
+A deployment that opts out must secure what it opens (`secure_deployment_problems`): mutual TLS
+(`tls` with `enable_mtls: true` and a CA), `tls/` (or `quic/`) on every endpoint that is not
+loopback, and where others connect to this node (a listener, a router) access control that
+denies by default (docs/security.md; deploy/config.mtls-acl.example.toml). `extra` never reaches
+the admin space or the plugins: they would let a peer read or rewrite this node's configuration,
+or load code into it.
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ from collections.abc import Iterator
 from typing import Any, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +45,10 @@ _RESERVED_KEYS = (
     "transport/link/tls",
     "access_control",
 )
+# Keys `extra` refuses outright: the admin space (its permissions let peers read and write this
+# node's configuration) and plugins (code loaded into the process, REST/storage endpoints).
+_FORBIDDEN_KEYS = ("adminspace", "plugins", "plugins_loading", "plugins_search_dirs")
+SECURE_PROTOCOLS = frozenset({"tls", "quic"})  # TLS on the link
 
 
 class ZenohSettings(BaseModel):
@@ -81,11 +92,55 @@ class ZenohSettings(BaseModel):
     @classmethod
     def _check_extra(cls, extra: dict[str, Any]) -> dict[str, Any]:
         for key, value in extra.items():
+            head = key.strip("/").split("/")[0]
+            if head in _FORBIDDEN_KEYS:
+                raise ValueError(
+                    f"extra[{key!r}]: `{head}` is not configurable here: the admin space and plugins would let "
+                    "a peer read or rewrite this node's configuration or load code into it"
+                )
             reserved = next((r for r in _RESERVED_KEYS if key == r or key.startswith(r + "/")), None)
             if reserved is not None:
                 raise ValueError(f"extra[{key!r}]: `{reserved}` is set by its own field (or forced), not by `extra`")
             _try_insert(key, value, f"extra[{key!r}]")
         return extra
+
+    @model_validator(mode="after")
+    def _check_deployment(self) -> ZenohSettings:
+        if self.allow_non_loopback:
+            problems = secure_deployment_problems(self)
+            if problems:
+                raise ValueError(
+                    "allow_non_loopback needs mutual TLS and deny-by-default access control: " + "; ".join(problems)
+                )
+        return self
+
+
+def secure_deployment_problems(settings: ZenohSettings) -> list[str]:
+    """What a session that may use non-loopback endpoints lacks (empty: nothing)."""
+    problems = []
+    tls = settings.tls or {}
+    if tls.get("enable_mtls") is not True:
+        problems.append("tls.enable_mtls must be true (both sides prove who they are with a certificate)")
+    if not tls.get("root_ca_certificate") and not tls.get("root_ca_certificate_base64"):
+        problems.append("tls.root_ca_certificate is missing (the CA the peers' certificates must chain to)")
+    endpoints = [("listen", e) for e in settings.listen] + [("connect", e) for e in settings.connect]
+    for key, endpoint in endpoints:
+        if endpoint_problem(endpoint, listening=key == "listen") is None:
+            continue  # loopback: nothing leaves the machine
+        if endpoint.split("/", 1)[0] not in SECURE_PROTOCOLS:
+            problems.append(f"{key} {endpoint!r} is not loopback and not tls/ (or quic/): it would be plaintext")
+        elif key == "listen" and not tls.get("listen_certificate"):
+            problems.append(f"listen {endpoint!r}: tls.listen_certificate and tls.listen_private_key are missing")
+        elif key == "connect" and not tls.get("connect_certificate"):
+            problems.append(f"connect {endpoint!r}: tls.connect_certificate and tls.connect_private_key are missing")
+    accepts = settings.mode == "router" or any(endpoint_problem(e) is not None for e in settings.listen)
+    acl = settings.access_control or {}
+    if accepts and (acl.get("enabled") is not True or acl.get("default_permission") != "deny"):
+        problems.append(
+            'access_control must be enabled with default_permission "deny" where others connect '
+            "(a non-loopback listener or a router): only the named certificates may put or subscribe"
+        )
+    return problems
 
 
 def endpoint_problem(endpoint: str, *, allow_non_loopback: bool = False, listening: bool = True) -> str | None:

@@ -75,6 +75,17 @@ def test_loopback_endpoints_are_accepted(endpoint: str) -> None:
     assert build_config(settings).get_json("listen/endpoints") == f'["{endpoint}"]'
 
 
+SECURE: dict[str, Any] = {
+    "tls": {
+        "root_ca_certificate": "/etc/lvd/ca.pem",
+        "enable_mtls": True,
+        "listen_certificate": "/etc/lvd/node.pem",
+        "listen_private_key": "/etc/lvd/node.key",
+    },
+    "access_control": {"enabled": True, "default_permission": "deny"},
+}
+
+
 @pytest.mark.parametrize(
     "endpoint",
     [
@@ -100,7 +111,13 @@ def test_other_endpoints_are_rejected_unless_allowed(endpoint: str) -> None:
         assert loc == (key,)
         assert f"{key}[1] = {endpoint!r}" in msg
     if endpoint_problem(endpoint, allow_non_loopback=True) is None:
-        assert ZenohSettings(listen=[endpoint], allow_non_loopback=True).listen == [endpoint]
+        # allowed only in a secured deployment (tests/security/test_zenoh_mtls_acl.py), and over TLS
+        assert "allow_non_loopback needs mutual TLS" in str(_error(listen=[endpoint], allow_non_loopback=True)[1])
+        if not endpoint.startswith("quic/"):  # QUIC is TLS already
+            loc, msg = _error(listen=[endpoint], allow_non_loopback=True, **SECURE)
+            assert loc == () and "it would be plaintext" in msg
+        over_tls = "tls/" + endpoint.partition("/")[2]
+        assert ZenohSettings(listen=[over_tls], allow_non_loopback=True, **SECURE).listen == [over_tls]
 
 
 def test_connect_port_zero_is_rejected() -> None:
