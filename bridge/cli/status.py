@@ -201,6 +201,14 @@ def format_status(status: Status, *, now: float | None = None) -> str:
     values: dict[str, float] = getattr(status, "values", None) or {}
     if values:
         lines.append("values: " + "  ".join(f"{k} {_number(v)}" for k, v in sorted(values.items())))
+    commands = getattr(status, "commands", None) or ()
+    if commands:  # the engage key's latest commands, newest last
+        lines.append("commands:")
+        lines.extend(
+            f"  {c.command or '?'} from {c.key_id or '?'} (counter {c.counter}): {c.outcome}"
+            + (f": {c.reason}" if c.reason else "")
+            for c in commands
+        )
     return "\n".join(lines)
 
 

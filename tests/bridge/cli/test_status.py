@@ -16,7 +16,7 @@ import pytest
 from pydantic import BaseModel, ConfigDict, Field
 
 from bridge.cli.status import add_status_command, format_status, run_status_command
-from bridge.wire.messages import InputHealth, Status, key_expr
+from bridge.wire.messages import CommandResult, InputHealth, Status, key_expr
 from bridge.zenoh.pubsub import Publisher
 from bridge.zenoh.session import ZenohSettings, free_loopback_port, open_session
 
@@ -247,3 +247,18 @@ def test_format_status_shows_the_richer_fields_when_present() -> None:
     assert "mpc: solves 1200  solve_p99_ms 0.43  last_status solved" in lines
     assert "faults: mpc_failing 3" in lines
     assert lines[-1] == "values: c 0.0125  speed 4.25"
+
+
+def test_format_status_lists_the_engage_commands() -> None:
+    commands = (
+        CommandResult(stamp=1.0, outcome="refused", reason="unsigned: not a signed command (raw 'engage')"),
+        CommandResult(stamp=2.0, key_id="alice", counter=7, command="engage", outcome="accepted", reason="engaged"),
+    )
+    text = format_status(Status(stamp=1_700_000_000.0, seq=1, state="engaged", commands=commands))
+    assert text.splitlines()[-3:] == [
+        "commands:",
+        "  ? from ? (counter 0): refused: unsigned: not a signed command (raw 'engage')",
+        "  engage from alice (counter 7): accepted: engaged",
+    ]
+    assert "commands" not in format_status(sample_status(0))
+    assert "commands" not in Status(stamp=1.0, seq=0, state="engaged").model_dump_json()  # left out when none
