@@ -75,6 +75,7 @@ class StatusReport:
         counters.update({k: int(v) for k, v in core.counters.items()})
         counters.update({f"can.{k}": int(v) for k, v in core.bridge.link.counters.items()})
         counters["can.ecu_status_rejected"] = core.bridge.status.rejected()
+        counters["engage.dropped"] = self._supervisor.commands_dropped  # a flood on the engage key
         bridge = core.bridge
         counters.update({f"can.ecu_status_invalid.{k}": int(v) for k, v in bridge.status.invalid.items()})
         counters.update({f"can.foreign.{k}": int(v) for k, v in bridge.foreign.counts.items()})

@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import functools
 import math
+import threading
 import time
 from collections.abc import Callable
 from typing import Literal
@@ -61,6 +61,9 @@ from vehicle.can_db import POWERTRAIN_STATUS, STEERING_STATUS, EcuState
 
 ENGAGE_SUFFIX = "engage"  # lvd/<vehicle>/engage: a signed command (bridge.wire.signed)
 COMMAND_RESULTS = 8  # the latest command results on the status
+MAX_PENDING_COMMANDS = 8  # engage-key payloads handed to the loop, not checked yet; more are dropped (a flood)
+COMMAND_STATUS_MIN_S = 0.1  # s between statuses pushed for commands (a flood waits for the periodic one)
+REFUSAL_LOG_S = 1.0  # s between refusal events of one reason (the rest counted, and said in the next)
 # m/s: standing (the powertrain's lag approaches 0 only asymptotically: from 3 m/s ~2.5 s to this)
 STANDSTILL_MPS = 0.05
 ECU_REARM_TICKS = 5  # Enable=0 command ticks sent before the enable edge that clears an ECU safe state
@@ -98,6 +101,12 @@ class Supervisor:
         self.commands: collections.deque[CommandResult] = collections.deque(maxlen=COMMAND_RESULTS)
         self.on_command: Callable[[], None] | None = None  # after each command (the status goes out at once)
         self._last_action = ""  # what the last accepted engage/disengage did
+        self._pending_lock = threading.Lock()  # the Zenoh thread and the loop: _pending, commands_dropped
+        self._pending = 0
+        self.commands_dropped = 0  # engage-key payloads dropped unread: MAX_PENDING_COMMANDS in flight
+        self._pushed_at = -math.inf  # loop time of the last status pushed for a command
+        self._refusal_logged: dict[str, float] = {}  # reason -> loop time of its last event
+        self._refusals_unlogged: collections.Counter[str] = collections.Counter()
         self._rearm: asyncio.TimerHandle | None = None  # the engage that follows a re-arm
 
     @property
@@ -302,15 +311,30 @@ class Supervisor:
         return True
 
     def on_engage_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh thread: hand the command (its key and bytes, checked on the loop) to the loop."""
+        """Zenoh thread: hand the command (its key and bytes, checked on the loop) to the loop, at
+        most MAX_PENDING_COMMANDS at a time (a flood must not queue work on the loop without bound)."""
         try:
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
         except Exception:  # never raise into Zenoh
             return
         loop = self._core.loop
-        if loop is not None and not loop.is_closed():
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self.handle_command, key, payload)
+        if loop is None or loop.is_closed():
+            return
+        with self._pending_lock:
+            if self._pending >= MAX_PENDING_COMMANDS:
+                self.commands_dropped += 1
+                return
+            self._pending += 1
+        try:
+            loop.call_soon_threadsafe(self._command_on_loop, key, payload)
+        except RuntimeError:  # the loop closed meanwhile
+            with self._pending_lock:
+                self._pending -= 1
+
+    def _command_on_loop(self, key: str, payload: bytes) -> None:
+        with self._pending_lock:
+            self._pending -= 1
+        self.handle_command(key, payload)
 
     def handle_command(self, key: str, payload: bytes) -> CommandResult:
         """A command from the engage key: obeyed when the gate accepts it, else refused, counted
@@ -321,7 +345,7 @@ class Supervisor:
         if verdict.reason is not None:
             self._core.counters[f"engage.refused.{verdict.reason}"] += 1
             outcome, reason = "refused", f"{verdict.reason}: {verdict.detail}"
-            self._core.event("warning", "safety", f"engage topic: command refused ({reason})", reason=verdict.reason)
+            self._log_refusal(verdict.reason, reason)
         else:
             assert command is not None
             why = f"{command.command} by operator {command.key_id} (counter {command.counter})"
@@ -338,6 +362,20 @@ class Supervisor:
             reason=reason,
         )
         self.commands.append(result)
-        if self.on_command is not None:
+        now = self._loop().time()
+        if self.on_command is not None and now - self._pushed_at >= COMMAND_STATUS_MIN_S:
+            self._pushed_at = now
             self.on_command()
         return result
+
+    def _log_refusal(self, reason: str, text: str) -> None:
+        """A warning event per refused command, at most one per reason and REFUSAL_LOG_S (the
+        counters have them all)."""
+        now = self._loop().time()
+        if now - self._refusal_logged.get(reason, -math.inf) < REFUSAL_LOG_S:
+            self._refusals_unlogged[reason] += 1
+            return
+        self._refusal_logged[reason] = now
+        more = self._refusals_unlogged.pop(reason, 0)
+        suffix = f" ({more} more refused for this reason since the last report)" if more else ""
+        self._core.event("warning", "safety", f"engage topic: command refused ({text}){suffix}", reason=reason)

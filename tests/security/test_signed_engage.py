@@ -87,6 +87,18 @@ async def test_hostile_commands_are_refused_by_reason_and_signed_ones_obeyed(
                 assert latest is not None
                 assert {c.reason.partition(":")[0] for c in latest.commands} >= set(hostile)
 
+                # a flood: every payload refused or dropped unread (a bounded queue), one event per reason
+                flood = 500  # (the simulator shares this process: a longer burst starves its odometry)
+                for _ in range(flood):
+                    attacker.put(key, b"engage")
+                await d.wait_for(
+                    lambda: refused(d)["unsigned"] - 1 + d.daemon.status().counters["engage.dropped"] == flood,
+                    20,
+                    "the flood counted",
+                )
+                assert d.daemon.bridge.state is EngagementState.DISENGAGED
+                await ready(d)
+
                 # the operator: signed, confirmed by the daemon
                 seen = len(captured)
                 on = ("--key", str(operator_key.private_path), "--vehicle", vehicle, "--connect", d.endpoint)

@@ -3,6 +3,7 @@ tools (`info`, `recover`) and errors around them."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import queue
@@ -216,6 +217,9 @@ def test_a_file_cut_at_any_byte_reads_every_complete_chunk(tmp_path: Path) -> No
     raw_expected = [(r.channel.topic, r.message) for _, r in read_log(full, log_time_order=False).raw_messages()]
     chunks = chunk_ends_and_counts(full)
     assert len(chunks) > 20
+    # bytes of the largest chunk: 4096 of messages, or the first, which also holds every schema
+    largest = max(b - a for a, b in itertools.pairwise([0, *(end for end, _ in chunks)]))
+    assert largest < 4096 + 4096
     cuts = {len(data) - 1, len(data) - 30, chunks[0][0] - 1, chunks[0][0], chunks[0][0] + 1}
     cuts |= {end + d for end, _ in chunks[1::4] for d in (-1, 0, 9, 40)}
     cuts |= set(range(400, len(data), len(data) // 15))
@@ -230,7 +234,7 @@ def test_a_file_cut_at_any_byte_reads_every_complete_chunk(tmp_path: Path) -> No
         complete = sum(count for end, count in chunks if end <= cut)
         assert len(raw) >= complete, cut  # every complete chunk read
         assert raw == raw_expected[: len(raw)], cut
-        assert 0 <= reader.unreadable_bytes < 4096 + 2048, cut  # at most one cut-off chunk
+        assert 0 <= reader.unreadable_bytes < largest + 2048, cut  # at most one cut-off chunk
     # recover a cut inside the data: the result is indexed and holds the same messages
     cut = chunks[len(chunks) // 2][0] + 17
     cut_file.write_bytes(data[:cut])
