@@ -25,6 +25,7 @@ import zenoh
 from pydantic import ValidationError
 
 from bridge.daemon.config import ConfigError, read_config_file
+from bridge.daemon.supervisor import ENGAGE_SUFFIX
 from bridge.wire.messages import CommandResult, Status, key_expr
 from bridge.wire.signed import (
     CommandFields,
@@ -112,7 +113,8 @@ def engage(args: argparse.Namespace) -> int:
     problem = None
     try:
         key = load_private_key(args.key)
-        topic = key_expr(args.vehicle, Status).removesuffix(Status.topic) + "engage"
+        key_expr(args.vehicle, Status)  # the vehicle name is one key chunk
+        topic = f"lvd/{args.vehicle}/{ENGAGE_SUFFIX}"
         settings = _zenoh_settings(args)
         fields = CommandFields(
             vehicle=args.vehicle,
