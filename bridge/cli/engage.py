@@ -24,7 +24,7 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
-from bridge.daemon.config import ConfigError, read_config_file
+from bridge.cli.client_session import client_settings
 from bridge.daemon.supervisor import ENGAGE_SUFFIX
 from bridge.wire.messages import CommandResult, Status, key_expr
 from bridge.wire.signed import (
@@ -115,7 +115,9 @@ def engage(args: argparse.Namespace) -> int:
         key = load_private_key(args.key)
         key_expr(args.vehicle, Status)  # the vehicle name is one key chunk
         topic = f"lvd/{args.vehicle}/{ENGAGE_SUFFIX}"
-        settings = _zenoh_settings(args)
+        connect = None if args.connect is None else [args.connect]
+        settings = client_settings(args.config, connect, default_connect=DEFAULT_CONNECT, mode="client")
+        args.connect = ", ".join(settings.connect)
         fields = CommandFields(
             vehicle=args.vehicle,
             command=name,
@@ -135,20 +137,6 @@ def engage(args: argparse.Namespace) -> int:
         return asyncio.run(_send_and_wait(settings, args, topic, payload, fields))
     except KeyboardInterrupt:
         return 130
-
-
-def _zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
-    """A client session: the `[zenoh]` table of `--config` (if any), `--connect` over its endpoints."""
-    table: dict[str, Any] = {"mode": "client"}
-    if args.config is not None:
-        try:
-            table |= read_config_file(args.config).get("zenoh", {})
-        except ConfigError as exc:
-            raise ValueError(str(exc)) from None
-    if args.connect is not None or not table.get("connect"):
-        table["connect"] = [args.connect or DEFAULT_CONNECT]
-    args.connect = ", ".join(table["connect"])
-    return ZenohSettings(**table)
 
 
 async def _send_and_wait(

@@ -7,8 +7,9 @@ The `lvd` CLI (bridge/cli/main.py) wires it in with
         return run_status_command(args)
 
 It joins Zenoh as a peer that only connects (to the daemon's listen endpoint; loopback only,
-scouting off), waits for one `Status` (or keeps printing them with `--watch`), and exits 1 when
-none arrives within `--timeout` seconds of the session opening; 2 on bad arguments.
+scouting off; `--config FILE`: the session of that file's `[zenoh]` table, e.g. mutual TLS), waits
+for one `Status` (or keeps printing them with `--watch`), and exits 1 when none arrives within
+`--timeout` seconds of the session opening; 2 on bad arguments.
 Until then: `python -m bridge.cli.status --vehicle sim`.
 """
 
@@ -21,10 +22,12 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any, TextIO
 
 from pydantic import ValidationError
 
+from bridge.cli.client_session import client_settings
 from bridge.runtime.log_lines import configure_logging
 from bridge.runtime.stop_signal import stop_event
 from bridge.wire.messages import InputHealth, Status, key_expr
@@ -56,6 +59,13 @@ def add_status_command(subparsers: Any) -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help=f"the daemon's Zenoh endpoint, loopback only (default {DEFAULT_CONNECT}; repeatable)",
     )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="TOML or JSON file whose [zenoh] table is this session (mutual TLS: tls.*); --connect replaces "
+        "its endpoints",
+    )
     parser.add_argument("--watch", action="store_true", help="keep printing each status until Ctrl-C")
     parser.add_argument("--count", type=int, default=None, help="exit after N statuses (implies --watch)")
     parser.add_argument(
@@ -68,7 +78,6 @@ def add_status_command(subparsers: Any) -> argparse.ArgumentParser:
 def run_status_command(args: argparse.Namespace, out: TextIO | None = None) -> int:
     """Run a parsed `status` command: 0 once shown, 1 when no status arrived in time, 2 on bad arguments."""
     out = sys.stdout if out is None else out
-    connect = args.connect or [DEFAULT_CONNECT]
     problem = None
     if not args.timeout > 0:
         problem = f"--timeout must be positive, got {args.timeout:g}"
@@ -77,7 +86,7 @@ def run_status_command(args: argparse.Namespace, out: TextIO | None = None) -> i
     else:
         try:
             key_expr(args.vehicle, Status)
-            settings = ZenohSettings(connect=connect)
+            settings = client_settings(args.config, args.connect, default_connect=DEFAULT_CONNECT, mode="peer")
         except ValidationError as exc:
             problem = "; ".join(error["msg"].removeprefix("Value error, ") for error in exc.errors())
         except ValueError as exc:
@@ -86,7 +95,7 @@ def run_status_command(args: argparse.Namespace, out: TextIO | None = None) -> i
         print(f"lvd status: error: {problem}", file=sys.stderr)
         return 2
     try:
-        return asyncio.run(_status(args, settings, connect, out))
+        return asyncio.run(_status(args, settings, settings.connect, out))
     except KeyboardInterrupt:
         return 130
 

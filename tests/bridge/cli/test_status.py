@@ -11,6 +11,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 from pydantic import BaseModel, ConfigDict, Field
@@ -262,3 +263,21 @@ def test_format_status_lists_the_engage_commands() -> None:
     ]
     assert "commands" not in format_status(sample_status(0))
     assert "commands" not in Status(stamp=1.0, seq=0, state="engaged").model_dump_json()  # left out when none
+
+
+def test_config_gives_the_session_and_connect_replaces_its_endpoints(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    vehicle = vehicle_name()
+    config = tmp_path / "client.toml"
+    with status_daemon(vehicle) as endpoint:
+        config.write_text(f'[zenoh]\nconnect = ["{endpoint}"]\nshared_memory = false\n')
+        assert run_status_command(parse("--vehicle", vehicle, "--config", str(config), "--json"), io.StringIO()) == 0
+        config.write_text('[zenoh]\nconnect = ["tcp/127.0.0.1:1"]\n')
+        args = parse("--vehicle", vehicle, "--config", str(config), "--connect", endpoint, "--json")
+        assert run_status_command(args, io.StringIO()) == 0
+    config.write_text('[zenoh]\nconnect = ["tcp/10.0.0.1:7447"]\n')
+    assert run_status_command(parse("--config", str(config)), io.StringIO()) == 2
+    assert "not loopback" in capsys.readouterr().err
+    assert run_status_command(parse("--config", str(tmp_path / "missing.toml")), io.StringIO()) == 2
+    assert "missing.toml" in capsys.readouterr().err
