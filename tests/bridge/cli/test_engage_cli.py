@@ -1,17 +1,27 @@
-"""`lvd keygen` and the argument checks of `lvd engage` (the daemon's answers:
-tests/security/test_signed_engage.py)."""
+"""`lvd keygen`, the argument checks of `lvd engage`, and how it follows an answer that is pending
+(the ECUs re-armed first) or missing, against a Zenoh peer speaking the daemon's side of the
+protocol (the real daemon's answers: tests/security/test_signed_engage.py)."""
 
 from __future__ import annotations
 
 import argparse
 import stat
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from bridge.cli.engage import add_engage_commands, run_engage_command
 from bridge.daemon.config import load_settings
-from bridge.wire.signed import load_private_key, public_key_base64
+from bridge.wire.messages import CommandResult, Status
+from bridge.wire.signed import decode_command, load_private_key, public_key_base64
+from bridge.zenoh.pubsub import Publisher
+from bridge.zenoh.session import ZenohSettings, free_loopback_port, open_session
 
 
 def run(*argv: str) -> int:
@@ -54,3 +64,67 @@ def test_engage_refuses_bad_arguments_before_sending(tmp_path: Path, capsys: pyt
     for argv, expected in cases:
         assert run("engage", *argv) == 2, argv
         assert expected in capsys.readouterr().err, argv
+
+
+@contextmanager
+def answering_peer(vehicle: str, answer: str) -> Iterator[str]:
+    """A Zenoh peer on a free loopback port speaking the daemon's side of the protocol: it publishes
+    a Status every 50 ms; a command on the engage key is answered as `answer` says: "pending" (then
+    the state turns to engaged), "pending-forever" (re-arming, never engaged), "silent" (never named)."""
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    stop = threading.Event()
+    results: list[CommandResult] = []
+    state = ["disengaged"]
+
+    def on_command(sample: zenoh.Sample) -> None:
+        command = decode_command(sample.payload.to_bytes())
+        if answer != "silent":
+            reason = "re-arming the ECUs in their safe state (Enable=0), then engaging"
+            results.append(
+                CommandResult(
+                    stamp=time.time(), key_id=command.key_id, counter=command.counter,
+                    command=command.command, outcome="pending", reason=reason,
+                )
+            )  # fmt: skip
+
+    with open_session(ZenohSettings(listen=[endpoint])) as session, Publisher(session, vehicle, Status) as pub:
+        sub = session.declare_subscriber(f"lvd/{vehicle}/engage", on_command)
+
+        def publish() -> None:
+            seq = 0
+            while not stop.wait(0.05):
+                if results and answer == "pending" and seq % 4 == 3:
+                    state[0] = "engaged"
+                reasons = ("SteeringStatus: ECU in its safe state",) if answer == "pending-forever" else ()
+                status = Status(stamp=time.time(), seq=seq, state=state[0], commands=tuple(results), reasons=reasons)
+                pub.publish(status)
+                seq += 1
+
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        try:
+            yield endpoint
+        finally:
+            stop.set()
+            thread.join(5.0)
+            sub.undeclare()
+
+
+@pytest.mark.parametrize(
+    ("answer", "rc", "expected"),
+    [
+        ("pending", 0, "engage accepted by the daemon: engaged after re-arming the ECUs"),
+        ("pending-forever", 1, "then SteeringStatus: ECU in its safe state"),
+        ("silent", 1, "did not answer it within 1 s"),
+    ],
+)
+def test_engage_follows_a_pending_engage_and_times_out_without_an_answer(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], answer: str, rc: int, expected: str
+) -> None:
+    assert run("keygen", "--key-id", "op", "--dir", str(tmp_path)) == 0
+    vehicle = f"t{uuid.uuid4().hex[:8]}"
+    with answering_peer(vehicle, answer) as endpoint:
+        argv = ("--key", str(tmp_path / "op.key"), "--vehicle", vehicle, "--connect", endpoint, "--timeout", "1")
+        assert run("engage", *argv) == rc
+    captured = capsys.readouterr()
+    assert expected in (captured.out if rc == 0 else captured.err)
