@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import stat
-import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -20,8 +19,7 @@ from bridge.cli.engage import add_engage_commands, run_engage_command
 from bridge.daemon.config import load_settings
 from bridge.wire.messages import CommandResult, Status
 from bridge.wire.signed import decode_command, load_private_key, public_key_base64
-from bridge.zenoh.pubsub import Publisher
-from bridge.zenoh.session import ZenohSettings, free_loopback_port, open_session
+from tests.bridge.cli.test_status import status_daemon
 
 
 def run(*argv: str) -> int:
@@ -68,11 +66,9 @@ def test_engage_refuses_bad_arguments_before_sending(tmp_path: Path, capsys: pyt
 
 @contextmanager
 def answering_peer(vehicle: str, answer: str) -> Iterator[str]:
-    """A Zenoh peer on a free loopback port speaking the daemon's side of the protocol: it publishes
-    a Status every 50 ms; a command on the engage key is answered as `answer` says: "pending" (then
-    the state turns to engaged), "pending-forever" (re-arming, never engaged), "silent" (never named)."""
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    stop = threading.Event()
+    """A Zenoh peer speaking the daemon's side of the protocol (a Status every 50 ms): a command on
+    the engage key is answered as `answer` says: "pending" (then the state turns to engaged),
+    "pending-forever" (re-arming, never engaged), "silent" (never named)."""
     results: list[CommandResult] = []
     state = ["disengaged"]
 
@@ -87,27 +83,14 @@ def answering_peer(vehicle: str, answer: str) -> Iterator[str]:
                 )
             )  # fmt: skip
 
-    with open_session(ZenohSettings(listen=[endpoint])) as session, Publisher(session, vehicle, Status) as pub:
-        sub = session.declare_subscriber(f"lvd/{vehicle}/engage", on_command)
+    def status(seq: int) -> Status:
+        if results and answer == "pending" and seq % 4 == 3:
+            state[0] = "engaged"
+        reasons = ("SteeringStatus: ECU in its safe state",) if answer == "pending-forever" else ()
+        return Status(stamp=time.time(), seq=seq, state=state[0], commands=tuple(results), reasons=reasons)
 
-        def publish() -> None:
-            seq = 0
-            while not stop.wait(0.05):
-                if results and answer == "pending" and seq % 4 == 3:
-                    state[0] = "engaged"
-                reasons = ("SteeringStatus: ECU in its safe state",) if answer == "pending-forever" else ()
-                status = Status(stamp=time.time(), seq=seq, state=state[0], commands=tuple(results), reasons=reasons)
-                pub.publish(status)
-                seq += 1
-
-        thread = threading.Thread(target=publish, daemon=True)
-        thread.start()
-        try:
-            yield endpoint
-        finally:
-            stop.set()
-            thread.join(5.0)
-            sub.undeclare()
+    with status_daemon(vehicle, statuses=status, subscribe={f"lvd/{vehicle}/engage": on_command}) as endpoint:
+        yield endpoint
 
 
 @pytest.mark.parametrize(

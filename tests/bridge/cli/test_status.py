@@ -9,11 +9,12 @@ import json
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from bridge.cli.status import add_status_command, format_status, run_status_command
@@ -46,13 +47,21 @@ def sample_status(seq: int) -> Status:
 
 
 @contextmanager
-def status_daemon(vehicle: str, *, garbage: bool = False, pause_s: float = 0.0) -> Iterator[str]:
-    """A session listening on a free loopback port that publishes Status (or garbage) until exit;
-    yields the endpoint to connect to. With `pause_s`, it waits for a subscriber, publishes 3, goes
-    silent for `pause_s` s, then goes on."""
+def status_daemon(
+    vehicle: str,
+    *,
+    garbage: bool = False,
+    pause_s: float = 0.0,
+    statuses: Callable[[int], Status] = sample_status,
+    subscribe: Mapping[str, Callable[[zenoh.Sample], None]] | None = None,
+) -> Iterator[str]:
+    """A session listening on a free loopback port that publishes `statuses(seq)` (or garbage) until
+    exit, with callback subscribers on the keys of `subscribe`; yields the endpoint to connect to.
+    With `pause_s`, it waits for a subscriber, publishes 3, goes silent for `pause_s` s, then goes on."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     stop = threading.Event()
     with open_session(ZenohSettings(listen=[endpoint])) as session, Publisher(session, vehicle, Status) as pub:
+        subscribers = [session.declare_subscriber(key, callback) for key, callback in (subscribe or {}).items()]
 
         def publish() -> None:
             seq = 0
@@ -64,7 +73,7 @@ def status_daemon(vehicle: str, *, garbage: bool = False, pause_s: float = 0.0) 
                 if garbage:
                     session.put(key_expr(vehicle, Status), b"not a status")
                 else:
-                    pub.publish(sample_status(seq))
+                    pub.publish(statuses(seq))
                 seq += 1
 
         thread = threading.Thread(target=publish, daemon=True)
@@ -74,6 +83,8 @@ def status_daemon(vehicle: str, *, garbage: bool = False, pause_s: float = 0.0) 
         finally:
             stop.set()
             thread.join(5.0)
+            for subscriber in subscribers:
+                subscriber.undeclare()
 
 
 def vehicle_name() -> str:
