@@ -121,7 +121,7 @@ def secure_deployment_problems(settings: ZenohSettings) -> list[str]:
     tls = settings.tls or {}
     if tls.get("enable_mtls") is not True:
         problems.append("tls.enable_mtls must be true (both sides prove who they are with a certificate)")
-    if not tls.get("root_ca_certificate") and not tls.get("root_ca_certificate_base64"):
+    if not _has_pem(tls, "root_ca_certificate"):
         problems.append("tls.root_ca_certificate is missing (the CA the peers' certificates must chain to)")
     endpoints = [("listen", e) for e in settings.listen] + [("connect", e) for e in settings.connect]
     for key, endpoint in endpoints:
@@ -129,10 +129,11 @@ def secure_deployment_problems(settings: ZenohSettings) -> list[str]:
             continue  # loopback: nothing leaves the machine
         if endpoint.split("/", 1)[0] not in SECURE_PROTOCOLS:
             problems.append(f"{key} {endpoint!r} is not loopback and not tls/ (or quic/): it would be plaintext")
-        elif key == "listen" and not tls.get("listen_certificate"):
-            problems.append(f"listen {endpoint!r}: tls.listen_certificate and tls.listen_private_key are missing")
-        elif key == "connect" and not tls.get("connect_certificate"):
-            problems.append(f"connect {endpoint!r}: tls.connect_certificate and tls.connect_private_key are missing")
+        else:
+            names = (f"{key}_certificate", f"{key}_private_key")
+            missing = [f"tls.{name}" for name in names if not _has_pem(tls, name)]
+            if missing:
+                problems.append(f"{key} {endpoint!r}: {' and '.join(missing)} missing (this node's certificate)")
     accepts = settings.mode == "router" or any(endpoint_problem(e) is not None for e in settings.listen)
     acl = settings.access_control or {}
     if accepts and (acl.get("enabled") is not True or acl.get("default_permission") != "deny"):
@@ -141,6 +142,11 @@ def secure_deployment_problems(settings: ZenohSettings) -> list[str]:
             "(a non-loopback listener or a router): only the named certificates may put or subscribe"
         )
     return problems
+
+
+def _has_pem(tls: dict[str, Any], name: str) -> bool:
+    """`name` is given as a file or inline (Zenoh's `<name>_base64`)."""
+    return bool(tls.get(name) or tls.get(f"{name}_base64"))
 
 
 def endpoint_problem(endpoint: str, *, allow_non_loopback: bool = False, listening: bool = True) -> str | None:
