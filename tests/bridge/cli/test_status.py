@@ -9,14 +9,16 @@ import json
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
+import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from bridge.cli.status import add_status_command, format_status, run_status_command
-from bridge.wire.messages import InputHealth, Status, key_expr
+from bridge.wire.messages import CommandResult, InputHealth, Status, key_expr
 from bridge.zenoh.pubsub import Publisher
 from bridge.zenoh.session import ZenohSettings, free_loopback_port, open_session
 
@@ -45,13 +47,21 @@ def sample_status(seq: int) -> Status:
 
 
 @contextmanager
-def status_daemon(vehicle: str, *, garbage: bool = False, pause_s: float = 0.0) -> Iterator[str]:
-    """A session listening on a free loopback port that publishes Status (or garbage) until exit;
-    yields the endpoint to connect to. With `pause_s`, it waits for a subscriber, publishes 3, goes
-    silent for `pause_s` s, then goes on."""
+def status_daemon(
+    vehicle: str,
+    *,
+    garbage: bool = False,
+    pause_s: float = 0.0,
+    statuses: Callable[[int], Status] = sample_status,
+    subscribe: Mapping[str, Callable[[zenoh.Sample], None]] | None = None,
+) -> Iterator[str]:
+    """A session listening on a free loopback port that publishes `statuses(seq)` (or garbage) until
+    exit, with callback subscribers on the keys of `subscribe`; yields the endpoint to connect to.
+    With `pause_s`, it waits for a subscriber, publishes 3, goes silent for `pause_s` s, then goes on."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     stop = threading.Event()
     with open_session(ZenohSettings(listen=[endpoint])) as session, Publisher(session, vehicle, Status) as pub:
+        subscribers = [session.declare_subscriber(key, callback) for key, callback in (subscribe or {}).items()]
 
         def publish() -> None:
             seq = 0
@@ -63,7 +73,7 @@ def status_daemon(vehicle: str, *, garbage: bool = False, pause_s: float = 0.0) 
                 if garbage:
                     session.put(key_expr(vehicle, Status), b"not a status")
                 else:
-                    pub.publish(sample_status(seq))
+                    pub.publish(statuses(seq))
                 seq += 1
 
         thread = threading.Thread(target=publish, daemon=True)
@@ -73,6 +83,8 @@ def status_daemon(vehicle: str, *, garbage: bool = False, pause_s: float = 0.0) 
         finally:
             stop.set()
             thread.join(5.0)
+            for subscriber in subscribers:
+                subscriber.undeclare()
 
 
 def vehicle_name() -> str:
@@ -247,3 +259,36 @@ def test_format_status_shows_the_richer_fields_when_present() -> None:
     assert "mpc: solves 1200  solve_p99_ms 0.43  last_status solved" in lines
     assert "faults: mpc_failing 3" in lines
     assert lines[-1] == "values: c 0.0125  speed 4.25"
+
+
+def test_format_status_lists_the_engage_commands() -> None:
+    commands = (
+        CommandResult(stamp=1.0, outcome="refused", reason="unsigned: not a signed command (raw 'engage')"),
+        CommandResult(stamp=2.0, key_id="alice", counter=7, command="engage", outcome="accepted", reason="engaged"),
+    )
+    text = format_status(Status(stamp=1_700_000_000.0, seq=1, state="engaged", commands=commands))
+    assert text.splitlines()[-3:] == [
+        "commands:",
+        "  ? from ? (counter 0): refused: unsigned: not a signed command (raw 'engage')",
+        "  engage from alice (counter 7): accepted: engaged",
+    ]
+    assert "commands" not in format_status(sample_status(0))
+    assert "commands" not in Status(stamp=1.0, seq=0, state="engaged").model_dump_json()  # left out when none
+
+
+def test_config_gives_the_session_and_connect_replaces_its_endpoints(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    vehicle = vehicle_name()
+    config = tmp_path / "client.toml"
+    with status_daemon(vehicle) as endpoint:
+        config.write_text(f'[zenoh]\nconnect = ["{endpoint}"]\nshared_memory = false\n')
+        assert run_status_command(parse("--vehicle", vehicle, "--config", str(config), "--json"), io.StringIO()) == 0
+        config.write_text('[zenoh]\nconnect = ["tcp/127.0.0.1:1"]\n')
+        args = parse("--vehicle", vehicle, "--config", str(config), "--connect", endpoint, "--json")
+        assert run_status_command(args, io.StringIO()) == 0
+    config.write_text('[zenoh]\nconnect = ["tcp/10.0.0.1:7447"]\n')
+    assert run_status_command(parse("--config", str(config)), io.StringIO()) == 2
+    assert "not loopback" in capsys.readouterr().err
+    assert run_status_command(parse("--config", str(tmp_path / "missing.toml")), io.StringIO()) == 2
+    assert "missing.toml" in capsys.readouterr().err
