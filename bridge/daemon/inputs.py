@@ -83,11 +83,15 @@ class Inputs:
         loop = asyncio.get_running_loop()
         while True:
             msg = await sub.next()
+            rebased = self._checks.rebased
             reason = self._checks.check(msg)
             if reason is not None:  # counted, and it does not refresh the input: a stream of them goes stale
                 core.health["odometry"].on_invalid(reason)
-                core.event("warning", "odometry", f"odometry {msg.seq} rejected: {reason}")
+                if reason != "teleport" or self._checks.run_length == 1:  # one event a jump, not a sample
+                    core.event("warning", "odometry", f"odometry {msg.seq} rejected: {reason}")
                 continue
+            if self._checks.rebased != rebased:
+                core.event("warning", "odometry", f"odometry followed to a new position (x {msg.x:.1f}, y {msg.y:.1f})")
             now = time.monotonic()
             core.health["odometry"].on_message(now)
             self.set_odometry(msg)

@@ -36,6 +36,11 @@ class OdometryChecks:
         self._run: list[Odometry] = []  # rejected teleports in a row that agree with each other
         self.rebased = 0
 
+    @property
+    def run_length(self) -> int:
+        """Rejected teleports in the current run (1: the first of a jump)."""
+        return len(self._run)
+
     def check(self, msg: Odometry) -> str | None:
         """None when `msg` is plausible (then it is the new reference), else the reason."""
         if msg.speed < -MAX_REVERSE:
