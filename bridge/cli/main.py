@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from importlib import metadata
 from typing import Any
+
+import argcomplete
 
 from bridge.can.bus import CanSettings, CanSetupError
 from bridge.cli.registry import registered
@@ -154,10 +158,27 @@ def _wants_version(words: Sequence[str]) -> bool:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        # the reader went away (`lvd status --watch | head -3`): no traceback, and nothing more to
+        # write (the interpreter's own flush at exit would fail again); 128 + SIGPIPE, as a shell says
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
+def _main(argv: Sequence[str] | None) -> int:
     words = list(argv) if argv is not None else sys.argv[1:]
     if _wants_version(words):
         print(version_text("-v" in words or "--verbose" in words))
         return 0
+    if argv is None and "_ARGCOMPLETE" in os.environ:
+        # shell completion (`eval "$(register-python-argcomplete lvd)"`): the parser of the command
+        # being typed (the others as names only: importing them all would take seconds a Tab);
+        # argcomplete answers and exits here
+        typed = os.environ.get("COMP_LINE", "").split()[1:]
+        argcomplete.autocomplete(build_parser(typed))
     args = build_parser(words).parse_args(words)
     args.argv = words  # the exact command, for reports
     configure_logging(args.verbose)

@@ -82,6 +82,15 @@ def _recover(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     source = Path(args.file)
     out = Path(args.out) if args.out else source.with_name(source.stem + "-csv")
+    if args.topics:
+        known = sorted(c.topic for c in log_info(source).channels)
+        unknown = [t for t in args.topics if t not in known]
+        if unknown:
+            print(
+                f"lvd log export: error: no channel {', '.join(unknown)} in {source}; its channels: {', '.join(known)}",
+                file=sys.stderr,
+            )
+            return 2
 
     def progress(messages: int, log_time_s: float) -> None:
         if not args.quiet:

@@ -16,6 +16,8 @@ def run_subcommand(args: argparse.Namespace, group: str, errors: tuple[type[Exce
     try:
         result: int = getattr(args, f"{group}_handler")(args)
         return result
+    except BrokenPipeError:
+        raise  # the reader went away: `lvd` ends quietly (bridge.cli.main), this is no error of the log
     except errors as exc:
         print(f"lvd {group} {getattr(args, f'{group}_command')}: error: {exc}", file=sys.stderr)
         return 2

@@ -102,3 +102,13 @@ def test_a_truncated_log_exports_what_is_readable(tmp_path: Path, capsys: pytest
 def test_flatten_and_names() -> None:
     assert flatten({"a": {"b": 1, "c": [2, {"d": None}]}}) == {"a.b": 1, "a.c.0": 2, "a.c.1.d": None}
     assert csv_name("/can/decoded/SteeringStatus") == "can.decoded.SteeringStatus.csv"
+
+
+def test_an_unknown_topic_is_an_error_that_lists_the_logs_channels(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log_path = make_log(tmp_path / "logs")
+    assert log_cli(["log", "export", str(log_path), "--topics", "/nope", "/lvd/odometry", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no channel /nope" in err and "/lvd/odometry" in err.split("its channels:")[1]
+    assert not (tmp_path / "logs" / (log_path.stem + "-csv")).exists()  # nothing half-written
