@@ -1,6 +1,6 @@
 """The Zenoh session settings of a command-line client (`lvd engage`, `lvd status`): the `[zenoh]`
 table of a configuration file (`--config`, TOML or JSON as the daemon's: mutual TLS in a secured
-deployment, docs/security.md), with `--connect` replacing its endpoints."""
+deployment, docs/security.md), with `--zenoh-connect` replacing its endpoints."""
 
 from __future__ import annotations
 

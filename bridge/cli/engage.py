@@ -25,6 +25,7 @@ import zenoh
 from pydantic import ValidationError
 
 from bridge.cli.client_session import client_settings
+from bridge.cli.conventions import add_zenoh_endpoints
 from bridge.daemon.supervisor import ENGAGE_SUFFIX
 from bridge.wire.messages import CommandResult, Status, key_expr
 from bridge.wire.signed import (
@@ -54,13 +55,15 @@ def add_engage_commands(subparsers: Any) -> None:
     )
     engage.add_argument("--off", action="store_true", help="disengage instead (moving: a minimum-risk stop)")
     engage.add_argument("--vehicle", default="sim")
-    engage.add_argument("--connect", default=None, help=f"the daemon's Zenoh endpoint (default {DEFAULT_CONNECT})")
+    add_zenoh_endpoints(
+        engage, listen_help=None, connect_help=f"the daemon's Zenoh endpoint (default {DEFAULT_CONNECT})", repeat=False
+    )
     engage.add_argument(
         "--config",
         type=Path,
         default=None,
         help="TOML or JSON file whose [zenoh] table is this client's session (mutual TLS: tls.*); "
-        "--connect replaces its endpoints",
+        "--zenoh-connect replaces its endpoints",
     )
     engage.add_argument("--key", type=Path, default=None, help="the operator's private key (PEM; lvd keygen)")
     engage.add_argument(
@@ -115,9 +118,9 @@ def engage(args: argparse.Namespace) -> int:
         key = load_private_key(args.key)
         key_expr(args.vehicle, Status)  # the vehicle name is one key chunk
         topic = f"lvd/{args.vehicle}/{ENGAGE_SUFFIX}"
-        connect = None if args.connect is None else [args.connect]
+        connect = None if args.zenoh_connect is None else [args.zenoh_connect]
         settings = client_settings(args.config, connect, default_connect=DEFAULT_CONNECT, mode="client")
-        args.connect = ", ".join(settings.connect)
+        args.zenoh_connect = ", ".join(settings.connect)
         fields = CommandFields(
             vehicle=args.vehicle,
             command=name,
@@ -142,12 +145,12 @@ def engage(args: argparse.Namespace) -> int:
 async def _send_and_wait(
     settings: ZenohSettings, args: argparse.Namespace, key: str, payload: bytes, fields: CommandFields
 ) -> int:
-    where = f"lvd/{args.vehicle}/status at {args.connect}"
+    where = f"lvd/{args.vehicle}/status at {args.zenoh_connect}"
     with contextlib.ExitStack() as stack:
         try:
             session = stack.enter_context(open_session(settings))
         except zenoh.ZError as exc:  # a client that reaches nobody
-            print(f"lvd engage: cannot reach a daemon at {args.connect}: {exc}", file=sys.stderr)
+            print(f"lvd engage: cannot reach a daemon at {args.zenoh_connect}: {exc}", file=sys.stderr)
             return 1
         async with LatestSubscriber(session, args.vehicle, Status) as sub:
             try:

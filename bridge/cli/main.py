@@ -16,6 +16,7 @@ from typing import Any
 import argcomplete
 
 from bridge.can.bus import CanSettings, CanSetupError
+from bridge.cli.conventions import add_preset
 from bridge.cli.registry import registered
 from bridge.runtime.aio import wait_event
 from bridge.runtime.log_lines import configure_logging
@@ -24,7 +25,7 @@ from bridge.runtime.stop_signal import stop_event
 from bridge.sim.can_bench import run_bench
 from bridge.sim.ecu_service import EcuService
 from perception.weight_files import SHIPPED_FILES, default_weights, describe
-from vehicle.params import PRESETS, preset
+from vehicle.params import preset
 
 BENCH_CHANNEL = "lvd-bench"  # python-can virtual channel of the in-process bench
 SIM_CHANNEL = "lvd-sim"  # python-can virtual channel of `lvd sim run`
@@ -72,7 +73,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="CAN bench: scripted manoeuvre through the bridge to simulated ECUs")
     _add_can_arguments(bench, default_interface="virtual")
-    bench.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
+    add_preset(bench, default="passenger-car", old_vehicle=True)
     bench.add_argument("--duration", type=float, default=10.0, help="s (default 10)")
     bench.add_argument(
         "--external-ecus", action="store_true", help="do not start in-process ECUs (run `lvd ecu-sim` elsewhere)"
@@ -80,7 +81,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
 
     ecu = sub.add_parser("ecu-sim", help="simulated steering and powertrain ECUs on a CAN bus")
     _add_can_arguments(ecu, default_interface=None)
-    ecu.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
+    add_preset(ecu, default="passenger-car", old_vehicle=True)
     ecu.add_argument("--duration", type=float, default=None, help="s; default: until SIGINT/SIGTERM")
 
     wanted = None if argv is None else _requested(argv)
@@ -108,7 +109,7 @@ def _run_lazy(args: argparse.Namespace) -> int | None:
 
 async def _bench(args: argparse.Namespace) -> int:
     settings = _can_settings(args, BENCH_CHANNEL)
-    params = preset(args.vehicle)
+    params = preset(args.preset)
     print(f"lvd bench: {params.name} on {settings.describe()}, {args.duration:.1f} s", flush=True)
     result = await run_bench(
         params,
@@ -122,7 +123,7 @@ async def _bench(args: argparse.Namespace) -> int:
 
 async def _ecu_sim(args: argparse.Namespace) -> int:
     settings = _can_settings(args)
-    params = preset(args.vehicle)
+    params = preset(args.preset)
     stop = stop_event(args.duration)
     async with EcuService(settings, params) as service:
         print(f"lvd ecu-sim: {params.name} ECUs on {settings.describe()}", flush=True)

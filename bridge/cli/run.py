@@ -13,6 +13,7 @@ from typing import Any
 import zenoh
 
 from bridge.can.bus import CanSetupError
+from bridge.cli.conventions import Deprecated, add_out, add_preset, add_zenoh_endpoints
 from bridge.daemon.config import ConfigError, DaemonSettings, load_settings, settings_json
 from bridge.daemon.perception_process import PerceptionProcessError
 from bridge.daemon.policy_setup import build_daemon
@@ -51,10 +52,11 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
     )
     run.add_argument("--config", type=Path, default=None, help="TOML or JSON configuration file")
     run.add_argument("--check-config", action="store_true", help="validate the configuration, print it, exit")
-    run.add_argument("--vehicle-preset", choices=["model-car", "passenger-car"], default=None)
+    add_preset(run, default=None, help="the vehicle preset (default: the configuration's, passenger-car)")
     run.add_argument("--vehicle", default=None, help="the <vehicle> chunk of the Zenoh keys (default sim)")
-    run.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (loopback)")
-    run.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
+    add_zenoh_endpoints(
+        run, listen_help="Zenoh endpoint to listen on (loopback)", connect_help="Zenoh endpoint to connect to"
+    )
     run.add_argument("--log-dir", type=Path, default=None, help="log directory (default logs/)")
     run.add_argument("--no-log", action="store_true", help="do not write an MCAP log")
     run.add_argument("--engage", choices=["manual", "auto"], default=None, help="engage mode (default manual)")
@@ -75,10 +77,14 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
     )
     demo.add_argument("--seed", type=int, default=DEFAULT_SEED, help="obstacle seed (default: an evaluation seed)")
     demo.add_argument("--duration", type=float, default=None, help="simulated s; default: until goal or crash")
-    demo.add_argument("--out", type=Path, default=Path("logs"), help="log directory (default logs/)")
+    add_out(demo, type=Path, default=Path("logs"), help="log directory (default logs/)", old_output=False)
     demo.add_argument(
-        "--listen", default=None, help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:<free port>)"
+        "--zenoh-listen",
+        dest="zenoh_listen",
+        default=None,
+        help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:<free port>)",
     )
+    demo.add_argument("--listen", dest="zenoh_listen", action=Deprecated, new="--zenoh-listen", help=argparse.SUPPRESS)
     _add_foxglove(demo)
     demo.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
@@ -98,7 +104,7 @@ def _add_foxglove(parser: argparse.ArgumentParser) -> None:
 def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
     values: dict[str, Any] = {
         "policy": args.policy,
-        "vehicle_preset": args.vehicle_preset,
+        "vehicle_preset": args.preset,
         "vehicle": args.vehicle,
         "log.directory": None if args.log_dir is None else str(args.log_dir),
         "log.enabled": False if args.no_log else None,
@@ -110,9 +116,9 @@ def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
         "can.bitrate": args.bitrate,
         "can.config_context": args.can_config_context,
     }
-    if args.listen is not None or args.connect is not None:
-        values["zenoh.listen"] = args.listen or []
-        values["zenoh.connect"] = args.connect or []
+    if args.zenoh_listen is not None or args.zenoh_connect is not None:
+        values["zenoh.listen"] = args.zenoh_listen or []
+        values["zenoh.connect"] = args.zenoh_connect or []
     return values
 
 
@@ -207,7 +213,7 @@ def _demo(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 duration=args.duration,
                 out=args.out,
-                endpoint=args.listen,
+                endpoint=args.zenoh_listen,
                 overrides=tuple(args.overrides),
                 foxglove=args.foxglove,
                 report=lambda line: print(line, flush=True),

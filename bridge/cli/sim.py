@@ -10,12 +10,12 @@ from collections.abc import Callable
 from typing import Any
 
 from bridge.can.bus import CanSettings
+from bridge.cli.conventions import add_out, add_preset
 from bridge.runtime.aio import wait_event
 from bridge.runtime.stop_signal import stop_event
 from bridge.sim.record import record
 from bridge.sim.service import DEFAULT_VEHICLE, SimService
 from bridge.zenoh.session import ZenohSettings
-from vehicle.params import PRESETS
 from vehicle.sim.routes import params_for, route_names
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
@@ -33,14 +33,13 @@ def _routes(text: str) -> list[str]:
 def add_sim_commands(subparsers: Any, add_can_arguments: Callable[..., None]) -> argparse.ArgumentParser:
     parser: argparse.ArgumentParser = subparsers.add_parser("sim", help="the simulated vehicle")
     sub = parser.add_subparsers(dest="sim_command", required=True)
-    presets = ["auto", *sorted(PRESETS)]
 
     rec = sub.add_parser("record", help="record expert episodes in simulated time (training data)")
     rec.add_argument("--routes", type=_routes, default=None, help="comma-separated route names (default: all)")
     rec.add_argument("--episodes", type=int, required=True, help="episodes per route")
     rec.add_argument("--seed", type=int, default=0, help="first world seed (default 0)")
-    rec.add_argument("-o", "--output", required=True, help="directory for the run directories")
-    rec.add_argument("--vehicle-preset", choices=presets, default="auto", help="default: the route's own preset")
+    add_out(rec, required=True, help="directory for the run directories")
+    add_preset(rec, default="auto", auto=True, help="the vehicle preset (default: the route's own)")
     rec.add_argument("--camera-hz", type=float, default=30.0)
     rec.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
 
@@ -48,7 +47,7 @@ def add_sim_commands(subparsers: Any, add_can_arguments: Callable[..., None]) ->
     run.add_argument("--route", choices=route_names(), required=True)
     run.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     run.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=f"Zenoh vehicle name (default {DEFAULT_VEHICLE})")
-    run.add_argument("--vehicle-preset", choices=presets, default="auto", help="default: the route's own preset")
+    add_preset(run, default="auto", auto=True, help="the vehicle preset (default: the route's own)")
     zenoh = run.add_argument_group("Zenoh (loopback only)")
     zenoh.add_argument("--zenoh-listen", action="append", default=None, help=f"default {DEFAULT_ZENOH_LISTEN}")
     zenoh.add_argument("--zenoh-connect", action="append", default=None)
@@ -68,7 +67,7 @@ def run_sim_command(args: argparse.Namespace, can_settings: CanSettings | None) 
             print("lvd sim record: error: --seed must be non-negative", file=sys.stderr)
             return 2
         record(
-            args.routes, args.episodes, args.seed, args.output, vehicle_preset=args.vehicle_preset,
+            args.routes, args.episodes, args.seed, args.out, vehicle_preset=args.preset,
             camera_hz=args.camera_hz, jobs=args.jobs,
         )  # fmt: skip
         return 0
@@ -93,7 +92,7 @@ async def _run(args: argparse.Namespace, can_settings: CanSettings) -> int:
         args.route,
         args.seed,
         vehicle=args.vehicle,
-        params=params_for(args.route, args.vehicle_preset),
+        params=params_for(args.route, args.preset),
         camera_hz=args.camera_hz,
         odometry_hz=args.odometry_hz,
     )

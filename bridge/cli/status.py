@@ -28,6 +28,7 @@ from typing import Any, TextIO
 from pydantic import ValidationError
 
 from bridge.cli.client_session import client_settings
+from bridge.cli.conventions import add_zenoh_endpoints
 from bridge.runtime.log_lines import configure_logging
 from bridge.runtime.stop_signal import stop_event
 from bridge.wire.messages import InputHealth, Status, key_expr
@@ -52,18 +53,16 @@ def add_status_command(subparsers: Any) -> argparse.ArgumentParser:
         "status", help="live health of a running daemon (lvd/<vehicle>/status)"
     )
     parser.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=f"Zenoh vehicle name (default {DEFAULT_VEHICLE})")
-    parser.add_argument(
-        "--connect",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help=f"the daemon's Zenoh endpoint, loopback only (default {DEFAULT_CONNECT}; repeatable)",
+    add_zenoh_endpoints(
+        parser,
+        listen_help=None,
+        connect_help=f"the daemon's Zenoh endpoint, loopback only (default {DEFAULT_CONNECT}; repeatable)",
     )
     parser.add_argument(
         "--config",
         type=Path,
         default=None,
-        help="TOML or JSON file whose [zenoh] table is this session (mutual TLS: tls.*); --connect replaces "
+        help="TOML or JSON file whose [zenoh] table is this session (mutual TLS: tls.*); --zenoh-connect replaces "
         "its endpoints",
     )
     parser.add_argument("--watch", action="store_true", help="keep printing each status until Ctrl-C")
@@ -86,7 +85,7 @@ def run_status_command(args: argparse.Namespace, out: TextIO | None = None) -> i
     else:
         try:
             key_expr(args.vehicle, Status)
-            settings = client_settings(args.config, args.connect, default_connect=DEFAULT_CONNECT, mode="peer")
+            settings = client_settings(args.config, args.zenoh_connect, default_connect=DEFAULT_CONNECT, mode="peer")
         except ValidationError as exc:
             problem = "; ".join(error["msg"].removeprefix("Value error, ") for error in exc.errors())
         except ValueError as exc:

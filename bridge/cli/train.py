@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bridge.cli.conventions import add_list, add_out, add_preset
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
 from control.reference import Path as RefPath
@@ -92,22 +93,22 @@ def add_train_commands(subparsers: Any) -> None:
 
 def _add_subcommands(sub: Any) -> None:
     ds = sub.add_parser("dataset", help="expert episodes rendered into npz shards")
-    ds.add_argument("--out", required=True)
-    ds.add_argument("--episodes", type=int, default=24)
+    add_out(ds, required=True, help="dataset directory (npz shards)", old_output=False)
+    ds.add_argument("--episodes", type=int, default=24, help="expert episodes (default 24)")
     ds.add_argument("--seed", type=int, default=0, help="first world seed (training seeds only)")
-    ds.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
-    ds.add_argument("--routes", nargs="*", default=None, help="default: every route of the vehicle")
-    ds.add_argument("--camera-hz", type=float, default=10.0)
+    add_preset(ds, default="passenger-car", old_vehicle=True)
+    add_list(ds, "--routes", default=None, help="comma-separated routes (default: every route of the vehicle)")
+    ds.add_argument("--camera-hz", type=float, default=10.0, help="frames a second of the dataset (default 10)")
     ds.add_argument("--max-time", type=float, default=None, help="s of simulated time per episode")
     ds.add_argument("--steer-noise", type=float, default=0.0, help="recovery data: steering pulses, x max_steer")
     ds.add_argument("--teacher", choices=TEACHERS, default="limited", help="who drives and labels the episodes")
 
     im = sub.add_parser("imitation", help="regression of (c, w) on the expert's labels")
-    im.add_argument("--data", required=True, nargs="+", help="dataset directories (the teacher's, DAgger rounds')")
-    im.add_argument("--out", required=True, help="checkpoint file (written every epoch)")
-    im.add_argument("--epochs", type=int, default=4)
-    im.add_argument("--seed", type=int, default=0)
-    im.add_argument("--lr", type=float, default=5e-4)
+    add_list(im, "--data", required=True, help="comma-separated dataset directories (the teacher's, DAgger rounds')")
+    add_out(im, required=True, help="checkpoint file (written every epoch)", old_output=False)
+    im.add_argument("--epochs", type=int, default=4, help="passes over the data (default 4)")
+    im.add_argument("--seed", type=int, default=0, help="seed of the split, the shuffling and the initial weights")
+    im.add_argument("--lr", type=float, default=5e-4, help="Adam's learning rate (default 5e-4)")
     im.add_argument("--score-weight", type=float, default=1.0, help="weight of the candidate ranking (0: none)")
     im.add_argument("--max-steps", type=int, default=None, help="steps per epoch (smoke runs)")
     im.add_argument("--resume", action="store_true", help="continue from --out")
@@ -116,31 +117,31 @@ def _add_subcommands(sub: Any) -> None:
 
     ql = sub.add_parser("qlearn", help="closed-loop deep Q-learning of the candidate choice")
     ql.add_argument("--init", required=True, help="imitation checkpoint")
-    ql.add_argument("--out", required=True)
-    ql.add_argument("--steps", type=int, default=1500)
-    ql.add_argument("--seed", type=int, default=0)
+    add_out(ql, required=True, help="checkpoint file", old_output=False)
+    ql.add_argument("--steps", type=int, default=1500, help="closed-loop steps (default 1500)")
+    ql.add_argument("--seed", type=int, default=0, help="seed of the exploration")
     ql.add_argument("--episode-seeds", type=int, default=2, help="world seeds (training) cycled with the routes")
-    ql.add_argument("--routes", nargs="*", default=None)
+    add_list(ql, "--routes", default=None, help="comma-separated routes (default: the vehicle's)")
 
     pn = sub.add_parser(
         "pilotnet", help="PilotNet on the same frames (labels: the expert's steering and speed commands)"
     )
-    pn.add_argument("--data", required=True)
-    pn.add_argument("--out", required=True)
-    pn.add_argument("--epochs", type=int, default=4)
-    pn.add_argument("--seed", type=int, default=0)
-    pn.add_argument("--max-steps", type=int, default=None)
-    pn.add_argument("--resume", action="store_true")
+    pn.add_argument("--data", required=True, help="dataset directory")
+    add_out(pn, required=True, help="checkpoint file", old_output=False)
+    pn.add_argument("--epochs", type=int, default=4, help="passes over the data (default 4)")
+    pn.add_argument("--seed", type=int, default=0, help="seed of the split, the shuffling and the initial weights")
+    pn.add_argument("--max-steps", type=int, default=None, help="steps per epoch (smoke runs)")
+    pn.add_argument("--resume", action="store_true", help="continue from --out")
 
     al = sub.add_parser("all", help="everything in sequence, the ablation, the report and the shipped weights")
-    al.add_argument("--seed", type=int, default=0)
-    al.add_argument("--out", default="models", help="directory of the shipped weights")
+    al.add_argument("--seed", type=int, default=0, help="seed of every stage (default 0)")
+    add_out(al, default="models", help="directory of the shipped weights (default models)", old_output=False)
     al.add_argument("--work", default=None, help="dataset and checkpoints (default: <out>/../build/train)")
     al.add_argument("--report", default=None, help="the training report (default: <out>/report.md, plots beside it)")
-    al.add_argument("--vehicle", choices=sorted(PRESETS), default="passenger-car")
-    al.add_argument("--episodes", type=int, default=180)
-    al.add_argument("--epochs", type=int, default=6)
-    al.add_argument("--pilot-epochs", type=int, default=3)
+    add_preset(al, default="passenger-car", old_vehicle=True)
+    al.add_argument("--episodes", type=int, default=180, help="expert episodes of the dataset (default 180)")
+    al.add_argument("--epochs", type=int, default=6, help="imitation epochs (default 6)")
+    al.add_argument("--pilot-epochs", type=int, default=3, help="PilotNet epochs (default 3)")
     al.add_argument(
         "--q-steps",
         type=int,
@@ -149,7 +150,7 @@ def _add_subcommands(sub: Any) -> None:
         "the Q layers that score the route-relative candidates)",
     )
     al.add_argument("--teacher", choices=TEACHERS, default="limited", help="who drives and labels the episodes")
-    al.add_argument("--eval-routes", nargs="*", default=None, help="ablation routes (default: six of the vehicle's)")
+    add_list(al, "--eval-routes", default=None, help="comma-separated ablation routes (default: six of the vehicle's)")
     al.add_argument("--eval-seeds", type=int, default=1, help="evaluation seeds per ablation route")
     al.add_argument("--eval-time", type=float, default=None, help="s per ablation episode (default: expert's + 10)")
     al.add_argument("--q-episode-time", type=float, default=25.0, help="s of simulated time per Q-learning episode")
@@ -166,7 +167,7 @@ def _q_routes(vehicle: str, routes: Sequence[str] | None) -> list[str]:
 
 
 def cmd_dataset(args: argparse.Namespace) -> int:
-    routes = args.routes or vehicle_routes(args.vehicle)
+    routes = args.routes or vehicle_routes(args.preset)
     generate_dataset(
         args.out,
         args.episodes,
@@ -175,7 +176,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         settings=DatasetSettings(
             camera_hz=args.camera_hz, max_time=args.max_time, steer_noise=args.steer_noise, teacher=args.teacher
         ),
-        config=network_config(args.vehicle),
+        config=network_config(args.preset),
         report=say,
     )
     return 0
@@ -268,8 +269,8 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     prefix = "lvd" if words[:1] == ["train"] else "python -m bridge.cli.train"  # wired into `lvd` or run alone
     command = " ".join([prefix, *(shlex.quote(a) for a in words)])
     summary = TrainingSummary(command=command, seed=args.seed, notes=list(STANDARD_NOTES))
-    config = network_config(args.vehicle)
-    params = preset(args.vehicle)
+    config = network_config(args.preset)
+    params = preset(args.preset)
 
     t0 = time.perf_counter()
     data_dir = work / "dataset"
@@ -277,7 +278,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         data_dir,
         args.episodes,
         args.seed,
-        routes=vehicle_routes(args.vehicle),
+        routes=vehicle_routes(args.preset),
         settings=DatasetSettings(
             max_time=args.max_time, steer_noise=args.steer_noise, c_horizon=args.c_horizon, teacher=args.teacher
         ),
@@ -301,7 +302,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         t0 = time.perf_counter()
         q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
         seeds = [args.seed, args.seed + 1]
-        summary.qlearn = train_q(net, vehicle_routes(args.vehicle), seeds, mpc_tracker, q_settings, report=say)
+        summary.qlearn = train_q(net, vehicle_routes(args.preset), seeds, mpc_tracker, q_settings, report=say)
         save_q_checkpoint(work / "qlearn.ckpt", net, summary.qlearn, q_settings, str(im_ckpt))
         summary.wall_s["qlearn"] = time.perf_counter() - t0
 
@@ -315,7 +316,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
 
     if args.q_steps > 0:
         t0 = time.perf_counter()
-        routes = args.eval_routes or default_eval_routes(args.vehicle)
+        routes = args.eval_routes or default_eval_routes(args.preset)
         eval_settings = QSettings(seed=args.seed)
         summary.ablation = ablation(net, routes, evaluation_seeds(args.eval_seeds), eval_settings, args.eval_time)
         summary.wall_s["ablation"] = time.perf_counter() - t0
@@ -323,10 +324,10 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     meta: dict[str, Any] = {
         "command": command,
         "seed": args.seed,
-        "vehicle": args.vehicle,
+        "vehicle": args.preset,
         "camera_hz": summary.dataset.get("settings", {}).get("camera_hz"),  # type: ignore[attr-defined]
         "dataset_samples": summary.dataset.get("samples"),
-        "routes": vehicle_routes(args.vehicle),
+        "routes": vehicle_routes(args.preset),
     }
     meta["label_mean_c"], meta["label_mean_w"] = label_means(data_dir)
     if summary.imitation is not None and summary.imitation.history:

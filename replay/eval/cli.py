@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from bridge.cli.conventions import add_preset
 from control.policies.factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS, PolicyError
 from control.policies.interface import POLICY_NAMES
 from replay.eval.methods import default_methods, is_world_method, method_names
@@ -61,7 +62,7 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     ev.add_argument(
         "--seed", type=int, default=EVAL_SEED_START, help=f"first evaluation seed (>= {EVAL_SEED_START}); trial i: +i"
     )
-    ev.add_argument("--out", type=Path, default=Path("eval"), help="report folder")
+    ev.add_argument("-o", "--out", type=Path, default=Path("eval"), help="report folder")
     ev.add_argument("--fast", action="store_true", help="simulated time, no transport (default: real time)")
     ev.add_argument("--workers", type=int, default=None,
                     help="worker processes (default: with --fast one per CPU core; else 1: real time)")  # fmt: skip
@@ -81,7 +82,9 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     )
     off.add_argument("logs", nargs="+", type=Path, help="log files or run directories (lvd sim record, nuScenes)")
     off.add_argument("--policies", dest="offline_policies", type=_policies, default=None, help="comma-separated")
-    off.add_argument("--out", dest="offline_out", type=Path, default=None, help="write offline.md / offline.json here")
+    off.add_argument(
+        "-o", "--out", dest="offline_out", type=Path, default=None, help="write offline.md / offline.json here"
+    )
     off.add_argument("--max-frames", type=int, default=None, help="frames per log (default: all)")
     _weights(off)
     aud = sub.add_parser(
@@ -91,17 +94,17 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     aud.add_argument("--routes", dest="audit_routes", default="all", help="comma-separated route names, or all")
     aud.add_argument("--trials", dest="audit_trials", type=int, default=20, help="worlds per route")
     aud.add_argument("--seed", dest="audit_seed", type=int, default=EVAL_SEED_START, help="first evaluation seed")
-    aud.add_argument("--out", dest="audit_out", type=Path, default=None, help="write audit.md / audit.json here")
+    aud.add_argument("-o", "--out", dest="audit_out", type=Path, default=None, help="write audit.md / audit.json here")
     dag = sub.add_parser(
         "dagger",
         help="a DAgger round: LVD-NMPC drives training worlds mixed with the camera-limited expert; shards labelled",
     )
-    dag.add_argument("--out", dest="dagger_out", type=Path, required=True, help="the round's shard directory")
+    dag.add_argument("-o", "--out", dest="dagger_out", type=Path, required=True, help="the round's shard directory")
     dag.add_argument("--round", dest="dagger_round", type=int, default=1, help="1-based: sets the teacher's share")
     dag.add_argument("--episodes", dest="dagger_episodes", type=int, default=48)
     dag.add_argument("--beta0", type=float, default=0.5, help="the teacher's share of the driving in round 1")
     dag.add_argument("--seed", dest="dagger_seed", type=int, default=500_000, help="first training world of round 1")
-    dag.add_argument("--vehicle", default="passenger-car", help="the vehicle whose routes are driven")
+    add_preset(dag, default="passenger-car", old_vehicle=True, help="the vehicle preset whose routes are driven")
     dag.add_argument("--lvd-weights", dest="dagger_weights", type=Path, default=DEFAULT_LVD_WEIGHTS)
     return ev
 
@@ -256,9 +259,9 @@ def _dagger(args: argparse.Namespace) -> int:
         return 2
     try:
         net, _ = load_lvd(args.dagger_weights)
-        routes = vehicle_routes(args.vehicle)
+        routes = vehicle_routes(args.preset)
         if not routes:
-            raise ValueError(f"no routes for vehicle {args.vehicle!r}")
+            raise ValueError(f"no routes for vehicle {args.preset!r}")
         settings = DaggerSettings(episodes=args.dagger_episodes, beta0=args.beta0, seed=args.dagger_seed)
         out, rnd = args.dagger_out, args.dagger_round
         collect_round(args.dagger_weights, out, rnd, routes, settings, DatasetSettings(), net.config, _say)

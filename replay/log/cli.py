@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from bridge.cli.conventions import add_list, add_out
 from bridge.record.log_format import LogFormatError
 from bridge.record.log_writer import COMPRESSION_TYPES
 from replay.log.cli_support import run_subcommand, standalone_main
@@ -38,16 +39,16 @@ def add_log_commands(subparsers: Any) -> argparse.ArgumentParser:
 
     recover = sub.add_parser("recover", help="rebuild a valid, indexed file from a damaged one")
     recover.add_argument("file", help="the damaged .mcap file")
-    recover.add_argument("-o", "--output", required=True, help="the new file")
+    add_out(recover, required=True, help="the new file")
     recover.add_argument("--compression", choices=sorted(COMPRESSION_TYPES), default="zstd")
-    recover.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
+    recover.add_argument("--force", action="store_true", help="overwrite the new file if it exists")
     recover.set_defaults(log_handler=_recover)
 
     export = sub.add_parser("export", help="numeric channels to one CSV file per channel (pandas, spreadsheets)")
     export.add_argument("file", help="a part-NNNN.mcap file or a run directory")
     export.add_argument("--format", choices=["csv"], default="csv", help="output format (csv)")
-    export.add_argument("--out", default=None, help="output directory (default: <file stem>-csv next to the log)")
-    export.add_argument("--topics", nargs="+", default=None, help="exactly these channels (default: numeric ones)")
+    add_out(export, default=None, help="output directory (default: <file stem>-csv next to the log)", old_output=False)
+    add_list(export, "--topics", default=None, help="comma-separated channels, exactly these (default: numeric ones)")
     export.add_argument("--quiet", action="store_true", help="no progress output")
     export.set_defaults(log_handler=_export)
     return parser
@@ -68,7 +69,7 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _recover(args: argparse.Namespace) -> int:
-    report = recover_log(args.file, args.output, compression=args.compression, overwrite=args.force)
+    report = recover_log(args.file, args.out, compression=args.compression, overwrite=args.force)
     state = "truncated" if report.truncated else "complete"
     print(
         f"recovered {report.messages} messages on {report.channels} channels "

@@ -18,6 +18,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from bridge.cli.conventions import add_out
 from replay.log.cli_support import run_subcommand, standalone_main
 from replay.log.nuscenes import NuScenesError, import_nuscenes
 
@@ -43,7 +44,7 @@ def add_import_commands(subparsers: Any) -> argparse.ArgumentParser:
     nu = sub.add_parser("nuscenes", help="nuScenes scenes -> one MCAP run directory each (ego poses, route, CAM_FRONT)")
     nu.add_argument("--dataroot", required=True, help="the folder holding the version folder (e.g. v1.0-mini/)")
     nu.add_argument("--version", default="v1.0-mini", help="dataset version folder (default v1.0-mini)")
-    nu.add_argument("-o", "--output", required=True, help="directory for the run directories")
+    add_out(nu, required=True, help="directory for the run directories")
     nu.add_argument("--scenes", type=_scenes, default=None, help="comma-separated scene names (default: all)")
     nu.add_argument("--keyframes-only", action="store_true", help="only the 2 Hz key-frame images")
     nu.add_argument("--max-frames", type=_positive, default=None, help="at most this many images per scene")
@@ -60,7 +61,7 @@ def _nuscenes(args: argparse.Namespace) -> int:
     results = import_nuscenes(
         args.dataroot,
         args.version,
-        args.output,
+        args.out,
         scenes=args.scenes,
         keyframes_only=args.keyframes_only,
         max_frames=args.max_frames,

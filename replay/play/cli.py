@@ -23,6 +23,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from typing import Any, TextIO
 
+from bridge.cli.conventions import add_list
 from bridge.record.live_view import DEFAULT_ENDPOINT as LIVE_VIEW_ENDPOINT
 from bridge.record.live_view import LiveView
 from bridge.record.log_format import LogFormatError
@@ -62,8 +63,8 @@ def add_replay_commands(subparsers: Any) -> argparse.ArgumentParser:
     play.add_argument("--end", type=float, default=None, help="s from the log's start (default: its end)")
     play.add_argument("--loop", action="store_true", help="play again and again (until Ctrl-C)")
     names = ", ".join(INPUT_TOPICS)
-    play.add_argument("--topics", nargs="+", default=None, help=f"only these channels ({names} or /lvd/... topics)")
-    play.add_argument("--exclude", nargs="+", default=[], help="not these channels")
+    add_list(play, "--topics", default=None, help=f"comma-separated, only these channels ({names} or /lvd/... topics)")
+    add_list(play, "--exclude", default=[], help="comma-separated, not these channels")
     play.add_argument("--vehicle", default=None, help="Zenoh key prefix lvd/<vehicle>/ (default: the log's, else sim)")
     play.add_argument(
         "--wait-for-subscribers", type=float, default=0.0, metavar="S", help="wait up to S s for a subscriber"
@@ -103,7 +104,7 @@ def add_replay_commands(subparsers: Any) -> argparse.ArgumentParser:
         "--ignore-topic", action="append", default=[], help=f"ignore a whole channel (default {DEFAULT_IGNORE_TOPICS})"
     )
     diff.add_argument("--no-default-ignore", action="store_true", help="compare the default-ignored fields too")
-    diff.add_argument("--topics", nargs="+", default=None, help="only these channels")
+    add_list(diff, "--topics", default=None, help="comma-separated, only these channels")
     diff.add_argument("--json", action="store_true", help="machine-readable output")
     diff.set_defaults(replay_handler=_diff)
 

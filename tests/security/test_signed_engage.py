@@ -101,7 +101,7 @@ async def test_hostile_commands_are_refused_by_reason_and_signed_ones_obeyed(
 
                 # the operator: signed, confirmed by the daemon
                 seen = len(captured)
-                on = ("--key", str(operator_key.private_path), "--vehicle", vehicle, "--connect", d.endpoint)
+                on = ("--key", str(operator_key.private_path), "--vehicle", vehicle, "--zenoh-connect", d.endpoint)
                 assert await run_cli(*on) == 0
                 assert "engage accepted by the daemon: engaged" in capsys.readouterr().out
                 assert d.daemon.bridge.state is EngagementState.ENGAGED
@@ -113,7 +113,15 @@ async def test_hostile_commands_are_refused_by_reason_and_signed_ones_obeyed(
                 # moving: a disengage stops the car under control (Enable stays 1) instead of letting go
                 await d.wait_for(lambda: d.sim.ecu_service.powertrain.speed > 1.5, 30, "the car moving")
                 since = time.monotonic()
-                off = ("--off", "--key", str(operator_key.private_path), "--vehicle", vehicle, "--connect", d.endpoint)
+                off = (
+                    "--off",
+                    "--key",
+                    str(operator_key.private_path),
+                    "--vehicle",
+                    vehicle,
+                    "--zenoh-connect",
+                    d.endpoint,
+                )
                 assert await run_cli(*off) == 0
                 assert "minimum-risk stop" in capsys.readouterr().out
                 assert d.daemon.bridge.state in (EngagementState.DEGRADED, EngagementState.SAFE_STOP)
@@ -145,7 +153,7 @@ async def test_lvd_engage_exits_1_with_the_daemons_reason(
     async with drive(tmp_path, engage_mode="manual") as d:
         vehicle = d.daemon.settings.vehicle
         await ready(d)
-        common = ("--key", str(operator_key.private_path), "--vehicle", vehicle, "--connect", d.endpoint)
+        common = ("--key", str(operator_key.private_path), "--vehicle", vehicle, "--zenoh-connect", d.endpoint)
         assert await run_cli(*common) == 1
         assert "refused by the daemon: no_operator_keys" in capsys.readouterr().err
         assert await run_cli(*common, "--key-id", "bob", "--off") == 1
@@ -155,9 +163,9 @@ async def test_lvd_engage_exits_1_with_the_daemons_reason(
     # a Zenoh peer that is no daemon: nobody publishes a status
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     with open_session(ZenohSettings(listen=[endpoint])):
-        args = ("--key", str(operator_key.private_path), "--connect", endpoint, "--timeout", "1")
+        args = ("--key", str(operator_key.private_path), "--zenoh-connect", endpoint, "--timeout", "1")
         assert await run_cli(*args) == 1
     assert "no daemon publishing on lvd/sim/status" in capsys.readouterr().err
     # nothing listening at all
-    assert await run_cli("--key", str(operator_key.private_path), "--connect", endpoint, "--timeout", "1") == 1
+    assert await run_cli("--key", str(operator_key.private_path), "--zenoh-connect", endpoint, "--timeout", "1") == 1
     assert "lvd engage:" in capsys.readouterr().err

@@ -195,7 +195,7 @@ async def test_only_the_named_certificates_reach_the_real_daemon(
             # (refused: no ECU answers on this bus, which is the daemon's own reason)
             args = argparse.ArgumentParser(prog="lvd")
             add_engage_commands(args.add_subparsers(dest="command", required=True))
-            argv = ["engage", "--config", str(operator_config), "--connect", endpoint, "--vehicle", VEHICLE]
+            argv = ["engage", "--config", str(operator_config), "--zenoh-connect", endpoint, "--vehicle", VEHICLE]
             parsed = args.parse_args([*argv, "--key", str(operator_key.private_path), "--key-id", "alice"])
             assert await asyncio.to_thread(run_engage_command, parsed) == 1
             err = capsys.readouterr().err

@@ -56,7 +56,7 @@ def test_engage_refuses_bad_arguments_before_sending(tmp_path: Path, capsys: pyt
         (("--key", key, "--validity", "0"), "must be positive"),
         (("--key", key, "--vehicle", "a/b"), "vehicle name"),
         (("--key", key, "--key-id", "bad id"), "key_id"),
-        (("--key", key, "--connect", "tcp/10.0.0.1:7447"), "not loopback"),
+        (("--key", key, "--zenoh-connect", "tcp/10.0.0.1:7447"), "not loopback"),
     ]
     capsys.readouterr()
     for argv, expected in cases:
@@ -107,7 +107,7 @@ def test_engage_follows_a_pending_engage_and_times_out_without_an_answer(
     assert run("keygen", "--key-id", "op", "--dir", str(tmp_path)) == 0
     vehicle = f"t{uuid.uuid4().hex[:8]}"
     with answering_peer(vehicle, answer) as endpoint:
-        argv = ("--key", str(tmp_path / "op.key"), "--vehicle", vehicle, "--connect", endpoint, "--timeout", "1")
+        argv = ("--key", str(tmp_path / "op.key"), "--vehicle", vehicle, "--zenoh-connect", endpoint, "--timeout", "1")
         assert run("engage", *argv) == rc
     captured = capsys.readouterr()
     assert expected in (captured.out if rc == 0 else captured.err)

@@ -95,7 +95,7 @@ def test_prints_the_live_status() -> None:
     vehicle = vehicle_name()
     out = io.StringIO()
     with status_daemon(vehicle) as endpoint:
-        rc = run_status_command(parse("--vehicle", vehicle, "--connect", endpoint), out)
+        rc = run_status_command(parse("--vehicle", vehicle, "--zenoh-connect", endpoint), out)
     assert rc == 0
     text = out.getvalue()
     assert text.startswith("state: engaged  (seq ")
@@ -109,7 +109,7 @@ def test_json_prints_the_raw_message() -> None:
     vehicle = vehicle_name()
     out = io.StringIO()
     with status_daemon(vehicle) as endpoint:
-        rc = run_status_command(parse("--vehicle", vehicle, "--connect", endpoint, "--json"), out)
+        rc = run_status_command(parse("--vehicle", vehicle, "--zenoh-connect", endpoint, "--json"), out)
     assert rc == 0
     (line,) = out.getvalue().splitlines()
     status = Status.model_validate_json(line)
@@ -123,7 +123,7 @@ def test_count_watches_several_statuses() -> None:
     vehicle = vehicle_name()
     out = io.StringIO()
     with status_daemon(vehicle) as endpoint:
-        rc = run_status_command(parse("--vehicle", vehicle, "--connect", endpoint, "--json", "--count", "3"), out)
+        rc = run_status_command(parse("--vehicle", vehicle, "--zenoh-connect", endpoint, "--json", "--count", "3"), out)
     assert rc == 0
     seqs = [Status.model_validate_json(line).seq for line in out.getvalue().splitlines()]
     assert len(seqs) == 3 and seqs == sorted(set(seqs))
@@ -133,7 +133,7 @@ def test_watch_reports_a_silent_daemon_once_and_goes_on(capsys: pytest.CaptureFi
     vehicle = vehicle_name()
     out = io.StringIO()
     with status_daemon(vehicle, pause_s=1.5) as endpoint:
-        argv = ("--vehicle", vehicle, "--connect", endpoint, "--json", "--count", "5", "--timeout", "0.4")
+        argv = ("--vehicle", vehicle, "--zenoh-connect", endpoint, "--json", "--count", "5", "--timeout", "0.4")
         rc = run_status_command(parse(*argv), out)
     assert rc == 0
     seqs = [Status.model_validate_json(line).seq for line in out.getvalue().splitlines()]
@@ -144,7 +144,9 @@ def test_watch_reports_a_silent_daemon_once_and_goes_on(capsys: pytest.CaptureFi
 
 def test_no_daemon_is_exit_1_with_a_clear_message(capsys: pytest.CaptureFixture[str]) -> None:
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"  # nobody listens there
-    rc = run_status_command(parse("--vehicle", "nobody", "--connect", endpoint, "--timeout", "0.3"), io.StringIO())
+    rc = run_status_command(
+        parse("--vehicle", "nobody", "--zenoh-connect", endpoint, "--timeout", "0.3"), io.StringIO()
+    )
     assert rc == 1
     assert (
         capsys.readouterr().err == f"lvd status: no daemon publishing on lvd/nobody/status at {endpoint} within 0.3 s\n"
@@ -153,7 +155,9 @@ def test_no_daemon_is_exit_1_with_a_clear_message(capsys: pytest.CaptureFixture[
 
 def test_a_daemon_that_publishes_elsewhere_times_out(capsys: pytest.CaptureFixture[str]) -> None:
     with status_daemon(vehicle_name()) as endpoint:  # a live session, but another vehicle
-        rc = run_status_command(parse("--vehicle", "other", "--connect", endpoint, "--timeout", "0.5"), io.StringIO())
+        rc = run_status_command(
+            parse("--vehicle", "other", "--zenoh-connect", endpoint, "--timeout", "0.5"), io.StringIO()
+        )
     assert rc == 1
     assert "no daemon publishing on lvd/other/status" in capsys.readouterr().err
 
@@ -161,7 +165,9 @@ def test_a_daemon_that_publishes_elsewhere_times_out(capsys: pytest.CaptureFixtu
 def test_only_garbage_is_counted_and_reported(capsys: pytest.CaptureFixture[str]) -> None:
     vehicle = vehicle_name()
     with status_daemon(vehicle, garbage=True) as endpoint:
-        rc = run_status_command(parse("--vehicle", vehicle, "--connect", endpoint, "--timeout", "0.6"), io.StringIO())
+        rc = run_status_command(
+            parse("--vehicle", vehicle, "--zenoh-connect", endpoint, "--timeout", "0.6"), io.StringIO()
+        )
     assert rc == 1
     err = capsys.readouterr().err
     assert "within 0.6 s (" in err and "invalid payload(s) rejected: bad_magic x" in err
@@ -170,7 +176,7 @@ def test_only_garbage_is_counted_and_reported(capsys: pytest.CaptureFixture[str]
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--connect", "tcp/10.0.0.1:7447"], "not loopback"),
+        (["--zenoh-connect", "tcp/10.0.0.1:7447"], "not loopback"),
         (["--vehicle", "a/b"], "vehicle name"),
         (["--timeout", "0"], "--timeout must be positive"),
         (["--count", "0"], "--count must be at least 1"),
@@ -285,7 +291,7 @@ def test_config_gives_the_session_and_connect_replaces_its_endpoints(
         config.write_text(f'[zenoh]\nconnect = ["{endpoint}"]\nshared_memory = false\n')
         assert run_status_command(parse("--vehicle", vehicle, "--config", str(config), "--json"), io.StringIO()) == 0
         config.write_text('[zenoh]\nconnect = ["tcp/127.0.0.1:1"]\n')
-        args = parse("--vehicle", vehicle, "--config", str(config), "--connect", endpoint, "--json")
+        args = parse("--vehicle", vehicle, "--config", str(config), "--zenoh-connect", endpoint, "--json")
         assert run_status_command(args, io.StringIO()) == 0
     config.write_text('[zenoh]\nconnect = ["tcp/10.0.0.1:7447"]\n')
     assert run_status_command(parse("--config", str(config)), io.StringIO()) == 2

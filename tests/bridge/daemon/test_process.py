@@ -40,7 +40,7 @@ def _start_daemon(endpoint: str, log_dir: Path) -> subprocess.Popen[str]:
         "run",
         "--policy",
         "dwa-nmpc",  # no weight file needed: the lifecycle is the point
-        "--connect",
+        "--zenoh-connect",
         endpoint,
         "--interface",
         "virtual",

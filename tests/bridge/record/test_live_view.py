@@ -244,7 +244,7 @@ async def test_lvd_run_serves_the_live_view_at_the_address_it_prints(tmp_path: P
         ZenohSettings(listen=[endpoint]), CanSettings(interface="virtual", channel=f"live-{os.getpid()}"),
         "straight", 1_000_003, camera_hz=10.0,
     )  # fmt: skip
-    cmd = [sys.executable, "-m", "bridge.cli.main", "run", "--policy", "dwa-nmpc", "--connect", endpoint,
+    cmd = [sys.executable, "-m", "bridge.cli.main", "run", "--policy", "dwa-nmpc", "--zenoh-connect", endpoint,
            "--channel", f"lvd-live-{os.getpid()}", "--log-dir", str(tmp_path),
            "--foxglove", f"127.0.0.1:{port}"]  # fmt: skip
     watched = [IMAGE_TOPIC, POSE_TOPIC, "/lvd/status"]

@@ -1,0 +1,118 @@
+"""The option spellings every `lvd` command shares, and the old ones still accepted for a release.
+
+- `--vehicle NAME`: the `<vehicle>` chunk of the Zenoh keys (`lvd/<vehicle>/...`), everywhere;
+  `--preset model-car|passenger-car`: the vehicle preset (was `--vehicle-preset`, and `--vehicle`
+  where a command had no Zenoh name: `bench`, `ecu-sim`, `train`, `eval dagger`).
+- `-o/--out DIR`: where a command writes (was `-o/--output` in places).
+- `--zenoh-listen EP` / `--zenoh-connect EP` (was `--listen` / `--connect` in places).
+- Lists are comma-separated (`--routes a,b`); space-separated words still work where they did.
+
+An old spelling works as before and says once, on stderr, which one replaces it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from vehicle.params import PRESETS
+
+
+class Deprecated(argparse.Action):
+    """An old spelling of an option: stores as the new one does, with a line on stderr."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, *, new: str, inner: str = "store", **kw: Any) -> None:
+        self.new = new
+        self.inner = inner
+        super().__init__(option_strings, dest, **kw)
+
+    def __call__(
+        self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option: str | None = None
+    ) -> None:
+        print(f"{parser.prog}: warning: {option} is deprecated, use {self.new}", file=sys.stderr)
+        if self.inner == "append":
+            current = getattr(namespace, self.dest, None)
+            setattr(namespace, self.dest, [*(current or []), values])
+        elif self.inner == "extend":
+            current = getattr(namespace, self.dest, None)
+            setattr(namespace, self.dest, [*(current or []), *values])
+        else:
+            setattr(namespace, self.dest, values)
+
+
+def _old(parser: argparse.ArgumentParser | Any, old: str, dest: str, new: str, **kw: Any) -> None:
+    parser.add_argument(old, dest=dest, action=Deprecated, new=new, help=argparse.SUPPRESS, **kw)
+
+
+class _Store(argparse._StoreAction):
+    """A store whose old option strings (`old`) say they are deprecated when used."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, *, old: Sequence[str] = (), **kw: Any) -> None:
+        self.old = tuple(old)
+        super().__init__(option_strings, dest, **kw)
+
+    def __call__(
+        self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option: str | None = None
+    ) -> None:
+        if option in self.old:
+            print(f"{parser.prog}: warning: {option} is deprecated, use -o/--out", file=sys.stderr)
+        super().__call__(parser, namespace, values, option)
+
+
+def add_out(parser: argparse.ArgumentParser | Any, *, help: str, old_output: bool = True, **kw: Any) -> None:
+    """`-o/--out DIR` (and the old `--output`: one action, so a required one is satisfied by either)."""
+    names = ["-o", "--out", *(["--output"] if old_output else [])]
+    parser.add_argument(*names, dest="out", action=_Store, old=names[2:], help=help, **kw)
+
+
+def add_preset(
+    parser: argparse.ArgumentParser | Any,
+    *,
+    default: str | None,
+    auto: bool = False,
+    old_vehicle: bool = False,
+    help: str = "the vehicle preset",
+) -> None:
+    """`--preset NAME` (and the old `--vehicle-preset`; with `old_vehicle` the old `--vehicle`,
+    where that named the preset)."""
+    choices = [*(["auto"] if auto else []), *sorted(PRESETS)]
+    parser.add_argument("--preset", dest="preset", choices=choices, default=default, help=help)
+    _old(parser, "--vehicle-preset", "preset", "--preset", choices=choices)
+    if old_vehicle:
+        _old(parser, "--vehicle", "preset", "--preset", choices=choices)
+
+
+def add_zenoh_endpoints(
+    parser: argparse.ArgumentParser | Any, *, listen_help: str | None, connect_help: str, repeat: bool = True
+) -> None:
+    """`--zenoh-listen EP` (unless `listen_help` is None) and `--zenoh-connect EP` (and the old
+    `--listen` / `--connect`), repeatable with `repeat`."""
+    store = "append" if repeat else "store"
+    if listen_help is not None:
+        parser.add_argument("--zenoh-listen", dest="zenoh_listen", action=store, default=None, help=listen_help)
+        _old(parser, "--listen", "zenoh_listen", "--zenoh-listen", inner=store)
+    parser.add_argument("--zenoh-connect", dest="zenoh_connect", action=store, default=None, help=connect_help)
+    _old(parser, "--connect", "zenoh_connect", "--zenoh-connect", inner=store)
+
+
+def comma_list(value: str) -> list[str]:
+    """`a,b,c` (one word of a list option) as its items; empty items dropped."""
+    return [item for item in (part.strip() for part in value.split(",")) if item]
+
+
+def add_list(parser: argparse.ArgumentParser | Any, *names: str, help: str, **kw: Any) -> None:
+    """A list option: `--x a,b` or `--x a b` (each word split at commas), given once or more."""
+    parser.add_argument(*names, type=comma_list, nargs="+", action=_Flatten, help=help, **kw)
+
+
+class _Flatten(argparse.Action):
+    """Collects the words' items into one flat list (over repeats too)."""
+
+    def __call__(
+        self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option: str | None = None
+    ) -> None:
+        current = getattr(namespace, self.dest, None)
+        items = [item for word in values for item in word]
+        setattr(namespace, self.dest, [*(current or []), *items])
