@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import re
 import sys
 import time
@@ -26,6 +27,9 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from pydantic import ValidationError
+from rich.console import Console
+from rich.live import Live
+from rich.text import Text
 
 from bridge.cli.client_session import client_settings
 from bridge.cli.conventions import add_zenoh_endpoints
@@ -104,7 +108,10 @@ async def _status(args: argparse.Namespace, settings: ZenohSettings, connect: li
     limit = args.count if args.count is not None else (None if watch else 1)
     where = f"lvd/{args.vehicle}/status at {', '.join(connect)}"
     stop = _stop_on_signals() if watch else asyncio.Event()
-    with open_session(settings) as session:
+    # on a terminal --watch redraws one status in place (rich); piped, every status is printed
+    redraw = watch and not args.json and out.isatty()
+    live = Live(console=Console(file=out), auto_refresh=False, transient=False) if redraw else None
+    with open_session(settings) as session, live if live is not None else contextlib.nullcontext():
         async with LatestSubscriber(session, args.vehicle, Status) as sub:
             shown = 0
             silent = False  # a "no status" warning was printed for the current gap
@@ -127,6 +134,8 @@ async def _status(args: argparse.Namespace, settings: ZenohSettings, connect: li
                 silent = False
                 if args.json:
                     print(status.model_dump_json(), file=out, flush=True)
+                elif live is not None:
+                    live.update(Text(format_status(status, now=time.time())), refresh=True)
                 else:
                     if shown:
                         print(file=out)

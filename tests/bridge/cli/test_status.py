@@ -298,3 +298,24 @@ def test_config_gives_the_session_and_connect_replaces_its_endpoints(
     assert "not loopback" in capsys.readouterr().err
     assert run_status_command(parse("--config", str(tmp_path / "missing.toml")), io.StringIO()) == 2
     assert "missing.toml" in capsys.readouterr().err
+
+
+class _Terminal(io.StringIO):
+    """An output that says it is a terminal (what `lvd status --watch` redraws on)."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_watch_redraws_in_place_on_a_terminal_and_prints_plain_lines_into_a_pipe() -> None:
+    vehicle = vehicle_name()
+    tty, pipe = _Terminal(), io.StringIO()
+    with status_daemon(vehicle) as endpoint:
+        argv = ("--vehicle", vehicle, "--zenoh-connect", endpoint, "--count", "3")
+        assert run_status_command(parse(*argv), tty) == 0
+        assert run_status_command(parse(*argv), pipe) == 0
+    # on the terminal: the cursor moved back up over the last status before each new one
+    assert "\x1b[2K" in tty.getvalue() and "\x1b[1A" in tty.getvalue()
+    # piped: no control sequences, each status printed in full, blank-line separated
+    assert "\x1b" not in pipe.getvalue()
+    assert pipe.getvalue().count("engaged") >= 3
