@@ -90,15 +90,21 @@ def test_available_only_on_cpu() -> None:
 
 @pytest.mark.skipif(not DEFAULT_LVD_WEIGHTS.exists(), reason="no shipped LVD weights")
 def test_policies_decode_camera_frames_at_their_own_scale() -> None:
-    """LVD-NMPC decodes a 640 x 360 JPEG at 1/4 in the DCT domain (its 160 x 64 input after the sky
-    crop), unless `dct_decode` is off; the detector and PilotNet keep full-size frames."""
+    """LVD-NMPC with a uniform input decodes a 640 x 360 JPEG at 1/4 in the DCT domain (its 160 x 64
+    input after the sky crop), unless `dct_decode` is off; the shipped foveated input needs the
+    full-size frame (its far road at 1.25 rows a pixel); the detector and PilotNet keep full-size
+    frames."""
     from control.policies.interface import decode_camera_frame
+    from control.policies.lvd_nmpc import LvdNmpcPolicy
     from perception.frames import encode_jpeg
 
     params = preset("passenger-car")
-    on = build_policy("lvd-nmpc", params).policy
+    shipped = build_policy("lvd-nmpc", params).policy
+    assert isinstance(shipped, LvdNmpcPolicy)
+    on = LvdNmpcPolicy(params, shipped.perception, input_size=(160, 64))  # a uniform network's decoding
     off = build_policy("lvd-nmpc", params, dct_decode=False).policy
     assert on.decode_scale(640, 360) == 4 and off.decode_scale(640, 360) == 1
+    assert shipped.decode_scale(640, 360) == 1  # foveated
     for other in ("dwa-nmpc", "pilotnet"):
         assert build_policy(other, params).policy.decode_scale(640, 360) == 1
     rgb = np.zeros((360, 640, 3), dtype=np.uint8)
