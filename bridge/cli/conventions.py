@@ -20,30 +20,30 @@ from typing import Any
 from vehicle.params import PRESETS
 
 
-class Deprecated(argparse.Action):
-    """An old spelling of an option: stores as the new one does, with a line on stderr."""
+def _warn(parser: argparse.ArgumentParser, option: str | None, new: str) -> None:
+    print(f"{parser.prog}: warning: {option} is deprecated, use {new}", file=sys.stderr)
 
-    def __init__(self, option_strings: Sequence[str], dest: str, *, new: str, inner: str = "store", **kw: Any) -> None:
+
+class _Deprecated(argparse.Action):
+    """An old spelling of an option: stores (or appends, with `append`) as the new one does, with a
+    line on stderr."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, *, new: str, append: bool = False, **kw: Any) -> None:
         self.new = new
-        self.inner = inner
+        self.append = append
         super().__init__(option_strings, dest, **kw)
 
     def __call__(
         self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option: str | None = None
     ) -> None:
-        print(f"{parser.prog}: warning: {option} is deprecated, use {self.new}", file=sys.stderr)
-        if self.inner == "append":
-            current = getattr(namespace, self.dest, None)
-            setattr(namespace, self.dest, [*(current or []), values])
-        elif self.inner == "extend":
-            current = getattr(namespace, self.dest, None)
-            setattr(namespace, self.dest, [*(current or []), *values])
-        else:
-            setattr(namespace, self.dest, values)
+        _warn(parser, option, self.new)
+        if self.append:
+            values = [*(getattr(namespace, self.dest, None) or []), values]
+        setattr(namespace, self.dest, values)
 
 
 def _old(parser: argparse.ArgumentParser | Any, old: str, dest: str, new: str, **kw: Any) -> None:
-    parser.add_argument(old, dest=dest, action=Deprecated, new=new, help=argparse.SUPPRESS, **kw)
+    parser.add_argument(old, dest=dest, action=_Deprecated, new=new, help=argparse.SUPPRESS, **kw)
 
 
 class _Store(argparse._StoreAction):
@@ -57,7 +57,7 @@ class _Store(argparse._StoreAction):
         self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option: str | None = None
     ) -> None:
         if option in self.old:
-            print(f"{parser.prog}: warning: {option} is deprecated, use -o/--out", file=sys.stderr)
+            _warn(parser, option, "-o/--out")
         super().__call__(parser, namespace, values, option)
 
 
@@ -85,16 +85,21 @@ def add_preset(
 
 
 def add_zenoh_endpoints(
-    parser: argparse.ArgumentParser | Any, *, listen_help: str | None, connect_help: str, repeat: bool = True
+    parser: argparse.ArgumentParser | Any,
+    *,
+    listen_help: str | None,
+    connect_help: str | None,
+    repeat: bool = True,
 ) -> None:
-    """`--zenoh-listen EP` (unless `listen_help` is None) and `--zenoh-connect EP` (and the old
+    """`--zenoh-listen EP` and `--zenoh-connect EP` (each unless its help is None; and the old
     `--listen` / `--connect`), repeatable with `repeat`."""
-    store = "append" if repeat else "store"
-    if listen_help is not None:
-        parser.add_argument("--zenoh-listen", dest="zenoh_listen", action=store, default=None, help=listen_help)
-        _old(parser, "--listen", "zenoh_listen", "--zenoh-listen", inner=store)
-    parser.add_argument("--zenoh-connect", dest="zenoh_connect", action=store, default=None, help=connect_help)
-    _old(parser, "--connect", "zenoh_connect", "--zenoh-connect", inner=store)
+    for name, old, dest, text in (
+        ("--zenoh-listen", "--listen", "zenoh_listen", listen_help),
+        ("--zenoh-connect", "--connect", "zenoh_connect", connect_help),
+    ):
+        if text is not None:
+            parser.add_argument(name, dest=dest, action="append" if repeat else "store", default=None, help=text)
+            _old(parser, old, dest, name, append=repeat)
 
 
 def comma_list(value: str) -> list[str]:

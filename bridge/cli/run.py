@@ -13,7 +13,7 @@ from typing import Any
 import zenoh
 
 from bridge.can.bus import CanSetupError
-from bridge.cli.conventions import Deprecated, add_out, add_preset, add_zenoh_endpoints
+from bridge.cli.conventions import add_out, add_preset, add_zenoh_endpoints
 from bridge.daemon.config import ConfigError, DaemonSettings, load_settings, settings_json
 from bridge.daemon.perception_process import PerceptionProcessError
 from bridge.daemon.policy_setup import build_daemon
@@ -78,13 +78,12 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
     demo.add_argument("--seed", type=int, default=DEFAULT_SEED, help="obstacle seed (default: an evaluation seed)")
     demo.add_argument("--duration", type=float, default=None, help="simulated s; default: until goal or crash")
     add_out(demo, type=Path, default=Path("logs"), help="log directory (default logs/)", old_output=False)
-    demo.add_argument(
-        "--zenoh-listen",
-        dest="zenoh_listen",
-        default=None,
-        help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:<free port>)",
+    add_zenoh_endpoints(
+        demo,
+        listen_help="the simulator's Zenoh endpoint (default tcp/127.0.0.1:<free port>)",
+        connect_help=None,
+        repeat=False,
     )
-    demo.add_argument("--listen", dest="zenoh_listen", action=Deprecated, new="--zenoh-listen", help=argparse.SUPPRESS)
     _add_foxglove(demo)
     demo.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
