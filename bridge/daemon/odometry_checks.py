@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 from bridge.runtime.sustained import Sustained
+from bridge.wire.agreeing_run import AgreeingRun
 from bridge.wire.messages import Odometry
 
 MAX_REVERSE = 1.0  # m/s: the passenger car's odometry noise is 0.15 m/s (sigma)
@@ -33,8 +34,12 @@ class OdometryChecks:
 
     def __init__(self) -> None:
         self._last: Odometry | None = None  # the last accepted sample
-        self._run: list[Odometry] = []  # rejected teleports in a row that agree with each other
-        self.rebased = 0
+        self._run: AgreeingRun[Odometry] = AgreeingRun(REBASE_AFTER, lambda a, b: not _jumped(a, b))
+
+    @property
+    def rebased(self) -> int:
+        """Relocalizations followed."""
+        return self._run.completed
 
     @property
     def run_length(self) -> int:
@@ -46,14 +51,8 @@ class OdometryChecks:
         if msg.speed < -MAX_REVERSE:
             return "reverse"
         last = self._last
-        if last is not None and _jumped(last, msg):
-            run = self._run
-            if run and _jumped(run[-1], msg):
-                run.clear()
-            run.append(msg)
-            if len(run) < REBASE_AFTER:
-                return "teleport"
-            self.rebased += 1
+        if last is not None and _jumped(last, msg) and not self._run.add(msg):
+            return "teleport"
         self._run.clear()
         self._last = msg
         return None

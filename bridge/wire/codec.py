@@ -26,6 +26,7 @@ from typing import Final, Literal, TypeVar, overload
 import pydantic_core
 from pydantic import ValidationError
 
+from bridge.wire.agreeing_run import AgreeingRun
 from bridge.wire.messages import TYPE_BY_KIND, CameraFrame, Message
 
 M = TypeVar("M", bound=Message)
@@ -180,11 +181,13 @@ class StreamChecker:
         self.lost = 0
         self.duplicates = 0
         self.restarts = 0
-        self.rebased = 0
         self.last_seq: int | None = None
         self.last_stamp: float | None = None
         self.last_local: float | None = None  # the local clock when the last accepted message arrived, s
-        self._run: list[tuple[float, float]] = []  # (stamp, local) of the rejected messages in a row that agree
+        # (stamp, local) of the rejected messages in a row that agree: non-decreasing, none ahead of the last
+        self._run: AgreeingRun[tuple[float, float]] = AgreeingRun(
+            rebase_after, lambda a, b: b[0] >= a[0] and not self._ahead(b[0], b[1], *a)
+        )
 
     def check(self, msg: Message, now: float | None = None) -> None:
         """Accept `msg` into the stream or raise DecodeError ("stamp_backwards", "stamp_ahead")."""
@@ -195,7 +198,7 @@ class StreamChecker:
                 reason = "stamp_backwards"
             elif self._ahead(msg.stamp, local, self.last_stamp, self.last_local):
                 reason = "stamp_ahead"
-            if reason is not None and not self._rebases(msg.stamp, local):
+            if reason is not None and not self._run.add((msg.stamp, local)):
                 what = "<" if reason == "stamp_backwards" else f"more than {self.max_lead_s} s ahead of"
                 name = self.name or type(msg).__name__
                 raise DecodeError(reason, f"{name}: stamp {msg.stamp!r} {what} previous {self.last_stamp!r}")
@@ -217,13 +220,7 @@ class StreamChecker:
     def _ahead(self, stamp: float, local: float, ref_stamp: float, ref_local: float) -> bool:
         return self.max_lead_s is not None and stamp - ref_stamp > max(0.0, local - ref_local) + self.max_lead_s
 
-    def _rebases(self, stamp: float, local: float) -> bool:
-        """Whether this rejected message completes a run that re-bases the stream (else it joins or starts one)."""
-        run = self._run
-        if run and (stamp < run[-1][0] or self._ahead(stamp, local, *run[-1])):
-            run.clear()
-        run.append((stamp, local))
-        if len(run) < self.rebase_after:
-            return False
-        self.rebased += 1
-        return True
+    @property
+    def rebased(self) -> int:
+        """Times the stream followed a moved clock."""
+        return self._run.completed
