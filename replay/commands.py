@@ -13,4 +13,6 @@ COMMANDS = (
                 "the paper's Table I in our simulator; offline evaluation"),
     LazyCommand("replay.log.import_cli", "add_import_commands", "run_import_command", ("import",),
                 "import datasets (nuScenes)"),
+    LazyCommand("replay.train_cli", "add_train_commands", "run_train_command", ("train",),
+                "train the LVD network and PilotNet"),
 )  # fmt: skip

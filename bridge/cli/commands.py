@@ -11,7 +11,5 @@ COMMANDS = (
                 "ask a running daemon to engage, signed with an operator key | write an operator key pair"),
     LazyCommand("bridge.cli.status", "add_status_command", "run_status_command", ("status",),
                 "live health of a running daemon"),
-    LazyCommand("bridge.cli.train", "add_train_commands", "run_train_command", ("train",),
-                "train the LVD network and PilotNet"),
     LazyCommand("bridge.cli.sim", "add_sim_commands", "run_sim_command", ("sim",), "the simulated vehicle", can=True),
 )  # fmt: skip

@@ -1,40 +1,34 @@
-"""`lvd train ...`: dataset generation, imitation, deep Q-learning, PilotNet, and `all` (+ ablation, report).
+"""`lvd train <stage>`: dataset generation, imitation, deep Q-learning and PilotNet, one stage a command.
 
+`lvd train all` (every stage, DAgger, the ablation, the report, the shipped weights) is
+`replay.train_cli`: its DAgger rounds drive the evaluation's closed loop, which lives above bridge.
 The closed-loop parts need a tracker below the vision network; here it is the project's MPC
 (`control.mpc.solver.Mpc`) following the desired path of the chosen (c, w), as the LVD-NMPC policy does.
-Run as `python -m bridge.cli.train <command> ...` or, wired into `bridge/cli/main.py`, `lvd train ...`;
-DDP imitation with `torchrun --nproc-per-node 2 -m bridge.cli.train imitation ...` or `--nproc 2`.
+Run as `python -m bridge.cli.train <stage> ...` or `lvd train <stage> ...`; DDP imitation with
+`torchrun --nproc-per-node 2 -m bridge.cli.train imitation ...` or `--nproc 2`.
 """
 
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
-import time
 from collections.abc import Sequence
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from bridge.cli.conventions import add_list, add_out, add_preset
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
 from control.reference import Path as RefPath
-from perception.candidates import CandidateSettings
-from perception.lvd_net import LvdNet, LvdNetConfig
+from perception.lvd_net import LvdNetConfig
 from perception.pilotnet import PilotNetConfig
-from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset, label_means, vehicle_routes
+from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset, vehicle_routes
 from perception.train.imitation import ImitationSettings, net_from_checkpoint, run_imitation
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
-from perception.train.q_learning import EvalEpisode, QSettings, Tracker, run_policy, save_q_checkpoint, train_q
-from perception.train.report import STANDARD_NOTES, TrainingSummary, write_report
-from perception.weights import save_model
+from perception.train.q_learning import QSettings, Tracker, save_q_checkpoint, train_q
 from vehicle.params import PRESETS, VehicleParams, preset
-from vehicle.sim.world import evaluation_seeds
 
 FloatArray = Any
 
@@ -85,13 +79,9 @@ def _dataset_config(data: str | Path) -> LvdNetConfig:
     return LvdNetConfig.from_dict(meta["config"])
 
 
-def add_train_commands(subparsers: Any) -> None:
-    """Add `train` with its subcommands to the `lvd` parser's subparsers."""
-    train = subparsers.add_parser("train", help="train the LVD network and PilotNet (dataset, imitation, qlearn...)")
-    _add_subcommands(train.add_subparsers(dest="train_command", required=True))
-
-
-def _add_subcommands(sub: Any) -> None:
+def add_stage_commands(sub: Any) -> None:
+    """Add the single stages (dataset, imitation, qlearn, pilotnet) to `lvd train`'s subparsers (`all`, which
+    needs the evaluation's closed loop for DAgger, is added by `replay.train_cli`)."""
     ds = sub.add_parser("dataset", help="expert episodes rendered into npz shards")
     add_out(ds, required=True, help="dataset directory (npz shards)", old_output=False)
     ds.add_argument("--episodes", type=int, default=24, help="expert episodes (default 24)")
@@ -132,34 +122,6 @@ def _add_subcommands(sub: Any) -> None:
     pn.add_argument("--seed", type=int, default=0, help="seed of the split, the shuffling and the initial weights")
     pn.add_argument("--max-steps", type=int, default=None, help="steps per epoch (smoke runs)")
     pn.add_argument("--resume", action="store_true", help="continue from --out")
-
-    al = sub.add_parser("all", help="everything in sequence, the ablation, the report and the shipped weights")
-    al.add_argument("--seed", type=int, default=0, help="seed of every stage (default 0)")
-    add_out(al, default="models", help="directory of the shipped weights (default models)", old_output=False)
-    al.add_argument("--work", default=None, help="dataset and checkpoints (default: <out>/../build/train)")
-    al.add_argument("--report", default=None, help="the training report (default: <out>/report.md, plots beside it)")
-    add_preset(al, default="passenger-car", old_vehicle=True)
-    al.add_argument("--episodes", type=int, default=180, help="expert episodes of the dataset (default 180)")
-    al.add_argument("--epochs", type=int, default=6, help="imitation epochs (default 6)")
-    al.add_argument("--pilot-epochs", type=int, default=3, help="PilotNet epochs (default 3)")
-    al.add_argument(
-        "--q-steps",
-        type=int,
-        default=0,
-        help="closed-loop steps of the (c, w)-candidate Q-learning and its ablation (0: skipped; it would retrain "
-        "the Q layers that score the route-relative candidates)",
-    )
-    al.add_argument("--teacher", choices=TEACHERS, default="limited", help="who drives and labels the episodes")
-    add_list(al, "--eval-routes", default=None, help="comma-separated ablation routes (default: six of the vehicle's)")
-    al.add_argument("--eval-seeds", type=int, default=1, help="evaluation seeds per ablation route")
-    al.add_argument("--eval-time", type=float, default=None, help="s per ablation episode (default: expert's + 10)")
-    al.add_argument("--q-episode-time", type=float, default=25.0, help="s of simulated time per Q-learning episode")
-    al.add_argument("--max-steps", type=int, default=None, help="steps per epoch (smoke runs)")
-    al.add_argument("--max-time", type=float, default=None, help="s of simulated time per dataset episode (smoke runs)")
-    al.add_argument(
-        "--steer-noise", type=float, default=0.3, help="recovery data: steering pulses, x max_steer (0: none)"
-    )
-    al.add_argument("--c-horizon", type=float, default=3.0, help="s of path the curvature label is fit over")
 
 
 def _q_routes(vehicle: str, routes: Sequence[str] | None) -> list[str]:
@@ -233,141 +195,30 @@ def _vehicle_of(config: LvdNetConfig) -> str:
     return "passenger-car"
 
 
-def default_eval_routes(vehicle: str) -> list[str]:
-    wanted = ["straight", "arc-left-r30", "arc-right-r100", "s-bend", "sinusoid", "narrowing"]
-    own = vehicle_routes(vehicle)
-    picked = [r for r in wanted if r in own]
-    return picked or own
+STAGES = {"dataset": cmd_dataset, "imitation": cmd_imitation, "qlearn": cmd_qlearn, "pilotnet": cmd_pilotnet}
 
 
-def ablation(
-    net: LvdNet, routes: Sequence[str], seeds: Sequence[int], settings: QSettings, max_time: float | None = None
-) -> list[EvalEpisode]:
-    torch.set_num_threads(settings.threads)
-    out: list[EvalEpisode] = []
-    total = 2 * len(routes) * len(seeds)
-    t0 = time.perf_counter()
-    for use_q in (False, True):
-        for route in routes:
-            for seed in seeds:
-                ep = run_policy(net, route, seed, mpc_tracker, settings, use_q, max_time)
-                out.append(ep)
-                eta = (time.perf_counter() - t0) / len(out) * (total - len(out))
-                say(
-                    f"[ablation {len(out)}/{total}] {ep.policy} {route} seed {seed}: {ep.outcome} "
-                    f"progress {ep.progress:.2f}, ETA {eta:.0f} s"
-                )
-    return out
-
-
-def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
-    t_all = time.perf_counter()
-    out = Path(args.out)
-    work = Path(args.work) if args.work else out.parent / "build" / "train"
-    work.mkdir(parents=True, exist_ok=True)
-    words = list(argv if argv is not None else sys.argv[1:])
-    prefix = "lvd" if words[:1] == ["train"] else "python -m bridge.cli.train"  # wired into `lvd` or run alone
-    command = " ".join([prefix, *(shlex.quote(a) for a in words)])
-    summary = TrainingSummary(command=command, seed=args.seed, notes=list(STANDARD_NOTES))
-    config = network_config(args.preset)
-    params = preset(args.preset)
-
-    t0 = time.perf_counter()
-    data_dir = work / "dataset"
-    summary.dataset = generate_dataset(
-        data_dir,
-        args.episodes,
-        args.seed,
-        routes=vehicle_routes(args.preset),
-        settings=DatasetSettings(
-            max_time=args.max_time, steer_noise=args.steer_noise, c_horizon=args.c_horizon, teacher=args.teacher
-        ),
-        config=config,
-        report=say,
-    )
-    summary.wall_s["dataset"] = float(summary.dataset.get("wall_s", time.perf_counter() - t0))  # type: ignore[arg-type]
-
-    t0 = time.perf_counter()
-    im_ckpt = work / "imitation.ckpt"
-    im_settings = ImitationSettings(epochs=args.epochs, seed=args.seed, max_steps=args.max_steps)
-    summary.imitation = run_imitation(data_dir, im_ckpt, config, im_settings, resume=True, report=say)
-    if summary.imitation is not None and not summary.imitation.history:
-        summary.notes.append("imitation resumed from a finished checkpoint (history in the checkpoint)")
-    # resumed: the epochs' own times (the checkpoint's history) count, not this call's
-    epochs_s = sum(r.wall_s for r in summary.imitation.history) if summary.imitation is not None else 0.0
-    summary.wall_s["imitation"] = max(time.perf_counter() - t0, epochs_s)
-
-    net, _ = net_from_checkpoint(im_ckpt)
-    if args.q_steps > 0:
-        t0 = time.perf_counter()
-        q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
-        seeds = [args.seed, args.seed + 1]
-        summary.qlearn = train_q(net, vehicle_routes(args.preset), seeds, mpc_tracker, q_settings, report=say)
-        save_q_checkpoint(work / "qlearn.ckpt", net, summary.qlearn, q_settings, str(im_ckpt))
-        summary.wall_s["qlearn"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    pilot_cfg = PilotNetConfig(steer_scale=params.max_steer)
-    pilot_settings = PilotNetSettings(epochs=args.pilot_epochs, seed=args.seed, max_steps=args.max_steps)
-    pilot, summary.pilotnet = train_pilotnet(
-        data_dir, work / "pilotnet.ckpt", pilot_cfg, pilot_settings, lvd_config=config, resume=True, report=say
-    )
-    summary.wall_s["pilotnet"] = max(time.perf_counter() - t0, summary.pilotnet.wall_s)
-
-    if args.q_steps > 0:
-        t0 = time.perf_counter()
-        routes = args.eval_routes or default_eval_routes(args.preset)
-        eval_settings = QSettings(seed=args.seed)
-        summary.ablation = ablation(net, routes, evaluation_seeds(args.eval_seeds), eval_settings, args.eval_time)
-        summary.wall_s["ablation"] = time.perf_counter() - t0
-
-    meta: dict[str, Any] = {
-        "command": command,
-        "seed": args.seed,
-        "vehicle": args.preset,
-        "camera_hz": summary.dataset.get("settings", {}).get("camera_hz"),  # type: ignore[attr-defined]
-        "dataset_samples": summary.dataset.get("samples"),
-        "routes": vehicle_routes(args.preset),
-    }
-    meta["label_mean_c"], meta["label_mean_w"] = label_means(data_dir)
-    if summary.imitation is not None and summary.imitation.history:
-        last = summary.imitation.history[-1]
-        meta.update(val_mae_c=last.val_mae_c, val_mae_w=last.val_mae_w, mean_mae_c=last.mean_mae_c)
-    # the Q layers score the route-relative candidates (trained in imitation) unless the (c, w)
-    # Q-learning retrained them: then the policy drives the curvature path
-    stage = "imitation+qlearn" if args.q_steps > 0 else "imitation"
-    meta["stage"] = stage
-    if args.q_steps <= 0:
-        meta["route_candidates"] = asdict(CandidateSettings())
-    summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=config, metadata=meta, int8=True)
-    summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)
-    summary.notes.append(f"total wall time {time.perf_counter() - t_all:.0f} s on this machine's 2 CPU cores")
-    report = write_report(summary, Path(args.report) if args.report else out / "report.md")
-    say(f"train all: done in {time.perf_counter() - t_all:.0f} s; weights in {out}, report {report}")
-    for k, v in summary.weights.items():
-        say(f"  {k}  sha256 {v}")
-    return 0
-
-
-def run_train_command(args: argparse.Namespace, argv: Sequence[str] | None = None) -> int:
-    """Run the parsed `lvd train <command>`; returns the exit status."""
+def guarded(name: str, run: Any) -> int:
+    """`run()`'s exit status, a known failure as one line `lvd train <name>: error: ...` (2), ^C as 130."""
     try:
-        if args.train_command == "all":
-            return cmd_all(args, argv)
-        handler = {"dataset": cmd_dataset, "imitation": cmd_imitation, "qlearn": cmd_qlearn, "pilotnet": cmd_pilotnet}
-        return handler[args.train_command](args)
+        status: int = run()
+        return status
     except (FileNotFoundError, ValueError, KeyError) as exc:
-        print(f"lvd train {args.train_command}: error: {exc}", file=sys.stderr)
+        print(f"lvd train {name}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
 
 
+def run_stage_command(args: argparse.Namespace) -> int:
+    """Run the parsed `lvd train <stage>`; returns the exit status."""
+    return guarded(args.train_command, lambda: STAGES[args.train_command](args))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bridge.cli.train", description="LVD-NMPC training")
-    _add_subcommands(parser.add_subparsers(dest="train_command", required=True))
-    args = parser.parse_args(argv)
-    return run_train_command(args, argv)
+    parser = argparse.ArgumentParser(prog="python -m bridge.cli.train", description="LVD-NMPC training stages")
+    add_stage_commands(parser.add_subparsers(dest="train_command", required=True))
+    return run_stage_command(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

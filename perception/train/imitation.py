@@ -23,6 +23,7 @@ import json
 import math
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -53,7 +54,10 @@ class ImitationSettings:
     chunk: int = 12  # consecutive samples sharing their frames
     chunks: int = 6  # chunks per batch (batch = chunk * chunks samples)
     lr: float = 5e-4
-    lr_decay: float = 0.6  # per epoch: lr * lr_decay ** epoch (a function of the epoch: resumable)
+    lr_decay: float = 0.6  # per epoch: lr * lr_decay ** (epoch - schedule_start) (a function of the epoch: resumable)
+    # the epoch the decay counts from: a DAgger round's fine-tune restarts it, else its new data
+    # would be learnt at lr * 0.6 ** 6 (2 % of lr) after the teacher's 6 epochs
+    schedule_start: int = 0
     weight_decay: float = 1e-5
     val_fraction: float = 0.15
     seed: int = 0
@@ -332,7 +336,7 @@ def train_imitation(
         _seed_all(settings.seed * 1000 + epoch)
         sampler.set_epoch(epoch)
         for group in opt.param_groups:
-            group["lr"] = settings.lr * settings.lr_decay**epoch
+            group["lr"] = settings.lr * settings.lr_decay ** max(epoch - settings.schedule_start, 0)
         losses: list[float] = []
         for step, batch in enumerate(loader):
             if step >= steps_per_epoch:
@@ -360,8 +364,10 @@ def train_imitation(
         if info.is_main:
             ev = evaluate(model, data, val_eps, settings, lengths)
             y = ev.labels
-            mae = np.nanmean(np.abs(ev.pred[:, :2] - y), axis=0)
-            mean_mae = np.nanmean(np.abs(mean_label[None, :] - y), axis=0)
+            with warnings.catch_warnings():  # validation of DAgger episodes alone has no c label: its MAE is NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mae = np.nanmean(np.abs(ev.pred[:, :2] - y), axis=0)
+                mean_mae = np.nanmean(np.abs(mean_label[None, :] - y), axis=0)
             chosen = np.argmax(ev.pred[:, 2:], axis=1) if ev.scores.shape[1] else np.zeros(len(y), np.int64)
             net_regret = regret(chosen, ev.scores)
             prior_regret = regret(np.full(len(y), prior or 0), ev.scores)

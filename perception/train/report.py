@@ -17,9 +17,20 @@ from typing import Any
 
 import numpy as np
 
-from perception.train.imitation import ImitationResult
+from perception.train.imitation import EpochRecord, ImitationResult
 from perception.train.pilotnet import PilotNetResult
 from perception.train.q_learning import EvalEpisode, QResult
+
+
+@dataclass(frozen=True)
+class DaggerRound:
+    """One DAgger round of `lvd train all`: its teacher share, the collection's meta
+    (`replay.eval.dagger.collect_round`) and the fine-tuning that followed."""
+
+    index: int
+    beta: float
+    collection: dict[str, object]
+    result: ImitationResult | None
 
 
 @dataclass
@@ -29,6 +40,7 @@ class TrainingSummary:
     wall_s: dict[str, float] = field(default_factory=dict)  # stage -> s
     dataset: dict[str, object] = field(default_factory=dict)
     imitation: ImitationResult | None = None
+    dagger: list[DaggerRound] = field(default_factory=list)
     qlearn: QResult | None = None
     pilotnet: PilotNetResult | None = None
     ablation: list[EvalEpisode] = field(default_factory=list)
@@ -140,6 +152,42 @@ STANDARD_NOTES = [
 ]
 
 
+def epoch_table(history: Sequence[EpochRecord]) -> list[str]:
+    """The per-epoch validation table of an imitation (or a DAgger round's fine-tuning)."""
+    lines = [
+        "| epoch | train loss | val loss | val MAE c (1/m) | mean-predictor MAE c | val MAE w "
+        "| mean-predictor MAE w | candidate regret (peer) | hits (peer) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in history:
+        lines.append(
+            f"| {r.epoch} | {r.train_loss:.4f} | {r.val_loss:.4f} | {r.val_mae_c:.5f} | {r.mean_mae_c:.5f} | "
+            f"{r.val_mae_w:.4f} | {r.mean_mae_w:.4f} | {r.val_regret:.3f} ({r.prior_regret:.3f}) | "
+            f"{r.val_hit_share:.3f} ({r.prior_hit_share:.3f}) |"
+        )
+    return lines
+
+
+def dagger_section(rounds: Sequence[DaggerRound]) -> list[str]:
+    """The DAgger rounds: what each drove and what its fine-tuning reached (validated on the dataset's
+    and the rounds' episodes together, so its rows do not compare one for one with imitation's)."""
+    if not rounds:
+        return []
+    lines = ["## DAgger (the learner drives, mixed with the teacher; the teacher labels; fine-tuned on all so far)", ""]
+    for rnd in rounds:
+        c = rnd.collection
+        share = c.get("teacher_share")
+        measured = "" if not isinstance(share, float) else f" (measured {share:.0%})"
+        lines += [
+            f"Round {rnd.index}: the teacher's share beta {rnd.beta:.2f}{measured}, {c.get('episodes')} episodes, "
+            f"{c.get('samples')} frames, outcomes {c.get('outcomes')}.",
+            "",
+        ]
+        if rnd.result is not None and rnd.result.history:
+            lines += [*epoch_table(rnd.result.history[-2:]), ""]
+    return lines
+
+
 def write_report(summary: TrainingSummary, path: Path) -> Path:
     """Write the markdown report (and the plots beside it)."""
     plots = write_plots(summary, path.parent)
@@ -147,7 +195,7 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
     lines = [
         "# LVD network training report",
         "",
-        "Produced by `lvd train all` (bridge/cli/train.py); regenerate with the command below.",
+        "Produced by `lvd train all` (replay/train_cli.py); regenerate with the command below.",
         "",
         "```",
         summary.command,
@@ -178,17 +226,10 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
             "first (score units; a hit costs >= 1); hits: the share of validation frames where that costs a "
             "hit's worth. The peer: always the candidate the teacher ranks first most often.",
             "",
-            "| epoch | train loss | val loss | val MAE c (1/m) | mean-predictor MAE c | val MAE w "
-            "| mean-predictor MAE w | candidate regret (peer) | hits (peer) |",
-            "|---|---|---|---|---|---|---|---|---|",
+            *epoch_table(im.history),
+            "",
         ]
-        for r in im.history:
-            lines.append(
-                f"| {r.epoch} | {r.train_loss:.4f} | {r.val_loss:.4f} | {r.val_mae_c:.5f} | {r.mean_mae_c:.5f} | "
-                f"{r.val_mae_w:.4f} | {r.mean_mae_w:.4f} | {r.val_regret:.3f} ({r.prior_regret:.3f}) | "
-                f"{r.val_hit_share:.3f} ({r.prior_hit_share:.3f}) |"
-            )
-        lines.append("")
+    lines += dagger_section(summary.dagger)
     q = summary.qlearn
     if q is not None:
         count = Counter(q.episode_outcomes)

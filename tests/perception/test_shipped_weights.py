@@ -47,7 +47,7 @@ def _predict(net: LvdNet, ep: dict[str, NDArray[Any]]) -> NDArray[np.float32]:
 @pytest.fixture(scope="module")
 def lvd() -> tuple[LvdNet, dict[str, object]]:
     if not (MODELS / "lvd.pt").exists():
-        pytest.fail("models/lvd.pt is missing: run `python -m bridge.cli.train all --seed 0 --out models`")
+        pytest.fail("models/lvd.pt is missing: run `lvd train all --seed 0 --out models`")
     return load_lvd(MODELS / "lvd.pt")
 
 

@@ -98,7 +98,7 @@ def test_pilotnet_trains_and_resumes(tiny: Path, tmp_path: Path) -> None:
 def test_lvd_train_subcommands_parse_and_run(tmp_path: Path) -> None:
     import argparse
 
-    from bridge.cli.train import add_train_commands, run_train_command
+    from replay.train_cli import add_train_commands, run_train_command
 
     parser = argparse.ArgumentParser(prog="lvd")
     add_train_commands(parser.add_subparsers(dest="command", required=True))

@@ -1,0 +1,63 @@
+"""`lvd train all` end to end on tiny data: every stage, one DAgger round, the report and the
+weights; run again, every stage resumes from what it wrote instead of redoing it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from bridge.cli.main import main
+from perception.weights import load_lvd
+
+SMOKE = [
+    "train", "all", "--seed", "0", "--episodes", "2", "--epochs", "1", "--pilot-epochs", "1",
+    "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
+    "--dagger-epochs", "1", "--dagger-seed", "600000",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
+    root = tmp_path_factory.mktemp("train-all")
+    out, work = root / "models", root / "work"
+    argv = [*SMOKE, "-o", str(out), "--work", str(work), "--report", str(root / "report.md")]
+    assert main(argv) == 0
+    return out, work, (root / "report.md").read_text()
+
+
+def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
+    out, work, report = trained
+    assert json.loads((work / "dataset" / "meta.json").read_text())["episodes"] == 2
+    round_meta = json.loads((work / "dagger-1" / "meta.json").read_text())
+    assert round_meta["episodes"] == 1 and round_meta["beta"] == 0.5 and round_meta["samples"] > 0
+    assert (work / "dagger-1" / "learner.pt").exists()  # the network that drove the round
+    # the round's fine-tuning continued the imitation's epochs: 1 + 1
+    assert torch.load(work / "dagger-1.ckpt", weights_only=False)["epoch"] == 2
+    _, meta = load_lvd(out / "lvd.pt")
+    assert meta["stage"] == "imitation+dagger" and "route_candidates" in meta
+    assert "## DAgger" in report and "Round 1: the teacher's share beta 0.50" in report
+    assert "| dagger |" in report  # its wall time in the stage table
+
+
+def test_shipped_weights_are_the_last_rounds(trained: tuple[Path, Path, str]) -> None:
+    out, work, _ = trained
+    net, _ = load_lvd(out / "lvd.pt")
+    tuned = torch.load(work / "dagger-1.ckpt", weights_only=False)["model"]
+    imitation = torch.load(work / "imitation.ckpt", weights_only=False)["model"]
+    name = "q_latent.weight"  # trained in imitation (the candidates' ranking) and in the fine-tuning
+    assert not torch.equal(tuned[name], imitation[name])  # the fine-tuning moved the network
+    shipped = net.state_dict()[name].float()
+    assert torch.allclose(shipped, tuned[name].float(), atol=0.05 * float(tuned[name].abs().max()) + 1e-6)
+
+
+def test_a_second_run_resumes_every_stage(trained: tuple[Path, Path, str], capfd: pytest.CaptureFixture[str]) -> None:
+    out, work, _ = trained
+    shard = next((work / "dagger-1").glob("dagger-1-*.npz"))
+    stamp = shard.stat().st_mtime_ns
+    assert main([*SMOKE, "-o", str(out), "--work", str(work), "--report", str(out / "again.md")]) == 0
+    err = capfd.readouterr().err
+    assert "[dagger round 1" not in err  # the shard was kept, nothing driven again
+    assert "resumed" in err and shard.stat().st_mtime_ns == stamp
