@@ -72,6 +72,7 @@ from bridge.daemon.stop_steering import StopSteering
 from bridge.daemon.supervisor import ENGAGE_SUFFIX, STANDSTILL_MPS, Supervisor
 from bridge.record.live_view import LiveView
 from bridge.record.log_writer import LogWriter
+from bridge.record.scene_candidates import logged_candidates
 from bridge.runtime.aio import TASK_CANCEL_TIMEOUT, cancel_and_wait
 from bridge.runtime.gc_pauses import GcPauseMonitor, freeze_startup_heap
 from bridge.runtime.service import AsyncService
@@ -211,6 +212,7 @@ class Daemon(AsyncService):
                     compression=s.log.compression,
                     sync_interval_s=s.log.sync_interval_s,
                     sink=self.live_view,
+                    candidates=logged_candidates(self.policy),
                 )
                 stack.push_async_callback(core.log.aclose)
             session = stack.enter_context(open_session(s.zenoh))

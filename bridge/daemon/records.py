@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -115,4 +116,6 @@ def mpc_record(out: ControlOutput) -> dict[str, Any]:
         "fallback_reason": stats.fallback_reason,
         "consecutive_failures": stats.consecutive_failures,
         "stop_requested": stats.stop_requested,
+        # LVD-NMPC with candidates: the one driven and what they were built from (the log's scene)
+        "candidate": None if out.candidate is None else dataclasses.asdict(out.candidate),
     }

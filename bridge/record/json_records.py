@@ -37,6 +37,17 @@ class Perception(_Record):
     latency_ms: float = Field(description="camera frame stamp -> perception done, ms")
 
 
+class CandidateDrive(_Record):
+    """LVD-NMPC's candidate driven at a control step and the inputs the candidates were built from."""
+
+    index: int = Field(ge=0, description="the candidate driven (offset-major: offset index * levels + level index)")
+    x: float = Field(description="the pose the candidates start from, m (map frame)")
+    y: float = Field(description="m (map frame)")
+    heading: float = Field(description="rad")
+    speed: float = Field(description="the speed the candidates start from (the last command, lagged), m/s")
+    allowed: float = Field(description="the candidates' level 1, the allowed speed, m/s")
+
+
 class MpcStats(_Record):
     """One control step's MPC solve."""
 
@@ -52,6 +63,9 @@ class MpcStats(_Record):
     fallback_reason: str | None = Field(description="why it fell back")
     consecutive_failures: int = Field(ge=0, description="failed solves in a row")
     stop_requested: bool = Field(description="the MPC asked for the minimum-risk stop")
+    candidate: CandidateDrive | None = Field(
+        default=None, description="LVD-NMPC with candidates: the one driven (none: another policy, an older log)"
+    )
 
 
 class Latency(_Record):

@@ -90,6 +90,7 @@ SCENE_MAP_TOPIC: Final = "/scene/map"  # foxglove.SceneUpdate: route and road ed
 SCENE_PLAN_TOPIC: Final = "/scene/plan"  # desired and predicted trajectories, vehicle footprint
 SCENE_DETECTED_TOPIC: Final = "/scene/obstacles/detected"  # the policy's obstacles
 SCENE_TRUTH_TOPIC: Final = "/scene/obstacles/true"  # the simulator's obstacles (sim runs)
+SCENE_CANDIDATES_TOPIC: Final = "/scene/candidates"  # LVD-NMPC's candidate trajectories, the driven one highlighted
 CALIBRATION_TOPIC: Final = "/camera/front/calibration"  # foxglove.CameraCalibration
 TF_STATIC_TOPIC: Final = "/tf_static"  # foxglove.FrameTransform base_link -> camera_front
 LOG_TOPIC: Final = "/log"  # foxglove.Log: /events for Foxglove's Log panel
@@ -402,6 +403,7 @@ def static_channels() -> dict[str, ChannelSpec]:
         protobuf_channel(SCENE_PLAN_TOPIC, SceneUpdate),
         protobuf_channel(SCENE_DETECTED_TOPIC, SceneUpdate),
         protobuf_channel(SCENE_TRUTH_TOPIC, SceneUpdate),
+        protobuf_channel(SCENE_CANDIDATES_TOPIC, SceneUpdate),
     ]
     specs += list(decoded_channels().values())
     return {spec.topic: spec for spec in specs}
@@ -440,6 +442,7 @@ __all__ = [
     "PROFILE",
     "RAW_IMAGE_TOPIC",
     "RECOVERY_METADATA",
+    "SCENE_CANDIDATES_TOPIC",
     "SCENE_DETECTED_TOPIC",
     "SCENE_MAP_TOPIC",
     "SCENE_PLAN_TOPIC",

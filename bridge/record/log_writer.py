@@ -68,6 +68,7 @@ from bridge.record.log_format import (
 from bridge.record.log_thread import Item, ItemKind, LogThread, RecordSink
 from bridge.record.scene import Box, SceneMirror
 from bridge.wire.messages import CameraFrame, ImageEncoding, Message, Odometry, Plan
+from perception.candidates import CandidateSettings
 from vehicle.can_db import database
 from vehicle.params import VehicleParams
 
@@ -143,8 +144,10 @@ class LogWriter(LogThread):
         batch_interval_s: float = 0.02,
         sync_interval_s: float | None = 1.0,
         sink: RecordSink | None = None,
+        candidates: CandidateSettings | None = None,
     ) -> None:
-        """`sink`: also given every record written (the live view, `bridge.record.live_view`)."""
+        """`sink`: also given every record written (the live view, `bridge.record.live_view`);
+        `candidates`: the LVD policy's candidate settings, for `/scene/candidates` (None: none)."""
         if not _RUN_NAME.match(run_name):
             raise ValueError(f"run name {run_name!r}: use letters, digits, '.', '_' or '-' (at most 64)")
         if compression not in COMPRESSION_TYPES:
@@ -180,7 +183,7 @@ class LogWriter(LogThread):
             queue_bytes=queue_bytes,
             batch_interval_s=batch_interval_s,
             sync_interval_s=sync_interval_s,
-            scene=SceneMirror(vehicle),
+            scene=SceneMirror(vehicle, candidates),
             sink=sink,
         )
 

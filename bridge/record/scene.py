@@ -8,6 +8,8 @@ does no extra work:
   logs a route on change only: a live viewer that joins later, or Foxglove seeking, gets it again);
 - `/scene/plan`: the desired trajectory (the chosen candidate / z_d), the MPC's predicted
   trajectory (map) and the vehicle footprint (base_link), from a plan at most every `PLAN_PERIOD_S`;
+- `/scene/candidates`: LVD-NMPC's candidate trajectories, the driven one highlighted, coloured by
+  their scores (`bridge.record.scene_candidates`; from `/mpc/solver` and `/perception` records);
 - `/scene/obstacles/detected`: the obstacles the policy believes in (DWA-NMPC's tracked circles
   from `/perception`), red; `/scene/obstacles/true`: the simulator's truth (`write_scene_truth`), grey;
 - `/camera/front/calibration` (`foxglove.CameraCalibration`) with each camera frame that carries
@@ -44,14 +46,18 @@ from bridge.record.log_format import (
     LOG_TOPIC,
     MAP_FRAME,
     PERCEPTION_TOPIC,
+    SCENE_CANDIDATES_TOPIC,
     SCENE_DETECTED_TOPIC,
     SCENE_MAP_TOPIC,
     SCENE_PLAN_TOPIC,
     SCENE_TRUTH_TOPIC,
+    SOLVER_TOPIC,
     TF_STATIC_TOPIC,
     seconds_to_ns,
 )
+from bridge.record.scene_candidates import CANDIDATES_PERIOD_S, candidates_scene
 from bridge.wire.messages import CameraFrame, Message, PathPoint, Plan, Route
+from perception.candidates import CandidateSettings
 from vehicle.camera import CameraGeometry
 from vehicle.params import VehicleParams
 
@@ -234,8 +240,12 @@ def log_message(event: Mapping[str, Any], log_time_ns: int) -> Log:
 class SceneMirror:
     """The writer thread's scene state: which scene records an item adds, and when (writer thread only)."""
 
-    def __init__(self, params: VehicleParams | None) -> None:
+    def __init__(self, params: VehicleParams | None, candidates: CandidateSettings | None = None) -> None:
+        """`candidates`: the LVD policy's candidate settings (None: no `/scene/candidates`)."""
         self.params = params
+        self.candidates = candidates
+        self._route_xy: np.ndarray[Any, Any] | None = None  # the last route's points, for the candidates
+        self._scores: Sequence[float] | None = None  # the last frame's candidate scores
         scale = params.length if params is not None else 4.77
         self._line_width = 0.03 * scale  # m
         self._obstacle_height = HEIGHT_PER_LENGTH * scale
@@ -280,6 +290,8 @@ class SceneMirror:
             return out
         if isinstance(message, Route):
             key = (message.route_id, message.waypoints)
+            if message is not self._route:
+                self._route_xy = np.array([(w.x, w.y) for w in message.waypoints], dtype=float)
             self._route = message
             if key == self._map_key and not self._due(SCENE_MAP_TOPIC, log_time, MAP_REFRESH_S):
                 return []
@@ -292,9 +304,13 @@ class SceneMirror:
         return [self._record(SCENE_MAP_TOPIC, log_time, log_time, update.SerializeToString())]
 
     def for_json(self, topic: str, payload: Mapping[str, Any], log_time: int) -> list[Record]:
-        """The detected obstacles of a `/perception` record (10 Hz, and once more when they go)."""
+        """The detected obstacles of a `/perception` record (10 Hz, and once more when they go);
+        the candidates of an `/mpc/solver` record (`CANDIDATES_PERIOD_S`)."""
+        if topic == SOLVER_TOPIC:
+            return self._candidates(payload, log_time)
         if topic != PERCEPTION_TOPIC:
             return []
+        self._scores = payload.get("scores")
         obstacles = payload.get("obstacles") or []
         if not obstacles and not self._detected_shown:
             return []
@@ -304,6 +320,26 @@ class SceneMirror:
         stamp = seconds_to_ns(float(payload.get("frame_stamp", 0.0))) or log_time
         update = detected_scene(obstacles, stamp, self._obstacle_height)
         return [self._record(SCENE_DETECTED_TOPIC, log_time, stamp, update.SerializeToString())]
+
+    def _candidates(self, payload: Mapping[str, Any], log_time: int) -> list[Record]:
+        drive = payload.get("candidate")
+        if (
+            drive is None
+            or self.candidates is None
+            or self.params is None
+            or self._route_xy is None
+            or len(self._route_xy) < 2
+            or not self._due(SCENE_CANDIDATES_TOPIC, log_time, CANDIDATES_PERIOD_S)
+        ):
+            return []
+        stamp = seconds_to_ns(float(payload.get("stamp", 0.0))) or log_time
+        try:
+            update = candidates_scene(
+                self._route_xy, drive, self._scores, self.params, self.candidates, stamp, self._line_width
+            )
+        except (ValueError, KeyError, TypeError):  # a record these settings do not fit: no scene, the log goes on
+            return []
+        return [self._record(SCENE_CANDIDATES_TOPIC, log_time, stamp, update.SerializeToString())]
 
     def for_event(self, event: Mapping[str, Any], sequence: int, log_time: int) -> Record:
         return LOG_TOPIC, sequence, log_time, log_message(event, log_time).SerializeToString()

@@ -130,6 +130,20 @@ class PerceptionOutput:
 
 
 @dataclass(frozen=True)
+class CandidateDrive:
+    """LVD-NMPC's choice among its route-relative candidates at one control step: what the log
+    needs to draw all of them as the policy would build them (`perception.candidates`), off the
+    control path (the log writer's thread builds them; the step only hands over these numbers)."""
+
+    index: int  # the candidate driven (offset-major, `perception.candidates.candidate_grid`)
+    x: float  # m, map frame: the pose the candidates start from (the smoothed state)
+    y: float
+    heading: float  # rad
+    speed: float  # m/s the candidates start from (the speed last commanded, lagged)
+    allowed: float  # m/s, the candidates' level 1 (`perception.candidates.allowed_speed`)
+
+
+@dataclass(frozen=True)
 class ControlOutput:
     """One control step."""
 
@@ -147,6 +161,7 @@ class ControlOutput:
     stop_requested: bool  # the controller cannot go on: the daemon starts the minimum-risk stop
     compute_s: float  # s, time of this control step
     note: str | None = None  # why the step fell back or requested the stop
+    candidate: CandidateDrive | None = None  # LVD-NMPC with candidates: the one driven and their inputs
 
 
 class DrivingPolicy(Protocol):

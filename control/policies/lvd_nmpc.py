@@ -13,6 +13,7 @@ Both track with Q = diag(w), R = diag(1 - w)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import ClassVar, Protocol
@@ -22,6 +23,7 @@ import numpy as np
 from control.mpc.settings import MpcSettings
 from control.policies.candidate_choice import CandidateChooser, ChoiceSettings
 from control.policies.interface import (
+    CandidateDrive,
     ControlOutput,
     FloatArray,
     Image,
@@ -98,6 +100,7 @@ class LvdNmpcPolicy:
         self._hint: float | None = None  # arc length of the vehicle's last projection on the route, m
         self._route: RouteView | None = None  # the route the hint and the anchor are on
         self._allowed: tuple[float, float] | None = None  # (frame stamp, the candidates' level 1 there, m/s)
+        self._drive: CandidateDrive | None = None  # this step's choice, for the log (ControlOutput.candidate)
 
     def reset(self) -> None:
         self.perception.reset()
@@ -149,6 +152,7 @@ class LvdNmpcPolicy:
         # the profile starts at the speed last commanded: the powertrain lags (0.6 s on the passenger
         # car), so starting it at the measured speed would ask for almost no acceleration
         v0 = lagged_command(self._speed_cmd, state.speed, p)
+        self._drive = None
         if self.candidates is not None:
             if perception.scores is None or not bool(np.all(np.isfinite(perception.scores))):
                 return stop_output(state, perception, t0, "no finite candidate scores")
@@ -159,6 +163,8 @@ class LvdNmpcPolicy:
         k_x, k_y, k_rho = self.h_gains
         h = vision_dynamics_term(c, w, k_x, k_y, k_rho)
         out = self.tracker.track(state, perception, desired, perception.c, w, h, t0)
+        if self._drive is not None:  # six numbers: the log's writer thread draws the candidates from them
+            out = dataclasses.replace(out, candidate=self._drive)
         self._speed_cmd = out.speed if math.isfinite(out.speed) else None
         return out
 
@@ -183,6 +189,7 @@ class LvdNmpcPolicy:
         if w < STOP_WIDTH:  # that offset's stop
             k = int(np.argmin(np.abs(offsets - offsets[k]) + 10.0 * levels))
         self.chosen = k
+        self._drive = CandidateDrive(k, state.x, state.y, state.heading, float(v0), float(top))
         cand = build_candidates(route.xy, state.pose, v0, top, p, cfg, only=k)  # the one driven
         target = float(cand.offset[0])
         a = self._anchor

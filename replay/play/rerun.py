@@ -33,6 +33,7 @@ from bridge.daemon.policy_setup import build_from_settings
 from bridge.daemon.records import PERCEPTION_TOPIC, mpc_record, plan_message
 from bridge.record.log_format import SOLVER_TOPIC, lvd_topic
 from bridge.record.log_writer import LogWriter
+from bridge.record.scene_candidates import logged_candidates
 from bridge.wire.messages import Plan
 from control.policies.interface import DrivingPolicy, PerceptionOutput, RouteView, VehicleState
 from replay.log.reader import read_log
@@ -193,7 +194,14 @@ def rerun_log(
     pol, used_hash = build_for_log(settings, params)
     report = RerunReport(src, None, pol.name, weights_hash_logged=head.weights_hash, weights_hash_used=used_hash)
     writer = (
-        LogWriter(output, f"rerun-{pol.name}", config=head.config, vehicle=params, weights_hash=used_hash)
+        LogWriter(
+            output,
+            f"rerun-{pol.name}",
+            config=head.config,
+            vehicle=params,
+            weights_hash=used_hash,
+            candidates=logged_candidates(pol),
+        )
         if output is not None
         else None
     )

@@ -226,8 +226,9 @@ def _check_demo_log(run_dir: Path) -> None:
                 if model is not None:
                     model.model_validate_json(message.data)
     assert all(counts.values()), counts
-    # the shipped layout opens on it: every channel it names has messages
-    layout_needs = set(layout_topics(load_layout()))
+    # the shipped layout opens on it: every channel it names has messages (but LVD-NMPC's candidates:
+    # the demo drives DWA-NMPC; tests/examples/test_example_log.py checks them in an LVD-NMPC log)
+    layout_needs = set(layout_topics(load_layout())) - {"/scene/candidates"}
     present = {c.topic for c in log_info(run_dir).channels if c.messages}
     assert layout_needs <= present, sorted(layout_needs - present)
     static = [r.value for r in read_log(run_dir, topics=["/tf_static"])]
