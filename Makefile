@@ -19,7 +19,7 @@ INDEX_ARGS := $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
 COMPILE := CUSTOM_COMPILE_COMMAND="make lock" $(BIN)/pip-compile --quiet --generate-hashes --allow-unsafe \
 	--strip-extras --no-emit-find-links --no-emit-index-url $(INDEX_ARGS)
 
-.PHONY: all venv demo test test-vcan lint lock upgrade clean
+.PHONY: all venv demo test test-vcan lint lock upgrade clean example-log preview
 
 all: test
 
@@ -42,6 +42,14 @@ venv: $(STAMP)
 
 demo: venv
 	$(BIN)/lvd demo
+
+# the committed example log (a few seconds of the LVD-NMPC demo with its CAN frames) and the
+# README's picture of the Foxglove layout drawn from it
+example-log: venv
+	$(BIN)/python examples/make_example_log.py
+
+preview: venv
+	$(BIN)/python -m replay.log.preview examples/demo-lvd-nmpc -o docs/foxglove/preview.png
 
 # s: the suite takes 6-10 min on two cores; a hang ends here, not at CI's limit
 TEST_TIMEOUT ?= 1800

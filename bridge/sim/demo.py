@@ -29,6 +29,7 @@ from bridge.record.log_writer import LogWriter
 from bridge.runtime.aio import wait_event
 from bridge.sim.service import SimService
 from bridge.zenoh.session import ZenohSettings, free_loopback_port
+from perception.frames import JPEG_QUALITY
 from vehicle.sim.metrics import demo_errors
 from vehicle.sim.routes import params_for
 from vehicle.sim.world import Outcome
@@ -145,7 +146,13 @@ class _Operator:
 
 
 def demo_sim(
-    settings: DaemonSettings, route: str, seed: int, endpoint: str, channel: str, camera_hz: float = 20.0
+    settings: DaemonSettings,
+    route: str,
+    seed: int,
+    endpoint: str,
+    channel: str,
+    camera_hz: float = 20.0,
+    jpeg_quality: int = JPEG_QUALITY,
 ) -> SimService:
     """The simulated vehicle of the demo: listening on `endpoint`, its ECUs on virtual `channel`."""
     return SimService(
@@ -156,6 +163,7 @@ def demo_sim(
         vehicle=settings.vehicle,
         params=params_for(route),
         camera_hz=camera_hz,
+        jpeg_quality=jpeg_quality,
     )
 
 
@@ -172,14 +180,16 @@ async def run_demo(
     stop: asyncio.Event | None = None,
     camera_hz: float = 20.0,
     foxglove: str | None = None,
+    jpeg_quality: int = JPEG_QUALITY,
 ) -> DemoResult:
     """Drive `route` until the goal, a crash, `duration` s or `stop`; the summary. `foxglove`:
-    HOST:PORT of a live view of the daemon's log (None: none)."""
+    HOST:PORT of a live view of the daemon's log (None: none); `jpeg_quality`: the simulated
+    camera's (lower: a smaller log, as `examples/make_example_log.py` uses)."""
     endpoint = endpoint or f"tcp/127.0.0.1:{free_loopback_port()}"
     channel = f"lvd-demo-{os.getpid()}-{time.monotonic_ns()}"
     settings = demo_settings(policy, route, endpoint, channel, out, overrides, foxglove)
     params = params_for(route)
-    sim = demo_sim(settings, route, seed, endpoint, channel, camera_hz)
+    sim = demo_sim(settings, route, seed, endpoint, channel, camera_hz, jpeg_quality)
     say = report or (lambda _line: None)
     samples: list[tuple[float, float, float, float, float]] = []
     curv: list[tuple[float, float]] = []

@@ -36,7 +36,7 @@ from bridge.sim.vehicle import camera_frame, odometry_message, route_message, si
 from bridge.wire.messages import CameraFrame, Odometry, Route
 from bridge.zenoh.pubsub import Publisher
 from bridge.zenoh.session import ZenohSettings, open_session
-from perception.frames import encode_jpeg
+from perception.frames import JPEG_QUALITY, encode_jpeg
 from vehicle.params import VehicleParams
 from vehicle.sim.plant import Odometry as PlantOdometry
 from vehicle.sim.routes import params_for, road
@@ -76,9 +76,14 @@ class SimService(AsyncService):
         odometry_hz: float = 100.0,
         route_period: float = ROUTE_PERIOD,
         opener: BusOpener = open_bus,
+        jpeg_quality: int = JPEG_QUALITY,
     ) -> None:
+        """`jpeg_quality`: the camera's JPEG quality, 1..100 (lower: smaller frames and logs)."""
         if camera_hz <= 0 or odometry_hz <= 0 or route_period <= 0:
             raise ValueError("camera_hz, odometry_hz and route_period must be positive")
+        if not 1 <= jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
+        self.jpeg_quality = jpeg_quality
         self.road = road(route)
         self.params = params or params_for(route)
         self.seed = seed
@@ -214,7 +219,7 @@ class SimService(AsyncService):
             self.counters.camera += 1
 
     def _render_jpeg(self, pose: tuple[float, float, float], t: float, frame: int) -> bytes:
-        return encode_jpeg(self.camera.render_world(self.world, pose, t, frame))
+        return encode_jpeg(self.camera.render_world(self.world, pose, t, frame), self.jpeg_quality)
 
     async def _route_loop(self) -> None:
         async for _ in ticks(self.route_period):

@@ -77,6 +77,8 @@ class McapCanReader(MessageReader):
                 yield record.value
         for line in self.reader.damage_report():
             log.warning("%s: %s", self.path, line)
+        if self.frames == 0:  # python-can's tools write an empty file without a word
+            log.warning("%s: no CAN frames on /can/tx or /can/rx (was it written with log.raw_can=false?)", self.path)
 
     def stop(self) -> None:
         pass  # the reader holds no open file between iterations

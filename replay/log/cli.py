@@ -1,4 +1,5 @@
-"""`lvd log info FILE`, `lvd log recover FILE -o OUT` and `lvd log export FILE --format csv`.
+"""`lvd log info LOG`, `lvd log recover FILE -o OUT` and `lvd log export LOG --format csv|asc|blf`
+(LOG: a part-NNNN.mcap file or a run directory).
 
 The `lvd` CLI (bridge/cli/main.py) wires these in with
 
@@ -22,6 +23,7 @@ from typing import Any
 from bridge.cli.conventions import add_list, add_out
 from bridge.record.log_format import LogFormatError
 from bridge.record.log_writer import COMPRESSION_TYPES
+from replay.log.can_export import CAN_FORMATS, export_can
 from replay.log.cli_support import run_subcommand, standalone_main
 from replay.log.csv_export import export_csv
 from replay.log.tools import format_info, log_info, recover_log
@@ -44,10 +46,23 @@ def add_log_commands(subparsers: Any) -> argparse.ArgumentParser:
     recover.add_argument("--force", action="store_true", help="overwrite the new file if it exists")
     recover.set_defaults(log_handler=_recover)
 
-    export = sub.add_parser("export", help="numeric channels to one CSV file per channel (pandas, spreadsheets)")
+    export = sub.add_parser(
+        "export",
+        help="numeric channels to one CSV file per channel (pandas, spreadsheets), or the CAN frames to ASC / BLF",
+    )
     export.add_argument("file", help="a part-NNNN.mcap file or a run directory")
-    export.add_argument("--format", choices=["csv"], default="csv", help="output format (csv)")
-    add_out(export, default=None, help="output directory (default: <file stem>-csv next to the log)", old_output=False)
+    export.add_argument(
+        "--format",
+        choices=["csv", *CAN_FORMATS],
+        default="csv",
+        help="csv: a directory of CSV files; asc, blf: the CAN frames (/can/tx, /can/rx) by python-can's writers",
+    )
+    add_out(
+        export,
+        default=None,
+        help="output directory (csv) or file (asc, blf); default: <log name>-csv or <log name>.<format> beside it",
+        old_output=False,
+    )
     add_list(export, "--topics", default=None, help="comma-separated channels, exactly these (default: numeric ones)")
     export.add_argument("--quiet", action="store_true", help="no progress output")
     export.set_defaults(log_handler=_export)
@@ -82,6 +97,8 @@ def _recover(args: argparse.Namespace) -> int:
 
 def _export(args: argparse.Namespace) -> int:
     source = Path(args.file)
+    if args.format in CAN_FORMATS:
+        return _export_can(source, args)
     out = Path(args.out) if args.out else source.with_name(source.stem + "-csv")
     if args.topics:
         known = sorted(c.topic for c in log_info(source).channels)
@@ -105,6 +122,17 @@ def _export(args: argparse.Namespace) -> int:
         print(f"{path}  {report.rows[topic]} rows  ({topic})")
     if not report.files:
         print(f"lvd log export: nothing to export from {source} (no numeric channel with messages)", file=sys.stderr)
+    return 0
+
+
+def _export_can(source: Path, args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else source.with_name(f"{source.stem}.{args.format}")
+    if out.suffix.lower() != f".{args.format}":
+        out = out.with_name(f"{out.name}.{args.format}")
+    report = export_can(source, out)
+    for line in report.damage:
+        print(f"lvd log export: warning: {line}", file=sys.stderr)
+    print(f"{report.output}  {report.frames} CAN frames")  # none: the reader warned (log.raw_can=false)
     return 0
 
 
