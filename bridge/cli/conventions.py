@@ -6,6 +6,8 @@
 - `-o/--out DIR`: where a command writes (was `-o/--output` in places).
 - `--zenoh-listen EP` / `--zenoh-connect EP` (was `--listen` / `--connect` in places).
 - Lists are comma-separated (`--routes a,b`); space-separated words still work where they did.
+- `-v/--verbose` (debug logging) and `-q/--quiet` (warnings and errors only, no progress output) on
+  every command and subcommand, before or after its name (`lvd -q train all`, `lvd train all -q`).
 
 An old spelling works as before and says once, on stderr, which one replaces it.
 """
@@ -18,6 +20,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from vehicle.params import PRESETS
+from vehicle.progress import set_quiet
 
 
 def _warn(parser: argparse.ArgumentParser, option: str | None, new: str) -> None:
@@ -121,3 +124,46 @@ class _Flatten(argparse.Action):
         current = getattr(namespace, self.dest, None)
         items = [item for word in values for item in word]
         setattr(namespace, self.dest, [*(current or []), *items])
+
+
+def add_verbosity(parser: argparse.ArgumentParser) -> None:
+    """`-v/--verbose` and `-q/--quiet` on `parser` and on every subcommand under it, at any depth.
+
+    Only the top parser has the defaults (False): the subcommands' are SUPPRESS, so a subparser that
+    is not given the flag leaves the namespace alone instead of resetting `lvd -v run` to False
+    (argparse copies a subparser's defaults over the parent's). Call it once the subcommands exist."""
+    _verbosity(parser, default=False)
+    for sub in _subcommands(parser):
+        _walk(sub)
+
+
+def _walk(parser: argparse.ArgumentParser) -> None:
+    _verbosity(parser, default=argparse.SUPPRESS)
+    for sub in _subcommands(parser):
+        _walk(sub)
+
+
+def _verbosity(parser: argparse.ArgumentParser, *, default: Any) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("-v", "--verbose", action="store_true", default=default, help="debug logging")
+    group.add_argument(
+        "-q", "--quiet", action="store_true", default=default, help="warnings and errors only, no progress output"
+    )
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The parsers of `parser`'s subcommands (each once: an alias names the same parser)."""
+    found: dict[int, argparse.ArgumentParser] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                found.setdefault(id(sub), sub)
+    return list(found.values())
+
+
+def apply_verbosity(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """After parsing: -v with -q at different levels (`lvd -v run -q`) is the error it is in one
+    parser; -q silences the progress reporters (vehicle.progress). Logging is the caller's."""
+    if args.verbose and args.quiet:
+        parser.error("argument -q/--quiet: not allowed with argument -v/--verbose")
+    set_quiet(args.quiet)

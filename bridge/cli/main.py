@@ -16,7 +16,7 @@ from typing import Any
 import argcomplete
 
 from bridge.can.bus import CanSettings, CanSetupError
-from bridge.cli.conventions import add_preset
+from bridge.cli.conventions import add_preset, add_verbosity, apply_verbosity
 from bridge.cli.registry import registered
 from bridge.runtime.aio import wait_event
 from bridge.runtime.log_lines import configure_logging
@@ -65,7 +65,6 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The whole parser; with `argv`, only the command it names gets its full arguments (the other
     commands are listed for --help without importing their modules)."""
     parser = argparse.ArgumentParser(prog="lvd", description="LVD-NMPC vehicle control service")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument(
         "--version", action="store_true", help="print the version and exit (with -v: the weights and dependencies)"
     )
@@ -93,6 +92,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
             for name, text in zip(lazy.commands, lazy.help.split(" | "), strict=True):
                 stub = sub.add_parser(name, help=text, add_help=False)
                 stub.add_argument("rest", nargs=argparse.REMAINDER)
+    add_verbosity(parser)
     return parser
 
 
@@ -180,9 +180,11 @@ def _main(argv: Sequence[str] | None) -> int:
         # argcomplete answers and exits here
         typed = os.environ.get("COMP_LINE", "").split()[1:]
         argcomplete.autocomplete(build_parser(typed))
-    args = build_parser(words).parse_args(words)
+    parser = build_parser(words)
+    args = parser.parse_args(words)
     args.argv = words  # the exact command, for reports
-    configure_logging(args.verbose)
+    apply_verbosity(parser, args)
+    configure_logging(args.verbose, quiet=args.quiet)
     if not args.verbose:
         logging.getLogger("can").setLevel(logging.WARNING)  # python-can's INFO chatter per socket
     if args.command in ("run", "engage", "demo", "sim", "bench", "ecu-sim"):

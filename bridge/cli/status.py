@@ -32,7 +32,7 @@ from rich.live import Live
 from rich.text import Text
 
 from bridge.cli.client_session import client_settings
-from bridge.cli.conventions import add_zenoh_endpoints
+from bridge.cli.conventions import add_verbosity, add_zenoh_endpoints, apply_verbosity
 from bridge.runtime.log_lines import configure_logging
 from bridge.runtime.stop_signal import stop_event
 from bridge.wire.messages import InputHealth, Status, key_expr
@@ -313,8 +313,10 @@ def _number(value: object) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lvd", description="LVD-NMPC daemon status")
     add_status_command(parser.add_subparsers(dest="command", required=True))
+    add_verbosity(parser)
     args = parser.parse_args(["status", *(sys.argv[1:] if argv is None else argv)])
-    configure_logging(verbose=False)
+    apply_verbosity(parser, args)
+    configure_logging(args.verbose, quiet=args.quiet)
     return run_status_command(args)
 
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bridge.cli.conventions import add_list, add_out, add_preset
+from bridge.cli.conventions import add_list, add_out, add_preset, add_verbosity, apply_verbosity
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
 from control.reference import Path as RefPath
@@ -366,7 +366,9 @@ def run_train_command(args: argparse.Namespace, argv: Sequence[str] | None = Non
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bridge.cli.train", description="LVD-NMPC training")
     _add_subcommands(parser.add_subparsers(dest="train_command", required=True))
+    add_verbosity(parser)
     args = parser.parse_args(argv)
+    apply_verbosity(parser, args)
     return run_train_command(args, argv)
 
 

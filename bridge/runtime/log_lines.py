@@ -64,11 +64,13 @@ def stderr_is_journal(stream: TextIO | None = None, environ: Mapping[str, str] |
     return (stat.st_dev, stat.st_ino) == expected
 
 
-def configure_logging(verbose: bool, journald: bool | None = None, *, stream: TextIO | None = None) -> logging.Handler:
+def configure_logging(
+    verbose: bool, journald: bool | None = None, *, stream: TextIO | None = None, quiet: bool = False
+) -> logging.Handler:
     """Route all logging to one stderr handler (replacing the root's handlers); returns it.
 
-    `journald` None detects it (`stderr_is_journal`). DEBUG with `verbose`, else INFO with the
-    chatty libraries at WARNING."""
+    `journald` None detects it (`stderr_is_journal`). DEBUG with `verbose`, WARNING with `quiet`,
+    else INFO with the chatty libraries at WARNING."""
     stream = sys.stderr if stream is None else stream
     if journald is None:
         journald = stderr_is_journal(stream)
@@ -79,7 +81,7 @@ def configure_logging(verbose: bool, journald: bool | None = None, *, stream: Te
         root.removeHandler(old)
         old.close()
     root.addHandler(handler)
-    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    root.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
     for name in QUIET_LIBRARIES:
         logging.getLogger(name).setLevel(logging.NOTSET if verbose else logging.WARNING)
     return handler

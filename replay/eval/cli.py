@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from bridge.cli.conventions import add_preset
+from bridge.cli.conventions import add_preset, add_verbosity, apply_verbosity
 from control.policies.factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS, PolicyError
 from control.policies.interface import POLICY_NAMES
 from replay.eval.methods import default_methods, is_world_method, method_names
@@ -279,8 +279,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lvd")
     sub = parser.add_subparsers(dest="command", required=True)
     add_eval_commands(sub)
+    add_verbosity(parser)
     raw = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(raw)
+    apply_verbosity(parser, args)
     args.argv = raw
     return run_eval_command(args)
 

@@ -49,7 +49,6 @@ def add_log_commands(subparsers: Any) -> argparse.ArgumentParser:
     export.add_argument("--format", choices=["csv"], default="csv", help="output format (csv)")
     add_out(export, default=None, help="output directory (default: <file stem>-csv next to the log)", old_output=False)
     add_list(export, "--topics", default=None, help="comma-separated channels, exactly these (default: numeric ones)")
-    export.add_argument("--quiet", action="store_true", help="no progress output")
     export.set_defaults(log_handler=_export)
     return parser
 

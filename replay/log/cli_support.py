@@ -9,6 +9,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from bridge.cli.conventions import add_verbosity, apply_verbosity
+
 
 def run_subcommand(args: argparse.Namespace, group: str, errors: tuple[type[Exception], ...]) -> int:
     """Run the handler that group `group`'s parser left in `args.<group>_handler`; one of `errors`
@@ -32,6 +34,9 @@ def standalone_main(
     """A command group as its own program (`python -m ...`, the tests): parse, log warnings, run."""
     parser = argparse.ArgumentParser(prog="lvd", description=description)
     add_commands(parser.add_subparsers(dest="command", required=True))
+    add_verbosity(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    apply_verbosity(parser, args)
+    level = logging.DEBUG if args.verbose else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     return run(args)

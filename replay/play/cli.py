@@ -69,7 +69,6 @@ def add_replay_commands(subparsers: Any) -> argparse.ArgumentParser:
     play.add_argument(
         "--wait-for-subscribers", type=float, default=0.0, metavar="S", help="wait up to S s for a subscriber"
     )
-    play.add_argument("--quiet", action="store_true", help="no progress line")
     play.add_argument(
         "--foxglove",
         nargs="?",
