@@ -16,7 +16,7 @@ import sys
 import time
 from collections.abc import Callable
 from types import TracebackType
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # rich is imported when a reporter starts: `lvd ecu-sim` on a small bench never pays for it
     from rich.console import Console
@@ -122,17 +122,21 @@ class Progress:
         """`n` more done; `line` (if any) is the status text."""
         self.update(self.completed + n, line)
 
-    def update(self, completed: float, line: str | None = None) -> None:
-        """`completed` done in all; `line` (if any) is the status text."""
+    def update(self, completed: float, line: str | None = None, *, total: float | None = None) -> None:
+        """`completed` done in all; `line` (if any) is the status text; `total` a total learnt late."""
         self.completed = completed
+        if total is not None:
+            self.total = total
         if self._quiet:
             return
         if self._report is not None:
             if line is not None:
                 self._report(line)
         elif self._bar is not None and self._task is not None:
-            fields = {} if line is None else {"status": line}
-            self._bar.update(self._task, completed=completed, **fields)
+            if line is None:
+                self._bar.update(self._task, completed=completed, total=self.total)
+            else:
+                self._bar.update(self._task, completed=completed, total=self.total, status=line)
         elif line is not None and self._due():
             self._write(line)
 
@@ -158,7 +162,7 @@ class Progress:
 
     def _write(self, line: str) -> None:
         # plain text as it is: rich's print would wrap a long line at 80 columns in a pipe
-        out: TextIO = self._output().file
+        out = self._output().file
         out.write(line + "\n")
         out.flush()
 

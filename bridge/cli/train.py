@@ -34,13 +34,15 @@ from perception.train.q_learning import EvalEpisode, QSettings, Tracker, run_pol
 from perception.train.report import STANDARD_NOTES, TrainingSummary, write_report
 from perception.weights import save_model
 from vehicle.params import PRESETS, VehicleParams, preset
+from vehicle.progress import Progress
+from vehicle.progress import say as say_line
 from vehicle.sim.world import evaluation_seeds
 
 FloatArray = Any
 
 
 def say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
+    say_line(line)  # stderr, silent under -q
 
 
 class MpcTracker:
@@ -177,7 +179,6 @@ def cmd_dataset(args: argparse.Namespace) -> int:
             camera_hz=args.camera_hz, max_time=args.max_time, steer_noise=args.steer_noise, teacher=args.teacher
         ),
         config=network_config(args.preset),
-        report=say,
     )
     return 0
 
@@ -197,7 +198,6 @@ def cmd_imitation(args: argparse.Namespace) -> int:
         _dataset_config(args.data[0]),
         settings,
         resume=args.resume,
-        report=say,
         rank_dump=args.rank_dump,
     )
     return 0
@@ -208,7 +208,7 @@ def cmd_qlearn(args: argparse.Namespace) -> int:
     vehicle = _vehicle_of(net.config)
     settings = QSettings(steps=args.steps, seed=args.seed)
     seeds = [args.seed + k for k in range(args.episode_seeds)]
-    result = train_q(net, _q_routes(vehicle, args.routes), seeds, mpc_tracker, settings, report=say)
+    result = train_q(net, _q_routes(vehicle, args.routes), seeds, mpc_tracker, settings)
     save_q_checkpoint(args.out, net, result, settings, str(args.init))
     say(f"qlearn: {result.updates} updates, {result.target_syncs} target syncs -> {args.out}")
     return 0
@@ -220,7 +220,7 @@ def cmd_pilotnet(args: argparse.Namespace) -> int:
     settings = PilotNetSettings(epochs=args.epochs, seed=args.seed, max_steps=args.max_steps)
     train_pilotnet(
         args.data, args.out, PilotNetConfig(steer_scale=preset(vehicle).max_steer), settings, lvd_config=cfg,
-        resume=args.resume, report=say,
+        resume=args.resume,
     )  # fmt: skip
     return 0
 
@@ -247,16 +247,17 @@ def ablation(
     out: list[EvalEpisode] = []
     total = 2 * len(routes) * len(seeds)
     t0 = time.perf_counter()
-    for use_q in (False, True):
-        for route in routes:
-            for seed in seeds:
-                ep = run_policy(net, route, seed, mpc_tracker, settings, use_q, max_time)
-                out.append(ep)
-                eta = (time.perf_counter() - t0) / len(out) * (total - len(out))
-                say(
-                    f"[ablation {len(out)}/{total}] {ep.policy} {route} seed {seed}: {ep.outcome} "
-                    f"progress {ep.progress:.2f}, ETA {eta:.0f} s"
-                )
+    with Progress("ablation", total) as progress:
+        for use_q in (False, True):
+            for route in routes:
+                for seed in seeds:
+                    ep = run_policy(net, route, seed, mpc_tracker, settings, use_q, max_time)
+                    out.append(ep)
+                    eta = (time.perf_counter() - t0) / len(out) * (total - len(out))
+                    progress.advance(
+                        line=f"[ablation {len(out)}/{total}] {ep.policy} {route} seed {seed}: {ep.outcome} "
+                        f"progress {ep.progress:.2f}, ETA {eta:.0f} s"
+                    )
     return out
 
 
@@ -283,14 +284,13 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
             max_time=args.max_time, steer_noise=args.steer_noise, c_horizon=args.c_horizon, teacher=args.teacher
         ),
         config=config,
-        report=say,
     )
     summary.wall_s["dataset"] = float(summary.dataset.get("wall_s", time.perf_counter() - t0))  # type: ignore[arg-type]
 
     t0 = time.perf_counter()
     im_ckpt = work / "imitation.ckpt"
     im_settings = ImitationSettings(epochs=args.epochs, seed=args.seed, max_steps=args.max_steps)
-    summary.imitation = run_imitation(data_dir, im_ckpt, config, im_settings, resume=True, report=say)
+    summary.imitation = run_imitation(data_dir, im_ckpt, config, im_settings, resume=True)
     if summary.imitation is not None and not summary.imitation.history:
         summary.notes.append("imitation resumed from a finished checkpoint (history in the checkpoint)")
     # resumed: the epochs' own times (the checkpoint's history) count, not this call's
@@ -302,7 +302,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         t0 = time.perf_counter()
         q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
         seeds = [args.seed, args.seed + 1]
-        summary.qlearn = train_q(net, vehicle_routes(args.preset), seeds, mpc_tracker, q_settings, report=say)
+        summary.qlearn = train_q(net, vehicle_routes(args.preset), seeds, mpc_tracker, q_settings)
         save_q_checkpoint(work / "qlearn.ckpt", net, summary.qlearn, q_settings, str(im_ckpt))
         summary.wall_s["qlearn"] = time.perf_counter() - t0
 
@@ -310,7 +310,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     pilot_cfg = PilotNetConfig(steer_scale=params.max_steer)
     pilot_settings = PilotNetSettings(epochs=args.pilot_epochs, seed=args.seed, max_steps=args.max_steps)
     pilot, summary.pilotnet = train_pilotnet(
-        data_dir, work / "pilotnet.ckpt", pilot_cfg, pilot_settings, lvd_config=config, resume=True, report=say
+        data_dir, work / "pilotnet.ckpt", pilot_cfg, pilot_settings, lvd_config=config, resume=True
     )
     summary.wall_s["pilotnet"] = max(time.perf_counter() - t0, summary.pilotnet.wall_s)
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import concurrent.futures
 import math
 import multiprocessing
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from bridge.record.log_writer import LogWriter
 from bridge.sim.vehicle import camera_frame, odometry_message, route_message, sigma_of
 from perception.frames import encode_jpeg
 from vehicle.params import VehicleParams
+from vehicle.progress import Progress
 from vehicle.sim.expert import Expert, ExpertConfig, default_max_time, path_labels
 from vehicle.sim.routes import ROUTES, params_for, road, route_names
 from vehicle.sim.step import CommandedEcus, SimDrive
@@ -213,7 +213,6 @@ def record(
 ) -> list[EpisodeResult]:
     """`episodes` episodes per route (all routes when None), world seeds seed .. seed + episodes - 1,
     in `jobs` worker processes (1: in this process). Progress lines go to `report` (stderr)."""
-    say = report or (lambda line: print(line, file=sys.stderr, flush=True))
     names = list(routes) if routes else route_names()
     for name in names:
         if name not in ROUTES:
@@ -222,9 +221,10 @@ def record(
         raise ValueError("episodes must be at least 1")
     seeds = list(range(seed, seed + episodes))
     warning = evaluation_seed_warning(seeds)
-    if warning is not None:
-        say(warning)
     total = len(names) * len(seeds)
+    progress = Progress("episodes", total, report=report)
+    if warning is not None:
+        progress.say(warning)
     jobs_list = [(name, s, params_for(name, vehicle_preset)) for name in names for s in seeds]
     results: list[EpisodeResult] = []
     wall0 = time.perf_counter()
@@ -232,30 +232,31 @@ def record(
     def done(r: EpisodeResult) -> None:
         results.append(r)
         timing = f"{r.duration:.1f} s sim, {r.wall_s:.1f} s wall"
-        say(f"[{len(results)}/{total}] {r.route} seed {r.seed}: {r.outcome.name} in {timing}")
+        progress.advance(line=f"[{len(results)}/{total}] {r.route} seed {r.seed}: {r.outcome.name} in {timing}")
 
-    if jobs <= 1:
-        for name, s, params in jobs_list:
-            done(record_episode(name, s, out_dir, params=params, camera_hz=camera_hz))
-    else:
-        # spawn: a clean interpreter per worker (no inherited threads of Zenoh, python-can or a writer)
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(min(jobs, total), mp_context=context) as pool:
-            futures = [
-                pool.submit(record_episode, name, s, out_dir, params=params, camera_hz=camera_hz)
-                for name, s, params in jobs_list
-            ]
-            for future in concurrent.futures.as_completed(futures):
-                done(future.result())
-        order = {(name, s): i for i, (name, s, _) in enumerate(jobs_list)}
-        results.sort(key=lambda r: order[(r.route, r.seed)])
+    with progress:
+        if jobs <= 1:
+            for name, s, params in jobs_list:
+                done(record_episode(name, s, out_dir, params=params, camera_hz=camera_hz))
+        else:
+            # spawn: a clean interpreter per worker (no inherited threads of Zenoh, python-can or a writer)
+            context = multiprocessing.get_context("spawn")
+            with concurrent.futures.ProcessPoolExecutor(min(jobs, total), mp_context=context) as pool:
+                futures = [
+                    pool.submit(record_episode, name, s, out_dir, params=params, camera_hz=camera_hz)
+                    for name, s, params in jobs_list
+                ]
+                for future in concurrent.futures.as_completed(futures):
+                    done(future.result())
+            order = {(name, s): i for i, (name, s, _) in enumerate(jobs_list)}
+            results.sort(key=lambda r: order[(r.route, r.seed)])
     wall = time.perf_counter() - wall0
     sim = sum(r.duration for r in results)
     outcomes: dict[str, int] = {}
     for r in results:
         outcomes[r.outcome.name] = outcomes.get(r.outcome.name, 0) + 1
     summary = ", ".join(f"{n} {o}" for o, n in sorted(outcomes.items()))
-    say(
+    progress.say(
         f"recorded {len(results)} episodes ({summary}): {sim:.1f} s sim in {wall:.1f} s wall "
         f"({sim / max(wall, 1e-9):.1f}x real time), {sum(r.frames for r in results)} frames -> {out_dir}"
     )

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -51,6 +50,7 @@ from perception.memory import history_indices, reference_extent, reference_windo
 from perception.pilotnet import PILOTNET_HEIGHT, PILOTNET_WIDTH, pilotnet_preprocess
 from perception.train.candidate_scores import CandidateScorer
 from vehicle.params import VehicleParams
+from vehicle.progress import Progress
 from vehicle.sim.expert import Episode as DrivenEpisode
 from vehicle.sim.expert import Expert, ExpertConfig, run_episode
 from vehicle.sim.limited_expert import LimitedExpert
@@ -309,7 +309,6 @@ def generate_dataset(
     """Write `episodes` shards (round-robin over `routes`, all when None) and meta.json; returns the meta.
 
     Shards already present are kept (a resumed generation skips them)."""
-    say = report or (lambda line: print(line, file=sys.stderr, flush=True))
     cfg = settings or DatasetSettings()
     net_cfg = config or LvdNetConfig()
     names = list(routes) if routes else route_names()
@@ -319,27 +318,30 @@ def generate_dataset(
     wall0 = time.perf_counter()
     total = 0
     shards: list[str] = []
-    for k, (route, s) in enumerate(plan):
-        name = f"episode-{k:04d}-{route}-{s}.npz"
-        path = out / name
-        shards.append(name)
-        if path.exists():
-            with np.load(path) as z:
-                total += len(z["c"])
-            continue
-        t0 = time.perf_counter()
-        data = generate_episode(route, s, cfg, net_cfg)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, **data)  # type: ignore[arg-type]
-        tmp.replace(path)
-        n = len(data["c"])
-        total += n
-        elapsed = time.perf_counter() - wall0
-        eta = elapsed / (k + 1) * (len(plan) - k - 1)
-        say(
-            f"[dataset {k + 1}/{len(plan)}] {route} seed {s}: {data['outcome']} {n} frames "
-            f"({time.perf_counter() - t0:.1f} s) total {total}, ETA {eta:.0f} s"
-        )
+    progress = Progress("dataset", len(plan), report=report)
+    with progress:
+        for k, (route, s) in enumerate(plan):
+            name = f"episode-{k:04d}-{route}-{s}.npz"
+            path = out / name
+            shards.append(name)
+            if path.exists():
+                with np.load(path) as z:
+                    total += len(z["c"])
+                progress.advance()
+                continue
+            t0 = time.perf_counter()
+            data = generate_episode(route, s, cfg, net_cfg)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez_compressed(tmp, **data)  # type: ignore[arg-type]
+            tmp.replace(path)
+            n = len(data["c"])
+            total += n
+            elapsed = time.perf_counter() - wall0
+            eta = elapsed / (k + 1) * (len(plan) - k - 1)
+            progress.advance(
+                line=f"[dataset {k + 1}/{len(plan)}] {route} seed {s}: {data['outcome']} {n} frames "
+                f"({time.perf_counter() - t0:.1f} s) total {total}, ETA {eta:.0f} s"
+            )
     previous = 0.0  # wall time of earlier (interrupted or resumed) generations of the same shards
     if (out / META_FILE).exists():
         old = json.loads((out / META_FILE).read_text())
@@ -358,7 +360,7 @@ def generate_dataset(
         "wall_s": previous + time.perf_counter() - wall0,
     }
     (out / META_FILE).write_text(json.dumps(meta, indent=2))
-    say(f"dataset: {len(plan)} episodes, {total} samples -> {out} in {meta['wall_s']:.1f} s")
+    progress.say(f"dataset: {len(plan)} episodes, {total} samples -> {out} in {meta['wall_s']:.1f} s")
     return meta
 
 

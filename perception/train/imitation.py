@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -41,6 +40,8 @@ from perception.train.candidate_scores import TEMPERATURE, decision_weights, sof
 from perception.train.checkpoint import write_checkpoint
 from perception.train.dataset import LvdDataset, to_input, window_indices, window_states
 from perception.train.distributed import DistInfo, all_mean, barrier, init_from_env, shutdown, spawn, wrap
+from vehicle.progress import Progress, is_quiet, set_quiet
+from vehicle.progress import say as say_line
 
 Report = Callable[[str], None]
 # the candidate that drives on as if nothing were there: the lane centre at full speed
@@ -280,7 +281,9 @@ def train_imitation(
 ) -> ImitationResult:
     """Train (or resume) and write the checkpoint `out` after every epoch (rank 0)."""
     info = dist_info or DistInfo()
-    say = report if (report and info.is_main) else (lambda _line: None)
+    if not info.is_main:
+        report = _silent  # one process reports
+    say = report or say_line
     if not info.distributed:
         torch.set_num_threads(settings.threads)
     wall0 = time.perf_counter()
@@ -327,73 +330,80 @@ def train_imitation(
     )
     done = 0
     t_train = time.perf_counter()
-    for epoch in range(start_epoch, settings.epochs):
-        t_ep = time.perf_counter()
-        _seed_all(settings.seed * 1000 + epoch)
-        sampler.set_epoch(epoch)
-        for group in opt.param_groups:
-            group["lr"] = settings.lr * settings.lr_decay**epoch
-        losses: list[float] = []
-        for step, batch in enumerate(loader):
-            if step >= steps_per_epoch:
-                break
-            frames = jitter(batch["frames"], settings.colour_jitter)
-            pred = ddp_model(frames, batch["index"], batch["states"], batch["reference"])
-            loss = imitation_loss(
-                pred, batch, settings.w_weight, settings.score_weight if rank else 0.0, settings.decision_boost
-            )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            torch.nn.utils.clip_grad_norm_(trained, 5.0)
-            opt.step()
-            value = all_mean(info, float(loss.detach()))
-            losses.append(value)
-            result.step_losses.append(value)
-            done += 1
-            if (step + 1) % settings.log_every == 0 or step + 1 == steps_per_epoch:
-                rate = (time.perf_counter() - t_train) / done
-                say(
-                    f"[imitation epoch {epoch + 1}/{settings.epochs} step {step + 1}/{steps_per_epoch}] "
-                    f"loss {np.mean(losses[-settings.log_every :]):.4f}, ETA {rate * (total_steps - done):.0f} s"
+    with Progress("imitation", total_steps, report=report) as progress:
+        for epoch in range(start_epoch, settings.epochs):
+            t_ep = time.perf_counter()
+            _seed_all(settings.seed * 1000 + epoch)
+            sampler.set_epoch(epoch)
+            for group in opt.param_groups:
+                group["lr"] = settings.lr * settings.lr_decay**epoch
+            losses: list[float] = []
+            for step, batch in enumerate(loader):
+                if step >= steps_per_epoch:
+                    break
+                frames = jitter(batch["frames"], settings.colour_jitter)
+                pred = ddp_model(frames, batch["index"], batch["states"], batch["reference"])
+                loss = imitation_loss(
+                    pred, batch, settings.w_weight, settings.score_weight if rank else 0.0, settings.decision_boost
                 )
-        record: EpochRecord | None = None
-        if info.is_main:
-            ev = evaluate(model, data, val_eps, settings, lengths)
-            y = ev.labels
-            mae = np.nanmean(np.abs(ev.pred[:, :2] - y), axis=0)
-            mean_mae = np.nanmean(np.abs(mean_label[None, :] - y), axis=0)
-            chosen = np.argmax(ev.pred[:, 2:], axis=1) if ev.scores.shape[1] else np.zeros(len(y), np.int64)
-            net_regret = regret(chosen, ev.scores)
-            prior_regret = regret(np.full(len(y), prior or 0), ev.scores)
-            record = EpochRecord(
-                epoch + 1,
-                float(np.mean(losses)) if losses else math.nan,
-                ev.loss,
-                float(mae[0]),
-                float(mae[1]),
-                float(mean_mae[0]),
-                float(mean_mae[1]),
-                time.perf_counter() - t_ep,
-                *net_regret,
-                *prior_regret,
-            )
-            result.history.append(record)
-            result.val_c_true, result.val_c_pred = y[:, 0].tolist(), ev.pred[:, 0].tolist()
-            result.val_routes = ev.routes
-            say(
-                f"imitation epoch {epoch + 1}: train {record.train_loss:.4f} val {ev.loss:.4f}; "
-                f"val MAE c {mae[0]:.5f} 1/m (mean {mean_mae[0]:.5f}), w {mae[1]:.4f} (mean {mean_mae[1]:.4f}); "
-                f"candidate regret {record.val_regret:.3f}, hits {record.val_hit_share:.3f} "
-                f"(always the commonest: {record.prior_regret:.3f}, {record.prior_hit_share:.3f})"
-            )
-            save_checkpoint(out_path, net, opt, epoch + 1, config, settings, result)
-        barrier(info)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()  # type: ignore[no-untyped-call]
+                torch.nn.utils.clip_grad_norm_(trained, 5.0)
+                opt.step()
+                value = all_mean(info, float(loss.detach()))
+                losses.append(value)
+                result.step_losses.append(value)
+                done += 1
+                line = None
+                if (step + 1) % settings.log_every == 0 or step + 1 == steps_per_epoch:
+                    rate = (time.perf_counter() - t_train) / done
+                    line = (
+                        f"[imitation epoch {epoch + 1}/{settings.epochs} step {step + 1}/{steps_per_epoch}] "
+                        f"loss {np.mean(losses[-settings.log_every :]):.4f}, ETA {rate * (total_steps - done):.0f} s"
+                    )
+                progress.advance(line=line)
+            record: EpochRecord | None = None
+            if info.is_main:
+                ev = evaluate(model, data, val_eps, settings, lengths)
+                y = ev.labels
+                mae = np.nanmean(np.abs(ev.pred[:, :2] - y), axis=0)
+                mean_mae = np.nanmean(np.abs(mean_label[None, :] - y), axis=0)
+                chosen = np.argmax(ev.pred[:, 2:], axis=1) if ev.scores.shape[1] else np.zeros(len(y), np.int64)
+                net_regret = regret(chosen, ev.scores)
+                prior_regret = regret(np.full(len(y), prior or 0), ev.scores)
+                record = EpochRecord(
+                    epoch + 1,
+                    float(np.mean(losses)) if losses else math.nan,
+                    ev.loss,
+                    float(mae[0]),
+                    float(mae[1]),
+                    float(mean_mae[0]),
+                    float(mean_mae[1]),
+                    time.perf_counter() - t_ep,
+                    *net_regret,
+                    *prior_regret,
+                )
+                result.history.append(record)
+                result.val_c_true, result.val_c_pred = y[:, 0].tolist(), ev.pred[:, 0].tolist()
+                result.val_routes = ev.routes
+                progress.say(
+                    f"imitation epoch {epoch + 1}: train {record.train_loss:.4f} val {ev.loss:.4f}; "
+                    f"val MAE c {mae[0]:.5f} 1/m (mean {mean_mae[0]:.5f}), w {mae[1]:.4f} (mean {mean_mae[1]:.4f}); "
+                    f"candidate regret {record.val_regret:.3f}, hits {record.val_hit_share:.3f} "
+                    f"(always the commonest: {record.prior_regret:.3f}, {record.prior_hit_share:.3f})"
+                )
+                save_checkpoint(out_path, net, opt, epoch + 1, config, settings, result)
+            barrier(info)
     for p in net.parameters():
         p.requires_grad_(True)
     if rank_dump is not None:
         torch.save(net.state_dict(), Path(rank_dump) / f"rank{info.rank}.pt")
     result.wall_s = time.perf_counter() - wall0
     return result
+
+
+def _silent(_line: str) -> None:
+    pass
 
 
 def _most_common_first(data: LvdDataset, episodes: list[int]) -> int | None:
@@ -439,7 +449,9 @@ def _worker(
     settings: dict[str, Any],
     resume: bool,
     rank_dump: str | None,
+    quiet: bool = False,
 ) -> None:
+    set_quiet(quiet)  # the parent's -q (a spawned interpreter starts without it)
     info = init_from_env()
     try:
         train_imitation(
@@ -448,7 +460,6 @@ def _worker(
             LvdNetConfig.from_dict(config),
             ImitationSettings(**settings),
             resume=resume,
-            report=lambda line: print(line, file=sys.stderr, flush=True),
             dist_info=info,
             rank_dump=rank_dump,
         )
@@ -479,6 +490,7 @@ def run_imitation(
             asdict(settings),
             resume,
             None if rank_dump is None else str(rank_dump),
+            is_quiet(),
         )
         return None
     info = init_from_env()

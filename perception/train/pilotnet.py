@@ -12,7 +12,6 @@ validation loss.
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -27,6 +26,8 @@ from perception.lvd_net import LvdNetConfig
 from perception.pilotnet import PilotNet, PilotNetConfig
 from perception.train.checkpoint import write_checkpoint
 from perception.train.dataset import LvdDataset
+from vehicle.progress import Progress
+from vehicle.progress import say as say_line
 
 Report = Callable[[str], None]
 
@@ -66,7 +67,7 @@ def train_pilotnet(
     resume: bool = False,
     report: Report | None = None,
 ) -> tuple[PilotNet, PilotNetResult]:
-    say = report or (lambda line: print(line, file=sys.stderr, flush=True))
+    say = report or say_line
     torch.set_num_threads(settings.threads)
     wall0 = time.perf_counter()
     data = LvdDataset(data_dir, lvd_config or LvdNetConfig())
@@ -111,66 +112,69 @@ def train_pilotnet(
     steps = n // settings.batch if settings.max_steps is None else min(n // settings.batch, settings.max_steps)
     say(f"pilotnet: {n} train / {len(y_val)} val frames, {steps} steps/epoch x {settings.epochs} epochs")
     t_train, done, total = time.perf_counter(), 0, steps * (settings.epochs - start)
-    for epoch in range(start, settings.epochs):
-        order = np.random.default_rng(settings.seed * 1000 + epoch).permutation(n)
-        losses: list[float] = []
-        net.train()
-        for k in range(steps):
-            idx = np.sort(order[k * settings.batch : (k + 1) * settings.batch])
-            x = torch.from_numpy(x_train[idx]).float()
-            y = torch.from_numpy(y_train[idx, :outputs])
-            loss = F.mse_loss(net(x) / unit, y / unit) * outputs  # the sum of the outputs' terms
-            opt.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            opt.step()
-            losses.append(float(loss.detach()))
-            result.step_losses.append(losses[-1])
-            done += 1
-            if (k + 1) % settings.log_every == 0:
-                eta = (time.perf_counter() - t_train) / done * (total - done)
-                say(
-                    f"[pilotnet epoch {epoch + 1} step {k + 1}/{steps}] "
-                    f"loss {np.mean(losses[-50:]):.4f}, ETA {eta:.0f} s"
+    with Progress("pilotnet", total, report=report) as progress:
+        for epoch in range(start, settings.epochs):
+            order = np.random.default_rng(settings.seed * 1000 + epoch).permutation(n)
+            losses: list[float] = []
+            net.train()
+            for k in range(steps):
+                idx = np.sort(order[k * settings.batch : (k + 1) * settings.batch])
+                x = torch.from_numpy(x_train[idx]).float()
+                y = torch.from_numpy(y_train[idx, :outputs])
+                loss = F.mse_loss(net(x) / unit, y / unit) * outputs  # the sum of the outputs' terms
+                opt.zero_grad(set_to_none=True)
+                loss.backward()  # type: ignore[no-untyped-call]
+                opt.step()
+                losses.append(float(loss.detach()))
+                result.step_losses.append(losses[-1])
+                done += 1
+                line = None
+                if (k + 1) % settings.log_every == 0:
+                    eta = (time.perf_counter() - t_train) / done * (total - done)
+                    line = (
+                        f"[pilotnet epoch {epoch + 1} step {k + 1}/{steps}] "
+                        f"loss {np.mean(losses[-50:]):.4f}, ETA {eta:.0f} s"
+                    )
+                progress.advance(line=line)
+            net.eval()
+            with torch.inference_mode():
+                pred = np.concatenate(
+                    [net(torch.from_numpy(x_val[i : i + 256]).float()).numpy() for i in range(0, len(x_val), 256)]
                 )
-        net.eval()
-        with torch.inference_mode():
-            pred = np.concatenate(
-                [net(torch.from_numpy(x_val[i : i + 256]).float()).numpy() for i in range(0, len(x_val), 256)]
+            err = np.abs(pred - y_val[:, :outputs]).mean(axis=0)
+            val_loss = float((((pred - y_val[:, :outputs]) / unit.numpy()) ** 2).mean() * outputs)
+            result.val_loss.append(val_loss)
+            if result.best_epoch == 0 or val_loss < result.val_loss[result.best_epoch - 1]:
+                result.best_epoch = epoch + 1
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            result.train_loss.append(float(np.mean(losses)) if losses else float("nan"))
+            result.val_mae.append(float(err[0]))
+            speed_note = ""
+            if outputs > 1:
+                result.val_speed_mae.append(float(err[1]))
+                speed_note = f", speed MAE {err[1]:.4f} of top speed (mean {result.mean_speed_mae:.4f})"
+            progress.say(
+                f"pilotnet epoch {epoch + 1}: train {result.train_loss[-1]:.4f}, "
+                f"val MAE {err[0]:.4f} rad (mean {result.mean_mae:.4f}){speed_note}, val loss {val_loss:.4f}"
             )
-        err = np.abs(pred - y_val[:, :outputs]).mean(axis=0)
-        val_loss = float((((pred - y_val[:, :outputs]) / unit.numpy()) ** 2).mean() * outputs)
-        result.val_loss.append(val_loss)
-        if result.best_epoch == 0 or val_loss < result.val_loss[result.best_epoch - 1]:
-            result.best_epoch = epoch + 1
-            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-        result.train_loss.append(float(np.mean(losses)) if losses else float("nan"))
-        result.val_mae.append(float(err[0]))
-        speed_note = ""
-        if outputs > 1:
-            result.val_speed_mae.append(float(err[1]))
-            speed_note = f", speed MAE {err[1]:.4f} of top speed (mean {result.mean_speed_mae:.4f})"
-        say(
-            f"pilotnet epoch {epoch + 1}: train {result.train_loss[-1]:.4f}, "
-            f"val MAE {err[0]:.4f} rad (mean {result.mean_mae:.4f}){speed_note}, val loss {val_loss:.4f}"
-        )
-        write_checkpoint(
-            out_path,
-            {
-                "kind": "pilotnet",
-                "model": net.state_dict(),
-                "optimizer": opt.state_dict(),
-                "epoch": epoch + 1,
-                "config": config.to_dict(),
-                "settings": asdict(settings),
-                "train_loss": result.train_loss,
-                "val_mae": result.val_mae,
-                "val_speed_mae": result.val_speed_mae,
-                "val_loss": result.val_loss,
-                "best_epoch": result.best_epoch,
-                "best": best_state,
-                "step_losses": result.step_losses,
-            },
-        )
+            write_checkpoint(
+                out_path,
+                {
+                    "kind": "pilotnet",
+                    "model": net.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "epoch": epoch + 1,
+                    "config": config.to_dict(),
+                    "settings": asdict(settings),
+                    "train_loss": result.train_loss,
+                    "val_mae": result.val_mae,
+                    "val_speed_mae": result.val_speed_mae,
+                    "val_loss": result.val_loss,
+                    "best_epoch": result.best_epoch,
+                    "best": best_state,
+                    "step_losses": result.step_losses,
+                },
+            )
     result.wall_s = time.perf_counter() - wall0
     if result.best_epoch:
         net.load_state_dict(best_state)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import copy
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -44,6 +43,7 @@ from perception.memory import AugmentedMemory
 from perception.train.checkpoint import write_checkpoint
 from perception.train.dataset import route_waypoints
 from vehicle.params import VehicleParams
+from vehicle.progress import Progress
 from vehicle.sim.expert import run_episode
 from vehicle.sim.plant import ActuatorLag, Plant
 from vehicle.sim.render import make_camera
@@ -307,7 +307,6 @@ def train_q(
     """Closed-loop DQN of the Q head over episodes cycling through (route, seed) pairs (training seeds)."""
     from perception.train.dataset import check_training_seed
 
-    say = report or (lambda line: print(line, file=sys.stderr, flush=True))
     for s in seeds:
         check_training_seed(s)
     torch.set_num_threads(settings.threads)
@@ -330,52 +329,55 @@ def train_q(
     env: ClosedLoop | None = None
     obs: Observation | None = None
     ret = 0.0
-    for step in range(settings.steps):
-        if env is None or obs is None:
-            route, seed = jobs[episode % len(jobs)]
-            env = ClosedLoop(net, route, seed, tracker_factory(params_for(route)), settings, settings.episode_time)
-            obs = env.observe()
-            ret = 0.0
-        eps = settings.eps_end + (settings.eps_start - settings.eps_end) * max(0.0, 1.0 - step / settings.eps_steps)
-        if rng.random() < eps:
-            action = int(rng.integers(0, len(obs.candidates)))
-        else:
-            with torch.no_grad():
-                q = net.q_values(obs.latent[None], torch.from_numpy(obs.candidates.astype(np.float32))[None])[0]
-            action = int(torch.argmax(q))
-        c, w = (float(v) for v in obs.candidates[action])
-        reward, done = env.act(c, w)
-        ret += reward
-        nxt = obs if done else env.observe()
-        replay.add(obs, action, reward, done, nxt)
-        obs = nxt
-        if done:
-            result.episode_returns.append(ret)
-            result.episode_outcomes.append(env.outcome.name)
-            say(
-                f"[qlearn episode {episode + 1}] {env.route} seed {env.seed}: {env.outcome.name} after "
-                f"{env.steps} steps, return {ret:.2f}"
-            )
-            episode += 1
-            env, obs = None, None
-        if replay.size >= settings.warmup:
-            for _ in range(settings.updates_per_step):
-                loss = td_loss(net, target, replay.sample(rng, settings.batch), settings.gamma)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()  # type: ignore[no-untyped-call]
-                opt.step()
-                result.losses.append(float(loss.detach()))
-                result.updates += 1
-                if result.updates % settings.target_sync == 0:
-                    target.load_state_dict(net.state_dict())
-                    result.target_syncs += 1
-        if (step + 1) % settings.log_every == 0:
-            rate = (time.perf_counter() - wall0) / (step + 1)
-            recent = np.mean(result.losses[-settings.log_every :]) if result.losses else math.nan
-            say(
-                f"[qlearn step {step + 1}/{settings.steps}] eps {eps:.2f} buffer {replay.size} "
-                f"TD loss {recent:.4f}, ETA {rate * (settings.steps - step - 1):.0f} s"
-            )
+    with Progress("qlearn", settings.steps, report=report) as progress:
+        for step in range(settings.steps):
+            if env is None or obs is None:
+                route, seed = jobs[episode % len(jobs)]
+                env = ClosedLoop(net, route, seed, tracker_factory(params_for(route)), settings, settings.episode_time)
+                obs = env.observe()
+                ret = 0.0
+            eps = settings.eps_end + (settings.eps_start - settings.eps_end) * max(0.0, 1.0 - step / settings.eps_steps)
+            if rng.random() < eps:
+                action = int(rng.integers(0, len(obs.candidates)))
+            else:
+                with torch.no_grad():
+                    q = net.q_values(obs.latent[None], torch.from_numpy(obs.candidates.astype(np.float32))[None])[0]
+                action = int(torch.argmax(q))
+            c, w = (float(v) for v in obs.candidates[action])
+            reward, done = env.act(c, w)
+            ret += reward
+            nxt = obs if done else env.observe()
+            replay.add(obs, action, reward, done, nxt)
+            obs = nxt
+            if done:
+                result.episode_returns.append(ret)
+                result.episode_outcomes.append(env.outcome.name)
+                progress.say(
+                    f"[qlearn episode {episode + 1}] {env.route} seed {env.seed}: {env.outcome.name} after "
+                    f"{env.steps} steps, return {ret:.2f}"
+                )
+                episode += 1
+                env, obs = None, None
+            if replay.size >= settings.warmup:
+                for _ in range(settings.updates_per_step):
+                    loss = td_loss(net, target, replay.sample(rng, settings.batch), settings.gamma)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()  # type: ignore[no-untyped-call]
+                    opt.step()
+                    result.losses.append(float(loss.detach()))
+                    result.updates += 1
+                    if result.updates % settings.target_sync == 0:
+                        target.load_state_dict(net.state_dict())
+                        result.target_syncs += 1
+            line = None
+            if (step + 1) % settings.log_every == 0:
+                rate = (time.perf_counter() - wall0) / (step + 1)
+                recent = np.mean(result.losses[-settings.log_every :]) if result.losses else math.nan
+                line = (
+                    f"[qlearn step {step + 1}/{settings.steps}] eps {eps:.2f} buffer {replay.size} "
+                    f"TD loss {recent:.4f}, ETA {rate * (settings.steps - step - 1):.0f} s"
+                )
+            progress.advance(line=line)
     for p in net.parameters():
         p.requires_grad_(True)
     result.buffer_size = replay.size

@@ -24,6 +24,7 @@ from bridge.cli.conventions import add_preset, add_verbosity, apply_verbosity
 from control.policies.factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS, PolicyError
 from control.policies.interface import POLICY_NAMES
 from replay.eval.methods import default_methods, is_world_method, method_names
+from vehicle.progress import say as say_line
 from vehicle.sim.world import EVAL_SEED_START
 
 DEFAULT_POLICIES = ",".join(POLICY_NAMES)  # the daemon's; `methods.method_names()` lists every one
@@ -159,7 +160,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
         f"{'fast' if args.fast else 'transport (real time)'}, {args.workers} worker(s) -> {args.out}")  # fmt: skip
     try:
         store = None if args.fresh else TrialStore(args.out / "trials")
-        records = run_evaluation(jobs, workers=args.workers, report=say, cluster=args.cluster, store=store)
+        records = run_evaluation(jobs, workers=args.workers, cluster=args.cluster, store=store)
     except EvaluationError as exc:
         print(f"lvd eval: {exc}", file=sys.stderr)
         return 2
@@ -264,7 +265,7 @@ def _dagger(args: argparse.Namespace) -> int:
             raise ValueError(f"no routes for vehicle {args.preset!r}")
         settings = DaggerSettings(episodes=args.dagger_episodes, beta0=args.beta0, seed=args.dagger_seed)
         out, rnd = args.dagger_out, args.dagger_round
-        collect_round(args.dagger_weights, out, rnd, routes, settings, DatasetSettings(), net.config, _say)
+        collect_round(args.dagger_weights, out, rnd, routes, settings, DatasetSettings(), net.config)
     except (WeightsError, OSError, ValueError) as exc:
         print(f"lvd eval dagger: {exc}", file=sys.stderr)
         return 2
@@ -272,7 +273,7 @@ def _dagger(args: argparse.Namespace) -> int:
 
 
 def _say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
+    say_line(line)  # stderr, silent under -q
 
 
 def main(argv: Sequence[str] | None = None) -> int:

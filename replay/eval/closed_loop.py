@@ -37,7 +37,6 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import multiprocessing
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -66,6 +65,7 @@ from replay.eval.trial_setup import (
     warn_seed,
 )
 from vehicle.params import VehicleParams
+from vehicle.progress import Progress
 from vehicle.sim.routes import ROUTES, params_for, road
 from vehicle.sim.trial_record import TrialRecord
 from vehicle.sim.world import World, make_world
@@ -269,10 +269,10 @@ def run_evaluation(
     the ETA. Results in job order. With `store`, every finished trial is kept there at once and the
     trials it holds already are not run again (an interrupted evaluation resumes). Transport
     trials run in real time: more than one worker on two cores disturbs their timing."""
-    say = report or (lambda line: print(line, file=sys.stderr, flush=True))
     total = len(jobs)
     if total == 0:
         raise EvaluationError("no trials to run")
+    progress = Progress("trials", total, report=report)
     results: dict[int, TrialRecord] = {}
     if store is not None:
         for i, job in enumerate(jobs):
@@ -280,7 +280,7 @@ def run_evaluation(
             if kept is not None:
                 results[i] = kept
         if results:
-            say(f"resuming: {len(results)} of {total} trials already done in {store.directory}")
+            progress.say(f"resuming: {len(results)} of {total} trials already done in {store.directory}")
     resumed = len(results)
     todo = [(i, job) for i, job in enumerate(jobs) if i not in results]
     wall0 = time.perf_counter()
@@ -292,27 +292,30 @@ def run_evaluation(
         n = len(results)
         elapsed = time.perf_counter() - wall0
         eta = elapsed / (n - resumed) * (total - n)
-        say(
+        progress.update(
+            n,
             f"[{n}/{total}] {rec.method} on {rec.route} seed {rec.seed}: {rec.outcome.name} "
             f"at {info(rec, 'distance'):.0f}/{info(rec, 'route_length'):.0f} m "
             f"({info(rec, 'duration'):.1f} s sim, {info(rec, 'wall_s'):.1f} s wall); "
-            f"elapsed {_clock(elapsed)}, ETA {_clock(eta)}"
+            f"elapsed {_clock(elapsed)}, ETA {_clock(eta)}",
         )
 
-    if cluster is not None:
-        from replay.eval.cluster import run_on_cluster
+    with progress:
+        progress.update(resumed)
+        if cluster is not None:
+            from replay.eval.cluster import run_on_cluster
 
-        run_on_cluster([job for _, job in todo], cluster, _run_job, lambda k, rec: done(todo[k][0], rec))
-    elif workers <= 1 or len(todo) <= 1:
-        for i, job in todo:
-            done(i, _run_job(job))
-    else:
-        # spawn: a clean interpreter per worker (no inherited torch or OpenCV thread pools)
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(min(workers, len(todo)), mp_context=context) as pool:
-            futures = {pool.submit(_run_job, job): i for i, job in todo}
-            for future in concurrent.futures.as_completed(futures):
-                done(futures[future], future.result())
+            run_on_cluster([job for _, job in todo], cluster, _run_job, lambda k, rec: done(todo[k][0], rec))
+        elif workers <= 1 or len(todo) <= 1:
+            for i, job in todo:
+                done(i, _run_job(job))
+        else:
+            # spawn: a clean interpreter per worker (no inherited torch or OpenCV thread pools)
+            context = multiprocessing.get_context("spawn")
+            with concurrent.futures.ProcessPoolExecutor(min(workers, len(todo)), mp_context=context) as pool:
+                futures = {pool.submit(_run_job, job): i for i, job in todo}
+                for future in concurrent.futures.as_completed(futures):
+                    done(futures[future], future.result())
     return [results[i] for i in range(total)]
 
 

@@ -46,6 +46,7 @@ from perception.train.dataset import (
 )
 from replay.eval.closed_loop import run_trial
 from replay.eval.reference_drivers import CameraExpertPolicy
+from vehicle.progress import Progress
 from vehicle.sim.routes import params_for, road
 from vehicle.sim.world import make_world
 
@@ -121,7 +122,6 @@ def collect_round(
 ) -> dict[str, object]:
     """Drive and label one round (module docstring) into `out_dir`; shards already there are kept
     (an interrupted round resumes). Returns the round's meta (also written to out_dir/meta.json)."""
-    say = report or (lambda line: print(line, flush=True))
     out_dir.mkdir(parents=True, exist_ok=True)
     beta = settings.beta(round_index)
     wall0 = time.perf_counter()
@@ -130,46 +130,49 @@ def collect_round(
     total, teacher_share = 0, []
     first = settings.seed + 10_000 * (round_index - 1)
     learners: dict[str, DrivingPolicy] = {}  # per vehicle: the weights loaded once (the trial resets it)
-    for k in range(settings.episodes):
-        route, seed = routes[k % len(routes)], first + k  # a seed (world, lighting) per episode
-        check_training_seed(seed)
-        name = f"dagger-{round_index}-{k:04d}-{route}-{seed}.npz"
-        shards.append(name)
-        path = out_dir / name
-        if path.exists():
-            with np.load(path) as z:
-                total += len(z["w"])
-                outcomes[str(z["outcome"])] = outcomes.get(str(z["outcome"]), 0) + 1
-            continue
-        t0 = time.perf_counter()
-        params = params_for(route)
-        world = make_world(road(route), params, seed)
-        if params.name not in learners:
-            learners[params.name] = build_policy("lvd-nmpc", params, lvd_weights=weights).policy
-        learner = learners[params.name]
-        mixed = MixedPolicy(learner, CameraExpertPolicy(world), beta, settings.segment_s, random.Random(seed))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # training seeds on purpose
-            rec = run_trial(
-                "lvd-nmpc", route, seed, policy=mixed, world=world, reference=False, max_time=settings.max_time
+    with Progress("dagger", settings.episodes, report=report) as progress:
+        for k in range(settings.episodes):
+            route, seed = routes[k % len(routes)], first + k  # a seed (world, lighting) per episode
+            check_training_seed(seed)
+            name = f"dagger-{round_index}-{k:04d}-{route}-{seed}.npz"
+            shards.append(name)
+            path = out_dir / name
+            if path.exists():
+                with np.load(path) as z:
+                    total += len(z["w"])
+                    outcomes[str(z["outcome"])] = outcomes.get(str(z["outcome"]), 0) + 1
+                progress.advance()
+                continue
+            t0 = time.perf_counter()
+            params = params_for(route)
+            world = make_world(road(route), params, seed)
+            if params.name not in learners:
+                learners[params.name] = build_policy("lvd-nmpc", params, lvd_weights=weights).policy
+            learner = learners[params.name]
+            mixed = MixedPolicy(learner, CameraExpertPolicy(world), beta, settings.segment_s, random.Random(seed))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # training seeds on purpose
+                rec = run_trial(
+                    "lvd-nmpc", route, seed, policy=mixed, world=world, reference=False, max_time=settings.max_time
+                )
+            rows = camera_rows(rec.t, data_settings.camera_hz)
+            drive = Drive(rec.t[rows], rec.x[rows], rec.y[rows], rec.heading[rows], rec.speed[rows], rec.steer[rows])
+            shard = label_frames(world, seed, drive, data_settings, config)
+            nan = np.full(len(rows), np.nan, np.float32)
+            shard.update(c=nan, steer=nan, speed=nan, outcome=np.array(rec.outcome.name))
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez_compressed(tmp, **shard)  # type: ignore[arg-type]
+            tmp.replace(path)
+            total += len(rows)
+            outcomes[rec.outcome.name] = outcomes.get(rec.outcome.name, 0) + 1
+            share = mixed.teacher_steps / max(mixed.steps, 1)
+            teacher_share.append(share)
+            eta = (time.perf_counter() - wall0) / (k + 1) * (settings.episodes - k - 1)
+            progress.advance(
+                line=f"[dagger round {round_index} {k + 1}/{settings.episodes}] {route} seed {seed}: "
+                f"{rec.outcome.name} {len(rows)} frames, teacher {share:.0%} "
+                f"({time.perf_counter() - t0:.1f} s), ETA {eta:.0f} s"
             )
-        rows = camera_rows(rec.t, data_settings.camera_hz)
-        drive = Drive(rec.t[rows], rec.x[rows], rec.y[rows], rec.heading[rows], rec.speed[rows], rec.steer[rows])
-        shard = label_frames(world, seed, drive, data_settings, config)
-        nan = np.full(len(rows), np.nan, np.float32)
-        shard.update(c=nan, steer=nan, speed=nan, outcome=np.array(rec.outcome.name))
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, **shard)  # type: ignore[arg-type]
-        tmp.replace(path)
-        total += len(rows)
-        outcomes[rec.outcome.name] = outcomes.get(rec.outcome.name, 0) + 1
-        share = mixed.teacher_steps / max(mixed.steps, 1)
-        teacher_share.append(share)
-        eta = (time.perf_counter() - wall0) / (k + 1) * (settings.episodes - k - 1)
-        say(
-            f"[dagger round {round_index} {k + 1}/{settings.episodes}] {route} seed {seed}: {rec.outcome.name} "
-            f"{len(rows)} frames, teacher {share:.0%} ({time.perf_counter() - t0:.1f} s), ETA {eta:.0f} s"
-        )
     meta: dict[str, object] = {
         "episodes": settings.episodes,
         "samples": total,
@@ -187,7 +190,7 @@ def collect_round(
         "wall_s": time.perf_counter() - wall0,
     }
     (out_dir / META_FILE).write_text(json.dumps(meta, indent=2))
-    say(f"dagger round {round_index}: {settings.episodes} episodes, {total} frames, outcomes {outcomes}")
+    progress.say(f"dagger round {round_index}: {settings.episodes} episodes, {total} frames, outcomes {outcomes}")
     return meta
 
 

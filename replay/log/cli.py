@@ -25,6 +25,7 @@ from bridge.record.log_writer import COMPRESSION_TYPES
 from replay.log.cli_support import run_subcommand, standalone_main
 from replay.log.csv_export import export_csv
 from replay.log.tools import format_info, log_info, recover_log
+from vehicle.progress import Progress
 
 
 def add_log_commands(subparsers: Any) -> argparse.ArgumentParser:
@@ -92,12 +93,15 @@ def _export(args: argparse.Namespace) -> int:
             )
             return 2
 
-    def progress(messages: int, log_time_s: float) -> None:
-        if not args.quiet:
-            at = "done" if math.isnan(log_time_s) else f"log time {log_time_s:.3f} s"
-            print(f"lvd log export: {messages} message(s) read, {at}", file=sys.stderr, flush=True)
+    with Progress("export") as shown:  # the total is unknown until the log has been read
 
-    report = export_csv(source, out, topics=args.topics, progress=progress)
+        def progress(messages: int, log_time_s: float) -> None:
+            if math.isnan(log_time_s):
+                shown.say(f"lvd log export: {messages} message(s) read, done")
+            else:
+                shown.update(messages, f"lvd log export: {messages} message(s) read, log time {log_time_s:.3f} s")
+
+        report = export_csv(source, out, topics=args.topics, progress=progress)
     for line in report.damage:
         print(f"lvd log export: warning: {line}", file=sys.stderr)
     for topic, path in sorted(report.files.items()):

@@ -43,6 +43,7 @@ from replay.play.player import (
     progress_line,
     resolve_topics,
 )
+from vehicle.progress import Progress
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"  # where `lvd sim run` listens: the player stands in for it
 
@@ -192,52 +193,47 @@ def _play(args: argparse.Namespace) -> int:
 
 async def _play_async(args: argparse.Namespace, options: PlayOptions, settings: ZenohSettings) -> int:
     out = sys.stderr
-    tty_out = out.isatty()
+    shown = Progress("play")  # log seconds played; the bar on a terminal, lines into a pipe
 
     def show(progress: PlayProgress) -> None:
-        if not args.quiet:
-            line = progress_line(progress, options)
-            out.write(f"\r{line}\x1b[K" if tty_out else line + "\n")
-            out.flush()
+        shown.update(progress.position_s, progress_line(progress, options), total=progress.duration_s)
 
-    player = Player(args.log, settings, options, on_progress=show, progress_period_s=0.25 if tty_out else 1.0)
+    period_s = 0.25 if out.isatty() else 1.0
+    player = Player(args.log, settings, options, on_progress=show, progress_period_s=period_s)
     for line in player.damage_report():
         print(f"lvd replay play: warning: {line}", file=sys.stderr)
     stop = stop_event()
     view = None if args.foxglove is None else LiveView.open(args.foxglove)  # ValueError/OSError: exit 2
     mirror = None if view is None else LiveMirror(player, view)
-    try:
-        async with player:
-            if view is not None and mirror is not None:
-                mirror.start()
-                print(
-                    f"lvd replay play: live view on {view.url} (Foxglove: Open connection > Foxglove WebSocket)",
-                    file=out,
-                )
-            keys = ", ".join(player.keys)
-            hint = "; space/Enter pauses and resumes" if sys.stdin.isatty() else ""
-            print(
-                f"lvd replay play: {args.log} -> {keys} (listen={settings.listen} connect={settings.connect}){hint}",
-                file=out,
-            )
-            with _pause_keys(sys.stdin, player):
-                done = asyncio.ensure_future(player.wait())
-                stopped = asyncio.ensure_future(stop.wait())
-                await asyncio.wait({done, stopped}, return_when=asyncio.FIRST_COMPLETED)
-                stopped.cancel()
-                if mirror is not None:  # its last records first (it ends after the pass), then the server
-                    await asyncio.to_thread(mirror.close, 2.0 if done.done() else 0.0)
-                if view is not None:
-                    view.close()
-                if done.done():
-                    done.result()  # re-raise what stopped playback
-                else:
-                    done.cancel()
-    finally:
-        if view is not None:
-            view.close()  # idempotent: also when the player did not start
-    if tty_out and not args.quiet:
-        out.write("\n")
+    with shown:
+        try:
+            async with player:
+                if view is not None and mirror is not None:
+                    mirror.start()
+                    print(
+                        f"lvd replay play: live view on {view.url} (Foxglove: Open connection > Foxglove WebSocket)",
+                        file=out,
+                    )
+                keys = ", ".join(player.keys)
+                hint = "; space/Enter pauses and resumes" if sys.stdin.isatty() else ""
+                where = f"listen={settings.listen} connect={settings.connect}"
+                print(f"lvd replay play: {args.log} -> {keys} ({where}){hint}", file=out)
+                with _pause_keys(sys.stdin, player):
+                    done = asyncio.ensure_future(player.wait())
+                    stopped = asyncio.ensure_future(stop.wait())
+                    await asyncio.wait({done, stopped}, return_when=asyncio.FIRST_COMPLETED)
+                    stopped.cancel()
+                    if mirror is not None:  # its last records first (it ends after the pass), then the server
+                        await asyncio.to_thread(mirror.close, 2.0 if done.done() else 0.0)
+                    if view is not None:
+                        view.close()
+                    if done.done():
+                        done.result()  # re-raise what stopped playback
+                    else:
+                        done.cancel()
+        finally:
+            if view is not None:
+                view.close()  # idempotent: also when the player did not start
     p = player.progress
     counts = ", ".join(f"{t} {n}" for t, n in sorted(p.published.items()))
     print(f"lvd replay play: published {p.total} message(s) ({counts}); late {p.late}, rejected {p.rejected}", file=out)
