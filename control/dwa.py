@@ -74,11 +74,13 @@ class DwaSettings(BaseModel):
     sim_time: float = Field(default=1.7, gt=0, description="rollout time, s")
     sim_granularity: float = Field(default=0.1, gt=0, description="rollout step, s")
     control_period: float = Field(default=0.1, gt=0, description="the window: what is reachable within this, s")
-    vx_samples: int = Field(default=6, ge=1)
-    vth_samples: int = Field(default=20, ge=1)
-    path_distance_bias: float = Field(default=32.0, ge=0)
-    goal_distance_bias: float = Field(default=24.0, ge=0)
-    occdist_scale: float = Field(default=0.01, ge=0)
+    vx_samples: int = Field(default=6, ge=1, description="speed samples in the dynamic window")
+    vth_samples: int = Field(default=20, ge=1, description="yaw-rate samples in the dynamic window")
+    path_distance_bias: float = Field(default=32.0, ge=0, description="cost weight of the distance to the path, per m")
+    goal_distance_bias: float = Field(
+        default=24.0, ge=0, description="cost weight of the distance to the local goal, per m"
+    )
+    occdist_scale: float = Field(default=0.01, ge=0, description="cost weight of the obstacle costmap value (0..252)")
     cost_scaling_factor: float = Field(default=10.0, gt=0, description="costmap inflation decay, 1/m")
     inflation_radius: float = Field(default=0.55, ge=0, description="costmap inflation beyond the footprint, m")
     safety_margin: float = Field(default=0.05, ge=0, description="added to the footprint radius for collision, m")

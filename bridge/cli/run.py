@@ -15,6 +15,7 @@ import zenoh
 from bridge.can.bus import CanSetupError
 from bridge.cli.conventions import add_out, add_preset, add_zenoh_endpoints
 from bridge.daemon.config import ConfigError, DaemonSettings, load_settings, settings_json
+from bridge.daemon.config_toml import settings_toml
 from bridge.daemon.perception_process import PerceptionProcessError
 from bridge.daemon.policy_setup import build_daemon
 from bridge.record.live_view import DEFAULT_ENDPOINT as LIVE_VIEW_ENDPOINT
@@ -52,6 +53,12 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
     )
     run.add_argument("--config", type=Path, default=None, help="TOML or JSON configuration file")
     run.add_argument("--check-config", action="store_true", help="validate the configuration, print it, exit")
+    run.add_argument(
+        "--format",
+        choices=["json", "toml"],
+        default="json",
+        help="--check-config's output: json (default) or toml (loads back with --config)",
+    )
     add_preset(run, default=None, help="the vehicle preset (default: the configuration's, passenger-car)")
     run.add_argument("--vehicle", default=None, help="the <vehicle> chunk of the Zenoh keys (default sim)")
     add_zenoh_endpoints(
@@ -130,7 +137,10 @@ def run_run_command(args: argparse.Namespace) -> int:
         print(f"lvd run: {exc}", file=sys.stderr)
         return 2
     if args.check_config:
-        print(json.dumps(settings_json(settings), indent=2))
+        if args.format == "toml":
+            print(settings_toml(settings), end="")
+        else:
+            print(json.dumps(settings_json(settings), indent=2))
         return _check_weights(settings)
     return asyncio.run(_run(settings, args.duration))
 

@@ -145,10 +145,12 @@ class EngageConfig(BaseModel):
 class LogConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    enabled: bool = True
+    enabled: bool = Field(default=True, description="write an MCAP log of the drive")
     directory: Path = Field(default=Path("logs"), description="runs go to <directory>/<start>-<run_name>/")
-    run_name: str = Field(default="drive", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    run_name: str = Field(
+        default="drive", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$", description="the run directory's name suffix"
+    )
+    compression: Literal["zstd", "lz4", "none"] = Field(default="zstd", description="MCAP chunk compression")
     raw_can: bool = Field(default=True, description="log every CAN frame sent and received")
     camera: bool = Field(default=True, description="log the camera frames (the bulk of a log)")
     sync_interval_s: float | None = Field(
@@ -235,22 +237,30 @@ class DaemonSettings(BaseSettings):
     vehicle_preset: Literal["model-car", "passenger-car"] = Field(
         default="passenger-car", description=f"vehicle parameters: one of {sorted(PRESETS)}"
     )
-    policy: Literal["lvd-nmpc", "dwa-nmpc", "pilotnet"] = "lvd-nmpc"
+    policy: Literal["lvd-nmpc", "dwa-nmpc", "pilotnet"] = Field(
+        default="lvd-nmpc", description="driving policy: lvd-nmpc, dwa-nmpc or pilotnet"
+    )
     zenoh: ZenohSettings = Field(
         default_factory=lambda: ZenohSettings(listen=[f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}"]),
-        description="the daemon listens on loopback by default",
+        description="how the daemon joins Zenoh (by default it listens on loopback)",
     )
-    can: CanSettings = Field(default_factory=lambda: CanSettings(interface="virtual", channel="lvd-sim"))
-    rates: RatesConfig = RatesConfig()
-    health: HealthConfig = HealthConfig()
-    engage: EngageConfig = EngageConfig()
+    can: CanSettings = Field(
+        default_factory=lambda: CanSettings(interface="virtual", channel="lvd-sim"),
+        description="the CAN bus to the ECUs (python-can; the default: its in-process virtual bus)",
+    )
+    rates: RatesConfig = Field(default=RatesConfig(), description="the control, status and expected input rates")
+    health: HealthConfig = Field(default=HealthConfig(), description="when inputs are stale and what is dropped")
+    engage: EngageConfig = Field(default=EngageConfig(), description="engaging, operator keys and the stop on exit")
     # deadline: two control periods; a solve slower than that (a starved CPU) falls back to the
     # shifted previous plan, and five in a row start the minimum-risk stop
-    mpc: MpcSettings = Field(default_factory=lambda: MpcSettings(control_period=0.02, deadline_s=0.04))
-    dwa: DwaSettings = DwaSettings()
-    models: PolicyConfig = PolicyConfig()
-    log: LogConfig = LogConfig()
-    foxglove: LiveViewConfig = LiveViewConfig()
+    mpc: MpcSettings = Field(
+        default_factory=lambda: MpcSettings(control_period=0.02, deadline_s=0.04),
+        description="the MPC (OSQP) that tracks the planned path",
+    )
+    dwa: DwaSettings = Field(default=DwaSettings(), description="the DWA planner of the dwa-nmpc policy")
+    models: PolicyConfig = Field(default=PolicyConfig(), description="the networks' weights and the perception")
+    log: LogConfig = Field(default=LogConfig(), description="the MCAP log of every drive")
+    foxglove: LiveViewConfig = Field(default=LiveViewConfig(), description="the live view (lvd run --foxglove)")
 
     @model_validator(mode="after")
     def _check_policy(self) -> DaemonSettings:

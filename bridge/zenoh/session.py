@@ -57,7 +57,7 @@ class ZenohSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    mode: Literal["peer", "client", "router"] = "peer"
+    mode: Literal["peer", "client", "router"] = Field(default="peer", description="Zenoh mode: peer, client or router")
     allow_non_loopback: bool = Field(
         default=False, description="allow endpoints other than loopback; deployments must opt in explicitly"
     )

@@ -17,7 +17,9 @@ class MpcSettings(BaseModel):
     control_period: float | None = Field(
         default=None, gt=0, description="time between ticks, s, for the first-step rate bound; None: dt"
     )
-    mode: Literal["rti", "converged"] = "rti"
+    mode: Literal["rti", "converged"] = Field(
+        default="rti", description="rti: one linearization per tick (real-time iteration); converged: SQP to tolerance"
+    )
     sqp_max_iter: int = Field(default=10, ge=1, description="linearizations per tick in converged mode")
     sqp_step_tol: float = Field(default=1e-6, gt=0, description="converged when max |step| in (z, u) is below this")
     sqp_cost_tol: float = Field(
@@ -26,18 +28,28 @@ class MpcSettings(BaseModel):
         description="also converged after a full step whose nonlinear J matches the QP's prediction to this "
         "fraction (the linearization is exact to tolerance along it); 0: the step test only",
     )
-    weight_floor: float = Field(default=0.02, gt=0, le=0.5)
-    position_scale: float = Field(default=0.25, gt=0, description="m")
-    heading_scale: float = Field(default=0.2, gt=0, description="rad")
-    speed_scale: float = Field(default=1.0, gt=0, description="m/s")
-    slip_scale: float = Field(default=0.1, gt=0, description="rad")
+    weight_floor: float = Field(
+        default=0.02, gt=0, le=0.5, description="least share of the tracking (w) and input (1 - w) weights"
+    )
+    position_scale: float = Field(
+        default=0.25, gt=0, description="cost normalisation of the position error (this much costs 1), m"
+    )
+    heading_scale: float = Field(
+        default=0.2, gt=0, description="cost normalisation of the heading error (this much costs 1), rad"
+    )
+    speed_scale: float = Field(
+        default=1.0, gt=0, description="cost normalisation of the speed error (this much costs 1), m/s"
+    )
+    slip_scale: float = Field(
+        default=0.1, gt=0, description="cost normalisation of the slip (sideslip) angle (this much costs 1), rad"
+    )
     tracking_bound_min: float = Field(default=0.2, gt=0, description="cross-track bound at w = 0, m")
     tracking_bound_max: float = Field(default=1.0, gt=0, description="cross-track bound at w = 1, m")
     slack_l1: float = Field(default=100.0, ge=0, description="L1 penalty of the cross-track slack, per m")
     slack_l2: float = Field(default=10.0, gt=0, description="L2 penalty of the cross-track slack, per m^2")
     deadline_s: float | None = Field(default=None, ge=0, description="a tick slower than this falls back")
     failure_limit: int = Field(default=5, ge=1, description="consecutive failures before stop_requested")
-    osqp_max_iter: int = Field(default=10000, ge=1)
+    osqp_max_iter: int = Field(default=10000, ge=1, description="OSQP iterations of a solve at most")
     # 40: on the bench's closed loops 99 % of ticks converge within 40 iterations and the rest are
     # within rti_max_residual of feasible there (p99 0.59 -> 0.42 ms, the same tracking)
     rti_max_iter: int | None = Field(
@@ -53,9 +65,9 @@ class MpcSettings(BaseModel):
         default=0.003, gt=0, description="RTI: the largest primal residual (m, rad, m/s) of an iterate cut short"
     )
     # the QP's variables are steps from the guess: small, so the absolute tolerance governs (scaled units)
-    osqp_eps_abs: float = Field(default=1e-4, gt=0)
-    osqp_eps_rel: float = Field(default=1e-5, gt=0)
-    osqp_polishing: bool = False
+    osqp_eps_abs: float = Field(default=1e-4, gt=0, description="OSQP's absolute tolerance (scaled units)")
+    osqp_eps_rel: float = Field(default=1e-5, gt=0, description="OSQP's relative tolerance")
+    osqp_polishing: bool = Field(default=False, description="OSQP's solution polishing (slower, more exact)")
     osqp_check_termination: int = Field(
         default=5, ge=1, description="OSQP checks convergence every this many iterations"
     )
