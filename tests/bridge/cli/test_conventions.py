@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.cli.main import build_parser
+from bridge.cli.main import build_parser, main
 
 LVD = [sys.executable, "-m", "bridge.cli.main"]
 GOLDEN = Path(__file__).resolve().parents[2] / "data" / "golden-demo"
@@ -75,3 +75,65 @@ def test_lists_are_comma_separated_and_space_separated_words_still_work() -> Non
     play = _parse("replay", "play", "--topics", "camera,odometry", "--exclude", "route", "--", "LOG")
     assert (play.topics, play.exclude) == (["camera", "odometry"], ["route"])
     assert _parse("log", "export", "x.mcap", "--topics", "/a,/b", "/c").topics == ["/a", "/b", "/c"]
+
+
+def _commands(
+    parser: argparse.ArgumentParser, path: tuple[str, ...] = ()
+) -> list[tuple[tuple[str, ...], argparse.ArgumentParser]]:
+    """Every command and subcommand under `parser`, as (its words, its parser)."""
+    found = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found.append(((*path, name), sub))
+                found += _commands(sub, (*path, name))
+    return found
+
+
+def test_every_command_has_verbose_and_quiet_in_its_help(capsys: pytest.CaptureFixture[str]) -> None:
+    commands = _commands(build_parser())
+    words = {" ".join(path) for path, _ in commands}
+    assert {"run", "eval dagger", "train all", "log export", "replay play", "sim run", "sim record"} <= words
+    for path, _ in commands:
+        with pytest.raises(SystemExit) as exit_info:
+            main([*path, "--help"])
+        out = capsys.readouterr().out
+        assert exit_info.value.code == 0, path
+        assert "-v, --verbose" in out and "-q, --quiet" in out, f"lvd {' '.join(path)} --help:\n{out}"
+
+
+SOME = [("run",), ("eval", "dagger", "-o", "d"), ("train", "all", "-o", "w"), ("log", "export", "x.mcap"),
+        ("replay", "play", "x.mcap"), ("sim", "run", "--route", "straight")]  # fmt: skip
+
+
+@pytest.mark.parametrize("words", SOME)
+def test_verbose_and_quiet_before_or_after_the_command(words: tuple[str, ...]) -> None:
+    for flag, dest in (("-v", "verbose"), ("--verbose", "verbose"), ("-q", "quiet"), ("--quiet", "quiet")):
+        for argv in ((flag, *words), (*words, flag), (words[0], flag, *words[1:])):
+            args = _parse(*argv)
+            other = "quiet" if dest == "verbose" else "verbose"
+            assert getattr(args, dest) is True and getattr(args, other) is False, argv
+    plain = _parse(*words)  # a subcommand's unset flag leaves the top-level default alone
+    assert (plain.verbose, plain.quiet) == (False, False)
+
+
+def _error(*words: str) -> tuple[int, list[str]]:
+    proc = subprocess.run([*LVD, *words], capture_output=True, text=True, timeout=60, check=False)
+    return proc.returncode, [line for line in proc.stderr.splitlines() if "error:" in line]
+
+
+@pytest.mark.parametrize(
+    "words",
+    [
+        ("nosuch",),
+        ("run", "--bogus"),
+        ("train", "all", "--episodes", "many"),
+        ("log", "export"),  # the file missing
+        ("-v", "run", "-q"),
+        ("eval", "dagger", "-o", "d", "-v", "-q"),
+        ("run", "--check-config", "--format", "yaml"),
+    ],
+)
+def test_a_bad_invocation_exits_non_zero_with_one_error_line(words: tuple[str, ...]) -> None:
+    rc, errors = _error(*words)
+    assert rc == 2 and len(errors) == 1 and errors[0].startswith("lvd"), (words, rc, errors)
