@@ -97,6 +97,7 @@ def _export(args: argparse.Namespace) -> int:
 
         def progress(messages: int, log_time_s: float) -> None:
             if math.isnan(log_time_s):
+                shown.update(messages)
                 shown.say(f"lvd log export: {messages} message(s) read, done")
             else:
                 shown.update(messages, f"lvd log export: {messages} message(s) read, log time {log_time_s:.3f} s")
