@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from bridge.cli.conventions import add_list, add_out, add_preset
+from bridge.cli.conventions import add_list, add_out, add_preset, add_verbosity, apply_verbosity
 from bridge.cli.train import add_stage_commands, guarded, mpc_tracker, network_config, run_stage_command, say
 from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNet, LvdNetConfig
@@ -35,6 +35,7 @@ from perception.train.report import STANDARD_NOTES, DaggerRound, TrainingSummary
 from perception.weights import save_model
 from replay.eval.dagger import DaggerSettings, collect_round
 from vehicle.params import preset
+from vehicle.progress import Progress
 from vehicle.sim.world import evaluation_seeds
 
 DAGGER_SEED = 600_000  # first training world of DAgger round 1 (apart from the dataset's 0 .. episodes)
@@ -113,16 +114,17 @@ def ablation(
     out: list[EvalEpisode] = []
     total = 2 * len(routes) * len(seeds)
     t0 = time.perf_counter()
-    for use_q in (False, True):
-        for route in routes:
-            for seed in seeds:
-                ep = run_policy(net, route, seed, mpc_tracker, settings, use_q, max_time)
-                out.append(ep)
-                eta = (time.perf_counter() - t0) / len(out) * (total - len(out))
-                say(
-                    f"[ablation {len(out)}/{total}] {ep.policy} {route} seed {seed}: {ep.outcome} "
-                    f"progress {ep.progress:.2f}, ETA {eta:.0f} s"
-                )
+    with Progress("ablation", total) as progress:
+        for use_q in (False, True):
+            for route in routes:
+                for seed in seeds:
+                    ep = run_policy(net, route, seed, mpc_tracker, settings, use_q, max_time)
+                    out.append(ep)
+                    eta = (time.perf_counter() - t0) / len(out) * (total - len(out))
+                    progress.advance(
+                        line=f"[ablation {len(out)}/{total}] {ep.policy} {route} seed {seed}: {ep.outcome} "
+                        f"progress {ep.progress:.2f}, ETA {eta:.0f} s"
+                    )
     return out
 
 
@@ -189,7 +191,7 @@ def dagger_stage(
                 ),
                 int8=True,
             )
-        collected = collect_round(learner, rdir, r, routes, settings, DatasetSettings(), config, say)
+        collected = collect_round(learner, rdir, r, routes, settings, DatasetSettings(), config)
         dirs.append(rdir)
         ckpt = work / f"dagger-{r}.ckpt"
         if not ckpt.exists():
@@ -201,7 +203,7 @@ def dagger_stage(
             schedule_start=epochs,
             max_steps=args.max_steps,
         )
-        result = run_imitation([data_dir, *dirs], ckpt, config, tuned, resume=True, report=say)
+        result = run_imitation([data_dir, *dirs], ckpt, config, tuned, resume=True)
         summary.dagger.append(DaggerRound(r, settings.beta(r), collected, result))
         before, epochs = ckpt, epochs + args.dagger_epochs
     return before
@@ -230,14 +232,13 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
             max_time=args.max_time, steer_noise=args.steer_noise, c_horizon=args.c_horizon, teacher=args.teacher
         ),
         config=config,
-        report=say,
     )
     summary.wall_s["dataset"] = float(summary.dataset.get("wall_s", time.perf_counter() - t0))  # type: ignore[arg-type]
 
     t0 = time.perf_counter()
     im_ckpt = work / "imitation.ckpt"
     im_settings = ImitationSettings(epochs=args.epochs, seed=args.seed, max_steps=args.max_steps)
-    summary.imitation = run_imitation(data_dir, im_ckpt, config, im_settings, resume=True, report=say)
+    summary.imitation = run_imitation(data_dir, im_ckpt, config, im_settings, resume=True)
     if summary.imitation is not None and not summary.imitation.history:
         summary.notes.append("imitation resumed from a finished checkpoint (history in the checkpoint)")
     # resumed: the epochs' own times (the checkpoint's history) count, not this call's
@@ -254,7 +255,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         t0 = time.perf_counter()
         q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
         seeds = [args.seed, args.seed + 1]
-        summary.qlearn = train_q(net, vehicle_routes(args.preset), seeds, mpc_tracker, q_settings, report=say)
+        summary.qlearn = train_q(net, vehicle_routes(args.preset), seeds, mpc_tracker, q_settings)
         save_q_checkpoint(work / "qlearn.ckpt", net, summary.qlearn, q_settings, str(final_ckpt))
         summary.wall_s["qlearn"] = time.perf_counter() - t0
 
@@ -262,7 +263,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     pilot_cfg = PilotNetConfig(steer_scale=params.max_steer)
     pilot_settings = PilotNetSettings(epochs=args.pilot_epochs, seed=args.seed, max_steps=args.max_steps)
     pilot, summary.pilotnet = train_pilotnet(
-        data_dir, work / "pilotnet.ckpt", pilot_cfg, pilot_settings, lvd_config=config, resume=True, report=say
+        data_dir, work / "pilotnet.ckpt", pilot_cfg, pilot_settings, lvd_config=config, resume=True
     )
     summary.wall_s["pilotnet"] = max(time.perf_counter() - t0, summary.pilotnet.wall_s)
 
@@ -291,7 +292,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="train_command", required=True)
     add_stage_commands(sub)
     _add_all(sub)
+    add_verbosity(parser)
     args = parser.parse_args(argv)
+    apply_verbosity(parser, args)
     return run_train_command(args, argv)
 
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge.cli.conventions import add_list, add_out, add_preset
+from bridge.cli.conventions import add_list, add_out, add_preset, add_verbosity, apply_verbosity
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
 from control.reference import Path as RefPath
@@ -29,12 +29,13 @@ from perception.train.imitation import ImitationSettings, net_from_checkpoint, r
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import QSettings, Tracker, save_q_checkpoint, train_q
 from vehicle.params import PRESETS, VehicleParams, preset
+from vehicle.progress import say as say_line
 
 FloatArray = Any
 
 
 def say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
+    say_line(line)  # stderr, silent under -q
 
 
 class MpcTracker:
@@ -139,7 +140,6 @@ def cmd_dataset(args: argparse.Namespace) -> int:
             camera_hz=args.camera_hz, max_time=args.max_time, steer_noise=args.steer_noise, teacher=args.teacher
         ),
         config=network_config(args.preset),
-        report=say,
     )
     return 0
 
@@ -159,7 +159,6 @@ def cmd_imitation(args: argparse.Namespace) -> int:
         _dataset_config(args.data[0]),
         settings,
         resume=args.resume,
-        report=say,
         rank_dump=args.rank_dump,
     )
     return 0
@@ -170,7 +169,7 @@ def cmd_qlearn(args: argparse.Namespace) -> int:
     vehicle = _vehicle_of(net.config)
     settings = QSettings(steps=args.steps, seed=args.seed)
     seeds = [args.seed + k for k in range(args.episode_seeds)]
-    result = train_q(net, _q_routes(vehicle, args.routes), seeds, mpc_tracker, settings, report=say)
+    result = train_q(net, _q_routes(vehicle, args.routes), seeds, mpc_tracker, settings)
     save_q_checkpoint(args.out, net, result, settings, str(args.init))
     say(f"qlearn: {result.updates} updates, {result.target_syncs} target syncs -> {args.out}")
     return 0
@@ -182,7 +181,7 @@ def cmd_pilotnet(args: argparse.Namespace) -> int:
     settings = PilotNetSettings(epochs=args.epochs, seed=args.seed, max_steps=args.max_steps)
     train_pilotnet(
         args.data, args.out, PilotNetConfig(steer_scale=preset(vehicle).max_steer), settings, lvd_config=cfg,
-        resume=args.resume, report=say,
+        resume=args.resume,
     )  # fmt: skip
     return 0
 
@@ -218,7 +217,10 @@ def run_stage_command(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bridge.cli.train", description="LVD-NMPC training stages")
     add_stage_commands(parser.add_subparsers(dest="train_command", required=True))
-    return run_stage_command(parser.parse_args(argv))
+    add_verbosity(parser)
+    args = parser.parse_args(argv)
+    apply_verbosity(parser, args)
+    return run_stage_command(args)
 
 
 if __name__ == "__main__":

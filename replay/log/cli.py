@@ -27,6 +27,7 @@ from replay.log.can_export import CAN_FORMATS, export_can
 from replay.log.cli_support import run_subcommand, standalone_main
 from replay.log.csv_export import export_csv
 from replay.log.tools import format_info, log_info, recover_log
+from vehicle.progress import Progress
 
 
 def add_log_commands(subparsers: Any) -> argparse.ArgumentParser:
@@ -64,7 +65,6 @@ def add_log_commands(subparsers: Any) -> argparse.ArgumentParser:
         old_output=False,
     )
     add_list(export, "--topics", default=None, help="comma-separated channels, exactly these (default: numeric ones)")
-    export.add_argument("--quiet", action="store_true", help="no progress output")
     export.set_defaults(log_handler=_export)
     return parser
 
@@ -110,12 +110,16 @@ def _export(args: argparse.Namespace) -> int:
             )
             return 2
 
-    def progress(messages: int, log_time_s: float) -> None:
-        if not args.quiet:
-            at = "done" if math.isnan(log_time_s) else f"log time {log_time_s:.3f} s"
-            print(f"lvd log export: {messages} message(s) read, {at}", file=sys.stderr, flush=True)
+    with Progress("export") as shown:  # the total is unknown until the log has been read
 
-    report = export_csv(source, out, topics=args.topics, progress=progress)
+        def progress(messages: int, log_time_s: float) -> None:
+            if math.isnan(log_time_s):
+                shown.update(messages)
+                shown.say(f"lvd log export: {messages} message(s) read, done")
+            else:
+                shown.update(messages, f"lvd log export: {messages} message(s) read, log time {log_time_s:.3f} s")
+
+        report = export_csv(source, out, topics=args.topics, progress=progress)
     for line in report.damage:
         print(f"lvd log export: warning: {line}", file=sys.stderr)
     for topic, path in sorted(report.files.items()):
