@@ -1,10 +1,10 @@
 """The training report: docs/training/report.md and its PNG plots (matplotlib, Agg backend).
 
-Plots: the imitation loss per step with the per-epoch validation loss, the Q-learning TD loss,
-PilotNet's loss, and predicted vs true c on the validation episodes. The markdown holds the exact
-command, the wall times, the validation errors against predicting the mean, the closed-loop
-ablation (imitation only vs imitation + Q-learning on evaluation seeds, where Q-learning ran) and
-the weight hashes.
+Plots (`perception.train.report_plots`): the loss per step of every stage with the per-epoch
+validation loss, and predicted vs true c on the validation episodes on robust axes. The markdown
+holds the exact command, the wall times, the validation errors against predicting the mean, the
+closed-loop ablation (imitation only vs imitation + Q-learning on evaluation seeds, where
+Q-learning ran) and the weight hashes.
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from perception.train import report_plots
 from perception.train.imitation import EpochRecord, ImitationResult
 from perception.train.pilotnet import PilotNetResult
 from perception.train.q_learning import EvalEpisode, QResult
@@ -48,65 +48,9 @@ class TrainingSummary:
     notes: list[str] = field(default_factory=list)
 
 
-def _smooth(values: Sequence[float], k: int) -> np.ndarray:
-    v = np.asarray(values, dtype=float)
-    if len(v) < k or k <= 1:
-        return v
-    return np.convolve(v, np.ones(k) / k, mode="valid")
-
-
-def _loss_curve(ax: Any, losses: Sequence[float], k: int, title: str, xlabel: str, *, labelled: bool = False) -> None:
-    """One loss panel: every value faint, and their k-point moving mean drawn at its centre."""
-    ax.plot(losses, alpha=0.3, **({"label": "step"} if labelled else {}))
-    sm = _smooth(losses, k)
-    ax.plot(np.arange(len(sm)) + k // 2, sm, **({"label": f"smoothed ({k})"} if labelled else {}))
-    ax.set_title(title)
-    ax.set_xlabel(xlabel)
-
-
 def write_plots(summary: TrainingSummary, out_dir: Path) -> list[str]:
-    """PNG files written into out_dir (names relative to it)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    names: list[str] = []
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    im = summary.imitation
-    if im is not None and im.step_losses:
-        _loss_curve(axes[0], im.step_losses, 25, "imitation loss (Huber c + BCE w)", "step", labelled=True)
-        if im.history:
-            per_epoch = len(im.step_losses) / len(im.history)
-            axes[0].plot(
-                [per_epoch * r.epoch for r in im.history], [r.val_loss for r in im.history], "o-", label="validation"
-            )
-        axes[0].legend()
-    q = summary.qlearn
-    if q is not None and q.losses:
-        _loss_curve(axes[1], q.losses, 50, "Q-learning TD loss (Huber)", "update")
-    pn = summary.pilotnet
-    if pn is not None and pn.step_losses:
-        _loss_curve(axes[2], pn.step_losses, 25, "PilotNet loss (MSE / label variance, steer + speed)", "step")
-    fig.tight_layout()
-    fig.savefig(out_dir / "losses.png", dpi=80)
-    plt.close(fig)
-    names.append("losses.png")
-    if im is not None and im.val_c_true:
-        fig, ax = plt.subplots(figsize=(5, 5))
-        t, p = np.asarray(im.val_c_true), np.asarray(im.val_c_pred)
-        ax.scatter(t, p, s=3, alpha=0.4)
-        lo, hi = float(min(t.min(), p.min())), float(max(t.max(), p.max()))
-        ax.plot([lo, hi], [lo, hi], "k--", lw=1)
-        ax.set_xlabel("true c (1/m)")
-        ax.set_ylabel("predicted c (1/m)")
-        ax.set_title("validation episodes: predicted vs true c")
-        fig.tight_layout()
-        fig.savefig(out_dir / "c_pred_vs_true.png", dpi=80)
-        plt.close(fig)
-        names.append("c_pred_vs_true.png")
-    return names
+    """PNG files written into out_dir (names relative to it; `perception.train.report_plots`)."""
+    return report_plots.write_plots(summary.imitation, summary.qlearn, summary.pilotnet, out_dir)
 
 
 def ablation_table(episodes: Sequence[EvalEpisode]) -> list[str]:
