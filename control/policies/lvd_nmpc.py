@@ -102,6 +102,12 @@ class LvdNmpcPolicy:
         self._allowed: tuple[float, float] | None = None  # (frame stamp, the candidates' level 1 there, m/s)
         self._drive: CandidateDrive | None = None  # this step's choice, for the log (ControlOutput.candidate)
 
+    @property
+    def last_drive(self) -> CandidateDrive | None:
+        """The last control step's choice among the candidates (its `ControlOutput.candidate`: the
+        index driven and what the candidates were built from); None: none chosen at that step."""
+        return self._drive
+
     def reset(self) -> None:
         self.perception.reset()
         self.tracker.reset()
@@ -110,6 +116,7 @@ class LvdNmpcPolicy:
         self._hint = None
         self._route = None
         self._allowed = None
+        self._drive = None
         self.chosen = None
         self._anchor = None
         if self.chooser is not None:
@@ -139,6 +146,7 @@ class LvdNmpcPolicy:
 
     def control(self, state: VehicleState, route: RouteView, perception: PerceptionOutput | None) -> ControlOutput:
         t0 = time.perf_counter()
+        self._drive = None
         state = self.tracker.smoothed(state)
         if route is not self._route:  # a new route: its projection and the move are searched afresh
             self._route, self._hint, self._anchor = route, None, None
@@ -152,7 +160,6 @@ class LvdNmpcPolicy:
         # the profile starts at the speed last commanded: the powertrain lags (0.6 s on the passenger
         # car), so starting it at the measured speed would ask for almost no acceleration
         v0 = lagged_command(self._speed_cmd, state.speed, p)
-        self._drive = None
         if self.candidates is not None:
             if perception.scores is None or not bool(np.all(np.isfinite(perception.scores))):
                 return stop_output(state, perception, t0, "no finite candidate scores")
