@@ -5,8 +5,7 @@
 - `model_car_world` + `plot_model_car_drive`: the paper's figure of velocity, steering, position
   error and heading error over a 10 m model-car drive with an obstacle on the route at 5 m
   (errors against the reference route, the road's centre line; actuator limits in black).
-- `plot_candidates`: the paper's candidate-path figure, LVD-NMPC's candidate desired trajectories
-  (blue) around its estimate and the one of highest Q (green) in one frame.
+(The candidate-path figure: `replay.eval.candidate_figure`.)
 """
 
 from __future__ import annotations
@@ -26,7 +25,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 from numpy.typing import NDArray
 
-from perception.geometry import desired_path, to_world, wrap_angle
+from perception.geometry import wrap_angle
 from vehicle.params import MODEL_CAR, VehicleParams
 from vehicle.sim.routes import MODEL, Road, RouteDef, build_road, constant
 from vehicle.sim.trial_record import Trajectory, TrialRecord
@@ -136,47 +135,6 @@ def plot_model_car_drive(
     axes[3].set_xlabel("distance travelled [m] (obstacle at 5 m, red)")
     axes[0].legend(loc="best", fontsize=8)
     axes[0].set_title("10 m model-car drive, obstacle on the route at 5 m (actuator limits in black)")
-    return _save(fig, path)
-
-
-# --- candidate desired trajectories ------------------------------------------------------------
-
-
-def plot_candidates(
-    world: World,
-    pose: tuple[float, float, float],
-    t: float,
-    candidates: FloatArray,
-    q: FloatArray,
-    estimate: tuple[float, float],
-    path: Path,
-    horizon: float = 3.0,
-) -> Path:
-    """Candidate (c, w) desired trajectories from `pose` (blue), the highest-Q one (green) and the
-    network's estimate (dashed black)."""
-    p = world.params
-    fig, ax = plt.subplots(figsize=(7, 6))
-    draw_world(ax, world, t)
-    best = int(np.argmax(q))
-    local = desired_path(candidates[:, 0], candidates[:, 1], p.max_speed, horizon=horizon, n=30)
-    for i, arc in enumerate(local):
-        if i != best:
-            pts = to_world(arc, pose)
-            ax.plot(pts[:, 0], pts[:, 1], color="tab:blue", lw=0.7, alpha=0.6)
-    pts = to_world(local[best], pose)
-    c_b, w_b = candidates[best]
-    ax.plot(pts[:, 0], pts[:, 1], color="tab:green", lw=2.2, label=f"chosen: c={c_b:.3f} 1/m, w={w_b:.2f}")
-    est = to_world(desired_path(estimate[0], estimate[1], p.max_speed, horizon=horizon, n=30), pose)
-    ax.plot(est[:, 0], est[:, 1], color="k", lw=1.0, ls="--", label="network estimate")
-    ax.plot(*pose[:2], marker="o", color="k")
-    reach = max(1.0, float(np.max(np.hypot(local[..., 0], local[..., 1]))) * 1.15)
-    ax.set_xlim(pose[0] - 0.3 * reach, pose[0] + reach)
-    ax.set_ylim(pose[1] - 0.6 * reach, pose[1] + 0.6 * reach)
-    ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"LVD-NMPC candidate desired trajectories at t = {t:.2f} s ({len(candidates)} candidates)")
-    ax.legend(loc="best", fontsize=8)
     return _save(fig, path)
 
 

@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from replay.eval.audit import Audit, format_audit
+from replay.eval.candidate_figure import CandidateCapture, plot_candidates
 from replay.eval.closed_loop import run_trial
 from replay.eval.figures import route_figures as _route_figures
 from replay.eval.plots import (
+    MODEL_OBSTACLE_S,
     model_car_world,
-    plot_candidates,
     plot_model_car_drive,
     plot_summary_bars,
 )
@@ -119,28 +120,16 @@ def model_car_figures(
     max_time: float | None = None,
 ) -> tuple[Figures, list[TrialRecord]]:
     """The 10 m model-car drive (obstacle at 5 m) of every policy that can be built, and LVD-NMPC's
-    candidate paths in the frame where the obstacle is about `candidate_range` m ahead."""
+    route-relative candidates in the first frame with the obstacle at most `candidate_range` m
+    ahead (`replay.eval.candidate_figure`)."""
     from control.policies.factory import PolicyError
-    from control.policies.interface import DrivingPolicy, PerceptionOutput, VehicleState
-    from control.policies.lvd_nmpc import LvdNmpcPolicy
-    from perception.inference import LvdPerception
     from replay.eval.trial_setup import expert_reference
 
     build = make or (lambda name, params: make_policy(name, params))
     world = model_car_world()
     figs = Figures()
     records: list[TrialRecord] = []
-    snap: dict[str, Any] = {}
-
-    def on_frame(policy: DrivingPolicy, t: float, state: VehicleState, out: PerceptionOutput) -> None:
-        ahead = 5.0 - state.x
-        if snap or ahead > candidate_range or not isinstance(policy, LvdNmpcPolicy):
-            return
-        perception = policy.perception
-        if isinstance(perception, LvdPerception):
-            scores = perception.candidates()
-            snap.update(t=t, pose=state.pose, cands=scores.candidates, q=scores.q, est=(out.c, out.w))
-
+    capture = CandidateCapture(world, MODEL_OBSTACLE_S, candidate_range)
     for name in policies:
         try:
             policy = build(name, world.params)
@@ -155,17 +144,25 @@ def model_car_figures(
                 world=world,
                 policy=policy,
                 reference=False,
-                on_frame=on_frame,
+                on_frame=capture,
                 max_time=max_time,
             )
         )
     reference = expert_reference(world)
     figs.paths.append(plot_model_car_drive(world, records, reference, out_dir / "model-car-10m.png"))
-    if snap:
-        path = out_dir / "candidates.png"
-        figs.paths.append(plot_candidates(world, snap["pose"], snap["t"], snap["cands"], snap["q"], snap["est"], path))
+    snap = capture.best
+    if snap is not None:
+        figs.paths.append(plot_candidates(world, snap, out_dir / "candidates.png"))
+        if capture.snapshot is None:
+            figs.notes.append(
+                f"candidate paths: LVD-NMPC came no nearer than {snap.ahead:.1f} m to the obstacle "
+                f"(not within {candidate_range:g} m): the figure shows that frame"
+            )
     else:
-        figs.notes.append("candidate paths: no LVD-NMPC frame with the obstacle in range (lvd-nmpc not run?)")
+        figs.notes.append(
+            "candidate paths: no LVD-NMPC frame with scored route candidates "
+            "(lvd-nmpc not run, or weights without route candidates?)"
+        )
     return figs, records
 
 

@@ -5,12 +5,18 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
 from control.policies.interface import DrivingPolicy
+from control.policies.lvd_nmpc import LvdNmpcPolicy
+from perception.candidates import build_candidates
+from replay.eval.candidate_figure import CHOSEN_COLOUR, CandidateCapture, candidates_figure
 from replay.eval.cli import main
+from replay.eval.closed_loop import run_trial
 from replay.eval.methods import default_methods
 from replay.eval.plots import MODEL_OBSTACLE_S, model_car_world
 from replay.eval.report import PAPER_GRIDSIM, SUMMARY_KEYS, RunInfo, model_car_figures, write_report
@@ -114,15 +120,56 @@ def test_model_car_world_has_one_passable_obstacle_at_5_m() -> None:
     assert np.max(np.abs(episode.y)) > 0.2
 
 
-def test_model_car_and_candidate_figures(tmp_path: Path) -> None:
-    def make(name: str, params: VehicleParams) -> DrivingPolicy:
-        return random_lvd_policy(params) if name == "lvd-nmpc" else make_policy(name, params)
+def _lvd(name: str, params: VehicleParams) -> DrivingPolicy:
+    return random_lvd_policy(params) if name == "lvd-nmpc" else make_policy(name, params)
 
-    figs, records = model_car_figures(tmp_path, ["lvd-nmpc"], make, candidate_range=10.0, max_time=0.5)
+
+def test_model_car_and_candidate_figures(tmp_path: Path) -> None:
+    figs, records = model_car_figures(tmp_path, ["lvd-nmpc"], _lvd, candidate_range=10.0, max_time=0.5)
     names = {p.name for p in figs.paths}
     assert names == {"model-car-10m.png", "candidates.png"}, figs.notes
-    assert all(p.stat().st_size > 1000 for p in figs.paths)
+    assert all(1000 < p.stat().st_size < 200_000 for p in figs.paths)
     assert [r.method for r in records] == ["lvd-nmpc"]
+
+
+def test_candidate_figure_draws_the_policys_route_candidates_with_a_colour_key() -> None:
+    """A real short trial: the figure's candidates are the policy's (`build_candidates` from the
+    control step's pose and speeds), coloured by the frame's scores, the driven one highlighted."""
+    world = model_car_world()
+    policy = _lvd("lvd-nmpc", world.params)
+    assert isinstance(policy, LvdNmpcPolicy) and policy.candidates is not None, "weights without route candidates"
+    capture = CandidateCapture(world, MODEL_OBSTACLE_S, 10.0)
+    short = CandidateCapture(world, MODEL_OBSTACLE_S, 0.5)  # never that near in 0.5 s: the nearest frame
+
+    def both(*frame: Any) -> None:
+        capture(*frame)
+        short(*frame)
+
+    run_trial("lvd-nmpc", world.road.name, world.seed, world=world, policy=policy, reference=False,
+              on_frame=both, max_time=0.5)  # fmt: skip
+    snap = capture.snapshot
+    assert snap is not None and len(snap.scores) == policy.candidates.count
+    assert short.snapshot is None and short.best is short.nearest and short.nearest is not None
+    assert short.nearest.ahead > 0.5 and snap.ahead <= 10.0
+    assert 0 <= snap.chosen < len(snap.scores) and snap.allowed >= 0.0
+    fig = candidates_figure(world, snap)
+    ax, *bars = fig.axes
+    assert len(bars) == 1 and "score" in bars[0].get_ylabel()  # the colour bar: the key to the colours
+    cands = build_candidates(snap.route_xy, snap.pose, snap.speed, snap.allowed, world.params, snap.settings)
+    legend = ax.get_legend()
+    assert legend is not None
+    driven = [t.get_text() for t in legend.get_texts() if t.get_text().startswith("driven:")]
+    assert driven == [f"driven: offset {cands.offset[snap.chosen]:+.2f} m, speed level "
+                      f"{cands.level[snap.chosen]:.2f}, score {snap.scores[snap.chosen]:.2f}"]  # fmt: skip
+    (line,) = [ln for ln in ax.get_lines() if ln.get_label().startswith("driven:")]
+    assert np.allclose(line.get_xydata(), cands.path[snap.chosen, :, :2])
+    assert line.get_color() == CHOSEN_COLOUR
+    (end,) = [ln for ln in ax.get_lines() if ln.get_label() == "end of the driven one"]
+    assert np.allclose(end.get_xydata(), cands.path[snap.chosen, -1:, :2])  # seen even for a stop at rest
+    coloured = [ln for ln in ax.get_lines() if len(ln.get_xdata()) == snap.settings.steps]
+    assert len(coloured) >= len(cands)  # every candidate drawn (and the driven one again)
+    assert ax.get_xlabel() == "x [m]" and ax.get_ylabel() == "y [m]"
+    plt.close(fig)
 
 
 def test_cli_refuses_training_seeds_and_unknown_routes(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
