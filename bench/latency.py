@@ -18,7 +18,9 @@ hypervisor gave to other guests: a slow spell that is not ours), and RSS growth 
 With `--foxglove`, the peers are the default with the live view off and the same with the live
 view on (`foxglove.enabled`, a loopback port) and a Foxglove client connected and subscribed to
 every channel (`bench/live_view_client.py`, in a process of its own), each for `--minutes`: the
-issue's target is camera -> CAN p99 with the view on within 1 ms of off.
+issue's target is camera -> CAN p99 with the view on within 1 ms of off. `--rounds N` splits each
+peer's drive into N parts driven in turn (off, on, on, off, ...): a shared machine's load drifts
+over minutes, and interleaving gives both peers the same share of it; the parts are pooled.
 Targets (docs/architecture.md, "Timing budget"): camera -> CAN p99 <= 15 ms, tick jitter p99 <= 2 ms with no
 missed ticks, RSS growth < 20 MB over a 10-minute soak.
 
@@ -74,6 +76,47 @@ class Row:
     stops: int  # minimum-risk stops the daemon made (a stop during the soak is a finding, not noise)
     steal_pct: float  # % of the host's CPU time its hypervisor gave to others during the drive (/proc/stat)
     viewer: str = ""  # the live view's client: its last `received MESSAGES BYTES` line
+
+
+def pooled(parts: list[Row]) -> Row:
+    """One peer's row from the parts of an interleaved run: the latencies pooled (their percentiles
+    are of every sample), the stage percentiles the worst part's p99 and the parts' mean p50, the
+    counts summed, CPU and steal averaged, the RSS growth the largest."""
+    if len(parts) == 1:
+        return parts[0]
+    keys = set().union(*(p.stages for p in parts))
+    stages = {
+        k: (
+            float(np.mean([p.stages[k][0] for p in parts if k in p.stages])),
+            max(p.stages[k][1] for p in parts if k in p.stages),
+        )
+        for k in keys
+    }
+    return Row(
+        name=parts[0].name,
+        camera_to_can=np.concatenate([p.camera_to_can for p in parts]),
+        stages=stages,
+        jitter_p99_ms=max(p.jitter_p99_ms for p in parts),
+        missed=sum(p.missed for p in parts),
+        cpu_pct=float(np.mean([p.cpu_pct for p in parts])),
+        rss_growth_mb=max(p.rss_growth_mb for p in parts),
+        frames=sum(p.frames for p in parts),
+        steps=sum(p.steps for p in parts),
+        event_sends=sum(p.event_sends for p in parts),
+        missed_total=sum(p.missed_total for p in parts),
+        stops=sum(p.stops for p in parts),
+        steal_pct=float(np.mean([p.steal_pct for p in parts])),
+        viewer=parts[-1].viewer,
+    )
+
+
+def interleaved(names: list[str], rounds: int) -> list[str]:
+    """The order of `rounds` parts of each of two peers: A B, B A, A B, ... (ABBA: a linear drift
+    of the machine's load falls on both alike)."""
+    order: list[str] = []
+    for k in range(rounds):
+        order += names if k % 2 == 0 else names[::-1]
+    return order
 
 
 def _cpu_counters() -> tuple[float, float]:
@@ -238,19 +281,24 @@ async def _main(args: argparse.Namespace) -> int:
     prefer_timely_threads()
     seconds = args.minutes * 60.0
     with tempfile.TemporaryDirectory(prefix="lvd-latency-") as tmp:
-        rows = []
         peer_s = min(120.0, 0.5 * seconds)
         peers: tuple[tuple[str, tuple[str, ...], float, bool], ...] = (
             ("default", (), seconds, False),
             ("cyclic CAN only", ("can.event_send=false",), peer_s, False),
             ("fixed 50 Hz MPC", ("rates.control_on_vision=false", "can.event_send=false"), peer_s, False),
         )
-        if args.foxglove:  # view off vs on, the same length each
-            peers = (("view off", (), seconds, False), ("view on + client", (), seconds, True))
-        for name, overrides, length, view in peers:
+        order = [p[0] for p in peers]
+        if args.foxglove:  # view off vs on, the same length each, interleaved in `--rounds` parts
+            part = seconds / args.rounds
+            peers = (("view off", (), part, False), ("view on + client", (), part, True))
+            order = interleaved([p[0] for p in peers], args.rounds)
+        by_name = {p[0]: p for p in peers}
+        parts: dict[str, list[Row]] = {}
+        for name in order:
+            _, overrides, length, view = by_name[name]
             print(f"driving {name} for {length:.0f} s ...", flush=True)
             r = await _drive(name, args.policy, args.route, length, overrides, Path(tmp), view)
-            rows.append(r)
+            parts.setdefault(name, []).append(r)
             print(
                 f"  {name}: camera_to_can p50/p99 {_pct(r.camera_to_can, 50):.2f}/{_pct(r.camera_to_can, 99):.2f} ms, "
                 f"jitter p99 "
@@ -258,6 +306,7 @@ async def _main(args: argparse.Namespace) -> int:
                 f"minimum-risk stops {r.stops}" + (f"; viewer {r.viewer}" if r.viewer else ""),
                 flush=True,
             )
+        rows = [pooled(parts[p[0]]) for p in peers]
     print()
     print(f"policy {args.policy}, route {args.route}, camera 20 Hz, logging on, {os.cpu_count()} CPUs")
     head = f"{'peer':18s} {'cam->CAN p50':>12s} {'cam->CAN p99':>12s} {'vision p99':>10s} {'MPC cpu p99':>11s} "
@@ -281,9 +330,14 @@ async def _main(args: argparse.Namespace) -> int:
     print("missed ticks including the warm-up: " + ", ".join(f"{r.name} {r.missed_total}" for r in rows))
     print(f"max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     best = rows[0]
+    extra = ""
+    if args.foxglove:  # the issue's figure: p99 with the view on less p99 with it off
+        extra = f" view_on_p99_ms={_pct(rows[1].camera_to_can, 99):.2f} view_cost_p99_ms=" + (
+            f"{_pct(rows[1].camera_to_can, 99) - _pct(best.camera_to_can, 99):.2f}"
+        )
     print(
         f"camera_to_can_p99_ms={_pct(best.camera_to_can, 99):.2f} tick_jitter_p99_ms={best.jitter_p99_ms:.3f} "
-        f"missed_ticks={best.missed} rss_growth_mb={best.rss_growth_mb:.1f}"
+        f"missed_ticks={best.missed} rss_growth_mb={best.rss_growth_mb:.1f}{extra}"
     )
     return 0
 
@@ -296,7 +350,12 @@ def main() -> int:
     parser.add_argument(
         "--foxglove", action="store_true", help="peers: the live view off, then on with a client subscribed to all"
     )
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="with --foxglove: drive each peer in this many interleaved parts"
+    )
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     return asyncio.run(_main(args))
 
 

@@ -279,7 +279,10 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     meta = _weights_meta(args, command, summary, data_dir, last, stage)
     summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=config, metadata=meta, int8=True)
     summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)
-    summary.notes.append(f"total wall time {time.perf_counter() - t_all:.0f} s on this machine's 2 CPU cores")
+    summary.notes.append(
+        f"this call ran {time.perf_counter() - t_all:.0f} s on this machine's 2 CPU cores (a resumed stage counts "
+        "the time it took when it ran in the table above)"
+    )
     report = write_report(summary, Path(args.report) if args.report else out / "report.md")
     say(f"train all: done in {time.perf_counter() - t_all:.0f} s; weights in {out}, report {report}")
     for k, v in summary.weights.items():
