@@ -22,12 +22,14 @@ from bridge.cli.conventions import add_list, add_out, add_preset, add_verbosity,
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
 from control.reference import Path as RefPath
+from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNetConfig
 from perception.pilotnet import PilotNetConfig
 from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset, vehicle_routes
 from perception.train.imitation import ImitationSettings, net_from_checkpoint, run_imitation
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import QSettings, Tracker, save_q_checkpoint, train_q
+from perception.train.relabel import relabel_dataset
 from vehicle.params import PRESETS, VehicleParams, preset
 from vehicle.progress import say as say_line
 
@@ -114,6 +116,15 @@ def add_stage_commands(sub: Any) -> None:
     ql.add_argument("--episode-seeds", type=int, default=2, help="world seeds (training) cycled with the routes")
     add_list(ql, "--routes", default=None, help="comma-separated routes (default: the vehicle's)")
 
+    rl = sub.add_parser(
+        "relabel", help="a dataset's candidate scores, level 1 and w again under other candidate settings"
+    )
+    rl.add_argument("--data", required=True, help="the dataset directory to relabel")
+    add_out(rl, required=True, help="the relabelled dataset's directory", old_output=False)
+    rl.add_argument(
+        "--sight", type=float, default=None, help="m of road the teacher's scores see (default: the camera's)"
+    )
+
     pn = sub.add_parser(
         "pilotnet", help="PilotNet on the same frames (labels: the expert's steering and speed commands)"
     )
@@ -194,7 +205,19 @@ def _vehicle_of(config: LvdNetConfig) -> str:
     return "passenger-car"
 
 
-STAGES = {"dataset": cmd_dataset, "imitation": cmd_imitation, "qlearn": cmd_qlearn, "pilotnet": cmd_pilotnet}
+def cmd_relabel(args: argparse.Namespace) -> int:
+    meta = relabel_dataset(args.data, args.out, CandidateSettings(sight=args.sight))
+    say(f"relabel: {len(meta['shards'])} shards -> {args.out}")  # type: ignore[arg-type]
+    return 0
+
+
+STAGES = {
+    "dataset": cmd_dataset,
+    "imitation": cmd_imitation,
+    "qlearn": cmd_qlearn,
+    "pilotnet": cmd_pilotnet,
+    "relabel": cmd_relabel,
+}
 
 
 def guarded(name: str, run: Any) -> int:

@@ -229,8 +229,42 @@ class Drive:
     steer: FloatArray
 
 
+def truth_labels(
+    world: World, drive: Drive, horizon: float, candidates: CandidateSettings | None = None
+) -> dict[str, F32]:
+    """The labels of a drive's frames that come from the simulator's truth, not from a teacher's
+    drive: `w` (the traversable width over the next `horizon` s at the frame's speed), `allowed`
+    (the candidates' level 1, m/s) and `scores` [N, K] (the teacher's score of every candidate of
+    `candidates`, default `CandidateSettings()`): `label_frames` and `relabel_dataset` both call it."""
+    rd, params = world.road, world.params
+    cand_cfg = candidates or CandidateSettings()
+    route_xy = route_waypoints(rd, params)
+    n_frames = len(drive.t)
+    scores = np.empty((n_frames, cand_cfg.count), np.float32)
+    widths = np.empty(n_frames, np.float32)
+    allowed = np.empty(n_frames, np.float32)
+    # the teacher ranks on the obstacles a camera of the detector's range could have shown
+    scorer = CandidateScorer(world, sight_of(cand_cfg, params))
+    brake = cand_cfg.brake_fraction * params.max_decel
+    for k in range(n_frames):
+        t = float(drive.t[k])
+        pose = (float(drive.x[k]), float(drive.y[k]), float(drive.heading[k]))
+        v = float(drive.speed[k])
+        # m/s, the candidates' level 1, from what the daemon knows too (the route, its limit, the pose)
+        allowed[k] = allowed_speed(route_xy, pose, v, rd.speed_limit, params, cand_cfg)
+        cand = build_candidates(route_xy, pose, v, float(allowed[k]), params, cand_cfg)
+        scores[k] = scorer.score(cand, t, float(allowed[k]), cand_cfg.dt, brake)
+        widths[k] = scorer.width(cand.s0, t, max(horizon * v, 2.0 * params.length))
+    return {"w": widths, "allowed": allowed, "scores": scores}
+
+
 def label_frames(
-    world: World, seed: int, drive: Drive, settings: DatasetSettings, config: LvdNetConfig
+    world: World,
+    seed: int,
+    drive: Drive,
+    settings: DatasetSettings,
+    config: LvdNetConfig,
+    candidates: CandidateSettings | None = None,
 ) -> dict[str, NDArray[np.generic]]:
     """The camera frames (seeded lighting of `seed`) at the drive's poses and the labels that need
     no teacher's drive: frames, pilot, states, reference, the traversable width `w`, `allowed`,
@@ -245,13 +279,6 @@ def label_frames(
     frames = np.empty((n_frames, INPUT_HEIGHT, INPUT_WIDTH, 3), np.uint8)
     pilot = np.empty((n_frames, 3, PILOTNET_HEIGHT, PILOTNET_WIDTH), np.uint8)
     reference = np.empty((n_frames, config.ref_points, 2), np.float32)
-    cand_cfg = CandidateSettings()
-    scores = np.empty((n_frames, cand_cfg.count), np.float32)
-    widths = np.empty(n_frames, np.float32)
-    allowed = np.empty(n_frames, np.float32)
-    # the teacher ranks on the obstacles a camera of the detector's range could have shown
-    scorer = CandidateScorer(world, sight_of(cand_cfg, params))
-    brake = cand_cfg.brake_fraction * params.max_decel
     for k in range(n_frames):
         t = float(drive.t[k])
         pose = (float(drive.x[k]), float(drive.y[k]), float(drive.heading[k]))
@@ -259,21 +286,13 @@ def label_frames(
         frames[k] = resize_frame(rgb, config.fovea)
         pilot[k] = pilotnet_preprocess(rgb)  # integral values 0..255: exact in uint8
         reference[k] = reference_window(route_xy, pose, back, ahead, config.ref_points)
-        v = float(drive.speed[k])
-        # m/s, the candidates' level 1, from what the daemon knows too (the route, its limit, the pose)
-        allowed[k] = allowed_speed(route_xy, pose, v, rd.speed_limit, params, cand_cfg)
-        cand = build_candidates(route_xy, pose, v, float(allowed[k]), params, cand_cfg)
-        scores[k] = scorer.score(cand, t, float(allowed[k]), cand_cfg.dt, brake)
-        widths[k] = scorer.width(cand.s0, t, max(settings.horizon * v, 2.0 * params.length))
     states = np.stack((drive.x, drive.y, drive.heading, drive.speed, drive.steer), axis=-1)
     return {
         "frames": frames,
         "pilot": pilot,
         "states": states.astype(np.float32),
         "reference": reference,
-        "w": widths,
-        "allowed": allowed,
-        "scores": scores,
+        **truth_labels(world, drive, settings.horizon, candidates),
         "t": drive.t.astype(np.float32),
         "route": np.array(rd.name),
         "seed": np.array(seed),
