@@ -54,10 +54,9 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 from vehicle.params import VehicleParams
+from vehicle.steer_caps import CAP_MIN_SPEED, angle_cap, lateral_limits, rate_cap
 
-CAP_MIN_SPEED = 0.1  # m/s: below it the speed caps are far beyond the lock (and v^2 may underflow)
-
-__all__ = ["COUNTER_NAMES", "ActuatorRequest", "EngagementState", "EnvelopeOutput", "SafetyEnvelope"]
+__all__ = ["CAP_MIN_SPEED", "COUNTER_NAMES", "ActuatorRequest", "EngagementState", "EnvelopeOutput", "SafetyEnvelope"]
 
 
 class EngagementState(enum.IntEnum):
@@ -137,10 +136,11 @@ class SafetyEnvelope:
             raise ValueError(f"period must be a finite number of seconds > 0, got {period!r}")
         self._params = params
         self._period = tick  # s
-        self._steer_step = params.max_steer_rate * self._period  # largest steering change per tick, rad
         self._accel_step = params.max_accel * self._period  # largest speed increase per tick, m/s
         self._decel_step = params.max_decel * self._period  # largest speed decrease per tick, m/s
         self._stop_step = params.stop_decel * self._period  # speed decrease per tick when DEGRADED, m/s
+        # the speed caps' lateral acceleration (m/s^2) and jerk (m/s^3), inf where the preset has none
+        self._lat_accel, self._lat_jerk = lateral_limits(params)
         self._state = EngagementState.DISENGAGED
         self._reason = ""  # why the last state change happened
         self._steer = 0.0  # reference steering: last output, or the measured value at an engage edge, rad
@@ -302,11 +302,10 @@ class SafetyEnvelope:
         return clamped
 
     def _speed_capped(self, steer: float, speed: float) -> float:
-        """`steer` within the lateral-acceleration cap at `speed` (m/s)."""
-        a = self._params.max_lateral_accel
-        if a is None or speed < CAP_MIN_SPEED:
-            return steer
-        cap = math.atan(a * self._params.wheelbase / (speed * speed))
+        """`steer` within the lateral-acceleration cap at `speed` (m/s) (vehicle.steer_caps: the lock
+        where there is none, and `steer` is already within the lock)."""
+        p = self._params
+        cap = angle_cap(speed, p.max_steer, p.wheelbase, self._lat_accel)
         if abs(steer) <= cap:
             return steer
         self._counters["speed_limited_steer"] += 1
@@ -314,11 +313,9 @@ class SafetyEnvelope:
 
     def _steer_step_at(self, speed: float) -> float:
         """The largest steering change of a full tick at `speed` (m/s): the rate limit, or the
-        lateral-jerk cap's where that is lower, rad."""
-        j = self._params.max_lateral_jerk
-        if j is None or speed < CAP_MIN_SPEED:
-            return self._steer_step
-        return min(self._steer_step, j * self._params.wheelbase / (speed * speed) * self._period)
+        lateral-jerk cap's where that is lower (vehicle.steer_caps), rad."""
+        p = self._params
+        return rate_cap(speed, p.max_steer_rate, p.wheelbase, self._lat_jerk) * self._period
 
     def _clamp_speed(self, speed: float) -> float:
         clamped = _clamp(speed, 0.0, self._params.max_speed) + 0.0  # + 0.0 turns -0.0 into 0.0

@@ -46,7 +46,8 @@ def _cap(params: VehicleParams, v: float) -> float:
     a = params.max_lateral_accel
     if a is None or v < CAP_MIN_SPEED:
         return params.max_steer
-    return min(params.max_steer, math.atan(a * params.wheelbase / v**2))
+    # v * v, the envelope's own product: v**2 (C's pow) can differ from it in the last bit
+    return min(params.max_steer, math.atan(a * params.wheelbase / (v * v)))
 
 
 def _steer_step(params: VehicleParams, v: float, full_step: float, period: float, frac: float) -> float:
@@ -54,7 +55,7 @@ def _steer_step(params: VehicleParams, v: float, full_step: float, period: float
     j = params.max_lateral_jerk
     if j is None or v < CAP_MIN_SPEED:
         return full_step
-    return min(full_step, j * params.wheelbase / v**2 * period * frac)
+    return min(full_step, j * params.wheelbase / (v * v) * period * frac)
 
 
 def _finite_request(r: ActuatorRequest) -> bool:
