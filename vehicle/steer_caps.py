@@ -43,4 +43,3 @@ def lateral_limits(params: VehicleParams) -> tuple[float, float]:
     a = params.max_lateral_accel
     j = params.max_lateral_jerk
     return (math.inf if a is None else a, math.inf if j is None else j)
-
