@@ -129,24 +129,11 @@ class IpoptReference:
             )
         )
         inf = np.inf
-        lbx = np.concatenate((np.full(3 * n_h, -inf), np.tile(pd.u_min, n_h), np.zeros(n_h)))
-        ubx = np.concatenate((np.full(3 * n_h, inf), np.tile(pd.u_max, n_h), np.full(n_h, inf)))
-        lbg = np.concatenate(
-            (
-                np.zeros(3 * n_h),
-                pd.du0_min,
-                np.tile(pd.du_min, n_h - 1),
-                np.tile([-inf, -pd.e_max], n_h),
-            )
-        )
-        ubg = np.concatenate(
-            (
-                np.zeros(3 * n_h),
-                pd.du0_max,
-                np.tile(pd.du_max, n_h - 1),
-                np.tile([pd.e_max, inf], n_h),
-            )
-        )
+        # the per-step bounds: the speed caps move the slip's with the speed (ProblemData.u_lo ..)
+        lbx = np.concatenate((np.full(3 * n_h, -inf), pd.u_lo.ravel(), np.zeros(n_h)))
+        ubx = np.concatenate((np.full(3 * n_h, inf), pd.u_hi.ravel(), np.full(n_h, inf)))
+        lbg = np.concatenate((np.zeros(3 * n_h), pd.du_lo.ravel(), np.tile([-inf, -pd.e_max], n_h)))
+        ubg = np.concatenate((np.zeros(3 * n_h), pd.du_hi.ravel(), np.tile([pd.e_max, inf], n_h)))
         if guess is not None:
             zs, us = guess
             x0 = np.concatenate((np.asarray(zs)[1:].ravel(), np.asarray(us).ravel(), np.zeros(n_h)))

@@ -28,6 +28,9 @@ class MpcStats:
     fallback_reason: str | None
     consecutive_failures: int
     stop_requested: bool
+    # the speed caps bound only the applied input this tick, not the plan: its QP with them was not
+    # solved within MpcSettings.caps_max_iter (False without caps in the preset, or on a fallback)
+    caps_relaxed: bool = False
 
 
 @dataclass(slots=True)
@@ -73,6 +76,13 @@ class ProblemData:
     du0_max: FloatArray  # [2]
     dt: float
     cg_to_rear: float
+    # the bounds per step the QP had, [N, 2] each: of the inputs (u_min, u_max with the slip within
+    # the speed caps at the linearization's speeds) and of their rates (step 0 against u_prev);
+    # without the caps (or where the tick relaxed them) the fixed ones above, tiled
+    u_lo: FloatArray
+    u_hi: FloatArray
+    du_lo: FloatArray
+    du_hi: FloatArray
 
     def rollout(self, inputs: ArrayLike) -> FloatArray:
         """States z_0 .. z_N of the nominal model plus h under `inputs` [N, 2]."""

@@ -59,6 +59,18 @@ class MpcSettings(BaseModel):
         "feasible (real-time iteration: the next tick starts from it); a solve further off goes on to "
         "osqp_max_iter. None: every tick solved to tolerance",
     )
+    # the speed caps' slip bounds bind over the whole horizon on a curve the car cannot take at the
+    # speed (25 m/s, a reference past 6 m/s^2): their duals then carry the horizon's lever (the whole
+    # tracking error's gradient) and OSQP's ADMM takes thousands of iterations to build them up.
+    # Within this budget the tick keeps the caps; past it the tick is solved with the fixed limits
+    # (the plan before the caps) and only the applied input is capped, as the envelope would
+    caps_max_iter: int = Field(
+        default=500,
+        ge=1,
+        description="OSQP iterations a tick's QP with the speed caps (vehicle.steer_caps) may take; past "
+        "them the tick relaxes the caps to the fixed steering limits, except on the applied input "
+        "(MpcStats.caps_relaxed)",
+    )
     # 0.003: the predicted plan then meets its bounds to 0.003 (the applied input is projected onto
     # them exactly); 0.001 made the bench's stalled ticks go on (p99 0.67 ms)
     rti_max_residual: float = Field(

@@ -54,6 +54,15 @@ The omega rate bound is max_steer_rate * l_r / L: d(omega)/d(delta) >= l_r / L o
 steering range, so it keeps the front-wheel rate within max_steer_rate. The speed rate is bounded
 by max_accel and max_decel.
 
+The safety envelope's speed caps (vehicle.steer_caps: |delta| <= atan(a L / v^2), |d delta/dt| <=
+j L / v^2, the preset's max_lateral_accel / max_lateral_jerk) bound the plan too, so that where they
+bind the envelope does not override it: step k's |omega_k| and omega rate are bounded by the caps
+converted to slip at the faster end of the step along the linearization, max(vbar_k-1, vbar_k)
+(kernels.cap_bounds, every linearization), and the applied input by those at the faster of the last
+and the applied speed (the envelope's own rule). A slip already beyond the cap (the speed rose)
+keeps the QP feasible: the range admits the return at the rate limit. Without caps in the preset
+the bounds are the fixed ones above, bit for bit.
+
 Pure computation: no I/O, no asyncio. `Mpc.step` never raises: bad input, a failed, non-finite or
 late solve gives the shifted previous solution (fallback=True), and after `failure_limit`
 consecutive failures the result asks for a stop (stop_requested=True).
@@ -205,9 +214,9 @@ class Mpc(OsqpWorkspace):
         self._problem_args = (z0, zd, ud, qd, rd, sin_cos, e_max, hv, u_last)
 
         x = self._x_ws  # zero steps from the guess; _fill sets the slack
+        self._relaxed = False
         if s.mode == "rti":
-            self._fill(zbar, ubar, hv, zd, ud, sin_cos)
-            x_new = self._qp(x, first=True, new_weights=new_weights)
+            x_new = self._fill_solve(x, zbar, ubar, hv, zd, ud, sin_cos, first=True, new_weights=new_weights)
             if x_new is None:
                 return self._fallback(t0, self._qp_failure, z0, self._qp_iters, 1)
             qp_iters, n_sqp = self._qp_iters, 1
@@ -242,6 +251,8 @@ class Mpc(OsqpWorkspace):
         ul_v, ul_o = u_last.tolist()
         lo_v, lo_o, hi_v, hi_o, min_v, min_o, max_v, max_o = self._first_bounds
         v0 = min(max(v0, ul_v + lo_v, min_v), ul_v + hi_v, max_v)
+        if self._caps is not None:  # the envelope's caps at the faster of its last and this speed
+            lo_o, hi_o, min_o, max_o = kern.first_slip_bounds(max(ul_v, v0), ul_o, self._caps)
         o0 = min(max(o0, ul_o + lo_o, min_o), ul_o + hi_o, max_o)
         inputs[0] = (v0, o0)
         self._prev_states = states
@@ -260,6 +271,7 @@ class Mpc(OsqpWorkspace):
             fallback_reason=None,
             consecutive_failures=0,
             stop_requested=False,
+            caps_relaxed=self._relaxed,
         )
         return MpcResult(
             speed=v0,
@@ -301,8 +313,7 @@ class Mpc(OsqpWorkspace):
         qp_iters = 0
         n_sqp = 0
         for it in range(s.sqp_max_iter):
-            self._fill(zbar, ubar, hv, zd, ud, sin_cos)
-            x_new = self._qp(x, first=it == 0, new_weights=new_weights)
+            x_new = self._fill_solve(x, zbar, ubar, hv, zd, ud, sin_cos, first=it == 0, new_weights=new_weights)
             n_sqp += 1
             qp_iters += self._qp_iters
             if x_new is None:
@@ -352,6 +363,10 @@ class Mpc(OsqpWorkspace):
             du0_max=self._du0_qp_max.copy(),
             dt=s.dt,
             cg_to_rear=self._lr,
+            u_lo=self._bound_lo[:, :2].copy(),
+            u_hi=self._bound_hi[:, :2].copy(),
+            du_lo=self._bound_lo[:, 2:].copy(),
+            du_hi=self._bound_hi[:, 2:].copy(),
         )
 
     def _fallback(self, t0: float, reason: str, z0: FloatArray | None, qp_iters: int = 0, n_sqp: int = 0) -> MpcResult:
@@ -367,6 +382,10 @@ class Mpc(OsqpWorkspace):
             states = np.tile(z0 if z0 is not None else np.zeros(3), (self.n_h + 1, 1))
         u0 = np.clip(inputs[0], self._u_last + self._du0_min, self._u_last + self._du0_max)
         u0 = np.clip(u0, self._u_min, self._u_max)
+        if self._caps is not None:  # the speed caps, as on a solved tick
+            ul_v, ul_o = self._u_last.tolist()
+            lo_r, hi_r, lo_o, hi_o = kern.first_slip_bounds(max(ul_v, float(u0[0])), ul_o, self._caps)
+            u0[1] = min(max(float(u0[1]), ul_o + lo_r, lo_o), ul_o + hi_r, hi_o)
         if not np.all(np.isfinite(u0)):
             u0 = np.zeros(2)
         inputs[0] = u0
@@ -415,6 +434,7 @@ def load_kernels(params: VehicleParams) -> None:
     if _kernels_loaded:
         return
     _kernels_loaded = True  # first: the throwaway controllers below call this too
+    kern.refresh_caps()  # runs the cap kernels too, whether or not `params` has caps
     n_h, dt, v = 8, 0.1, 1.0
     desired = np.zeros((n_h, 3))
     desired[:, 0] = v * dt * np.arange(1, n_h + 1)

@@ -20,6 +20,7 @@ from control.mpc.problem import QpScaling, QpStructure, build_structure, ruiz_sc
 from control.mpc.settings import MpcSettings
 from vehicle.model import max_slip
 from vehicle.params import VehicleParams
+from vehicle.steer_caps import lateral_limits
 
 FloatArray = NDArray[np.float64]
 
@@ -142,8 +143,33 @@ class OsqpWorkspace:
         hi_t[:, 2:] = self._rate_max * s.dt
         lo_t[0, 2:] = self._du0_qp_min
         hi_t[0, 2:] = self._du0_qp_max
+        self._fixed_lo = lo_t
+        self._fixed_hi = hi_t
+        # with the speed caps, their per-step copy (kernels.cap_bounds refills the slip's columns);
+        # _bound_lo/hi: the bounds of the last fill, the capped or the fixed ones
+        self._cap_lo = lo_t.copy()
+        self._cap_hi = hi_t.copy()
         self._bound_lo = lo_t
         self._bound_hi = hi_t
+        self._capped = False  # the last fill bounded the slip by the speed caps
+        self._relaxed = False  # this tick gave the caps up (see fill_solve)
+        # the safety envelope's speed caps on the steering (vehicle.steer_caps), as kernels.cap_bounds
+        # reads them; None where the preset has neither cap: the bounds above stay as they are
+        accel, jerk = lateral_limits(params)
+        self._caps: FloatArray | None = None
+        if params.max_lateral_accel is not None or params.max_lateral_jerk is not None:
+            caps = np.empty(kern.CAP_SIZE)
+            caps[kern.CAP_LOCK] = params.max_steer
+            caps[kern.CAP_RATE] = params.max_steer_rate
+            caps[kern.CAP_WHEELBASE] = params.wheelbase
+            caps[kern.CAP_LR] = params.cg_to_rear
+            caps[kern.CAP_ACCEL] = accel
+            caps[kern.CAP_JERK] = jerk
+            caps[kern.CAP_SLIP_MAX] = self._slip_max
+            caps[kern.CAP_FIRST] = first
+            caps[kern.CAP_DT] = s.dt
+            caps[kern.CAP_PERIOD] = period
+            self._caps = caps
         self._x_ws = np.zeros(st.n)
         self._e_inv = np.ones(st.m)
         self._e_min_inv = 1.0
@@ -216,25 +242,73 @@ class OsqpWorkspace:
         np.multiply(self._px, sc.p_fac, out=self._px_s)
 
     def _fill(
-        self, zbar: FloatArray, ubar: FloatArray, hv: FloatArray, zd: FloatArray, ud: FloatArray, sin_cos: FloatArray
+        self,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        hv: FloatArray,
+        zd: FloatArray,
+        ud: FloatArray,
+        sin_cos: FloatArray,
+        capped: bool = True,
     ) -> None:
         """Linearize about the guess (zbar_0 = z_0) and fill the cost's linear term and every bound.
 
         The QP's variables are the steps dz, du from the guess: A_k dz_k + B_k du_k - dz_k+1 = -d_k,
         d_k = f(zbar_k, ubar_k) + h - zbar_k+1 the guess's defect (dz_0 = 0); the input, rate and
         tracking bounds are shifted by the guess, and OSQP's scaled copies refilled (mpc_kernels.fill_qp,
-        one call).
+        one call). With the speed caps (and `capped`), the slip's range and rate bounds per step first
+        follow the guess's speeds (kernels.cap_bounds): fill_qp writes every input and rate row from
+        them and scales them with the fixed row scaling E (the rows' A entries are constant, so E
+        still fits); without, the fixed bounds.
         """
         sc = self._scaling
         scaled = sc is not None  # before OSQP's set-up there is no scaling yet (_setup scales then)
         if sc is None:
             sc = self._no_scaling
+        # a cap that binds nowhere on this guess leaves the fixed bounds: the QP of the fixed limits
+        self._capped = (
+            capped
+            and self._caps is not None
+            and kern.cap_bounds(ubar, self._u_last, self._caps, self._cap_lo, self._cap_hi)
+        )
+        if self._capped:
+            self._bound_lo, self._bound_hi = self._cap_lo, self._cap_hi
+        else:
+            self._bound_lo, self._bound_hi = self._fixed_lo, self._fixed_hi
         self._const = kern.fill_qp(
             zbar, ubar, hv, zd, ud, sin_cos, self._u_last, self._e_max, self._q2, self._lin, self._var_pos,
             self._rows, self._bound_lo, self._bound_hi, self._ax, self._l, self._u, self._q, self._x_ws,
             scaled, sc.a_fac, sc.e, sc.q_fac, self._l_fin, self._u_fin, self._ax_s, self._l_s, self._u_s, self._q_s,
             self._d_inv, self._x_start,
         )  # fmt: skip
+
+    def _fill_solve(
+        self,
+        x: FloatArray,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        hv: FloatArray,
+        zd: FloatArray,
+        ud: FloatArray,
+        sin_cos: FloatArray,
+        first: bool,
+        new_weights: bool,
+    ) -> FloatArray | None:
+        """Fill the QP about the guess and solve it (_fill, _qp); None on failure.
+
+        With the speed caps: when their QP is not solved within `caps_max_iter` (a curve the car
+        cannot take at the speed, see MpcSettings), the tick gives them up (`_relaxed`, for the
+        rest of a converged tick's QPs too) and solves the QP of the fixed limits from the same
+        warm start; the applied input is capped all the same (the solver projects it)."""
+        self._fill(zbar, ubar, hv, zd, ud, sin_cos, not self._relaxed)
+        x_new = self._qp(x, first, new_weights)
+        if x_new is None and self._capped:
+            self._relaxed = True
+            iters = self._qp_iters
+            self._fill(zbar, ubar, hv, zd, ud, sin_cos, False)
+            x_new = self._qp(x, first, new_weights)
+            self._qp_iters += iters
+        return x_new
 
     def _qp(self, x: FloatArray, first: bool, new_weights: bool) -> FloatArray | None:
         """Push the filled QP to OSQP, solve it from x (and the shifted dual), return its solution.
@@ -259,15 +333,21 @@ class OsqpWorkspace:
             ext.warm_start(self._x_start, self._y_next)
         else:
             ext.warm_start(self._x_start, None)
+        cap = self._cap
+        # the QP with the speed caps has its own budget (caps_max_iter); past it _fill_solve relaxes them
+        limit = min(s.caps_max_iter, s.osqp_max_iter) if self._capped else s.osqp_max_iter
+        if limit < cap:
+            self._solver.update_settings(max_iter=limit)
         ext.solve()
+        if limit < cap:
+            self._solver.update_settings(max_iter=cap)
         info = ext.info
         iters = int(info.iter)
-        cap = self._cap
         cut_short = self._cut_short(info)
-        if cut_short and float(info.prim_res) * self._e_min_inv > s.rti_max_residual:
+        if cut_short and limit > cap and float(info.prim_res) * self._e_min_inv > s.rti_max_residual:
             # RTI's cap cut a solve that is still far from feasible (a jump of the reference, a start
-            # far off the path): go on from its iterate (OSQP warm-starts from it) to osqp_max_iter
-            self._solver.update_settings(max_iter=s.osqp_max_iter - cap)
+            # far off the path): go on from its iterate (OSQP warm-starts from it) to the limit
+            self._solver.update_settings(max_iter=limit - cap)
             ext.solve()
             self._solver.update_settings(max_iter=cap)
             info = ext.info

@@ -97,11 +97,14 @@ def test_filled_cost_and_bounds_are_the_problem_at_a_step_from_the_guess() -> No
         j += settings.slack_l1 * sl.sum() + settings.slack_l2 * (sl * sl).sum()
         assert j_qp == pytest.approx(j, rel=1e-12)
         ax = a @ x
-        # inputs: l <= du <= u is u_min <= ubar + du <= u_max
+        # inputs: l <= du <= u is u_min <= ubar + du <= u_max, the slip's per step within the speed
+        # caps at the guess's speeds (kernels.cap_bounds, tested there)
         lo, hi = ax - mpc._l, mpc._u - ax
         inp = slice(st.r_inp, st.r_rate)
-        u_min = np.array([0.0, -mpc._slip_max])
-        u_max = np.array([params.max_speed, mpc._slip_max])
+        u_min, u_max = mpc._bound_lo[:, :2], mpc._bound_hi[:, :2]
+        np.testing.assert_array_equal(u_min[:, 0], 0.0)
+        np.testing.assert_array_equal(u_max[:, 0], params.max_speed)
+        assert np.all(u_min[:, 1] >= -mpc._slip_max) and np.all(u_max[:, 1] <= mpc._slip_max)
         np.testing.assert_allclose(lo[inp], (u - u_min).ravel(), atol=1e-12)
         np.testing.assert_allclose(hi[inp], (u_max - u).ravel(), atol=1e-12)
         # rates: the change of the stepped input, the first against the last applied command
