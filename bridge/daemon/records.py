@@ -116,6 +116,7 @@ def mpc_record(out: ControlOutput) -> dict[str, Any]:
         "fallback_reason": stats.fallback_reason,
         "consecutive_failures": stats.consecutive_failures,
         "stop_requested": stats.stop_requested,
+        "caps_relaxed": stats.caps_relaxed,
         # LVD-NMPC with candidates: the one driven and what they were built from (the log's scene)
         "candidate": None if out.candidate is None else dataclasses.asdict(out.candidate),
     }

@@ -63,6 +63,10 @@ class MpcStats(_Record):
     fallback_reason: str | None = Field(description="why it fell back")
     consecutive_failures: int = Field(ge=0, description="failed solves in a row")
     stop_requested: bool = Field(description="the MPC asked for the minimum-risk stop")
+    caps_relaxed: bool = Field(
+        default=False,
+        description="the plan beyond its first input ignored the speed caps (their QP ran past caps_max_iter)",
+    )
     candidate: CandidateDrive | None = Field(
         default=None, description="LVD-NMPC with candidates: the one driven (none: another policy, an older log)"
     )
