@@ -152,7 +152,7 @@ class OsqpWorkspace:
         self._bound_lo = lo_t
         self._bound_hi = hi_t
         self._capped = False  # the last fill bounded the slip by the speed caps
-        self._relaxed = False  # this tick gave the caps up (see fill_solve)
+        self._relaxed = False  # this tick gave the caps up (see _fill_solve)
         # the safety envelope's speed caps on the steering (vehicle.steer_caps), as kernels.cap_bounds
         # reads them; None where the preset has neither cap: the bounds above stay as they are
         accel, jerk = lateral_limits(params)

@@ -225,3 +225,18 @@ def test_cap_bounds_per_step_and_the_return_funnel() -> None:
             v_prev, hi_prev, lo_prev = speeds[k], hi[k, 1], lo[k, 1]
         assert hi[-1, 1] == max_slip(P)  # standstill: the lock
     assert not kern.caps_stale()
+
+
+def test_a_fallback_is_capped_too() -> None:
+    # a late solve (deadline 0) gives the shifted plan, here the last command held: at 25 m/s with
+    # 0.1 rad of steering it still moves back towards the cap at the rate limit
+    v = 25.0
+    mpc = Mpc(P, MpcSettings(deadline_s=0.0))
+    slip_last = float(steer_to_slip(0.1, P))
+    mpc.reset((v, slip_last))
+    z = np.zeros(3)
+    r = mpc.step(z, straight(500.0).desired_trajectory(z, v, mpc.n_h, DT, cg_to_rear=P.cg_to_rear))
+    assert r.fallback and "deadline" in (r.stats.fallback_reason or "")
+    slip_rate = _caps(P, v)[1] * P.cg_to_rear / P.wheelbase
+    assert r.slip == pytest.approx(slip_last - slip_rate * DT, abs=1e-12)
+    assert r.speed == v
