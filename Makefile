@@ -48,15 +48,22 @@ TEST_TIMEOUT ?= 1800
 # what [tool.coverage.run] include measures: the safety envelope, by its own tests
 COVERED_TESTS := tests/bridge/can/test_safety.py tests/bridge/can/test_safety_stop.py \
 	tests/bridge/can/test_safety_property.py
+# the supervisor's engage state machine: the supervisor, the gate of the signed operator commands
+# and their persisted counters, the control path's liveness (its fault causes), by their own tests
+STATE_MACHINE := bridge/daemon/supervisor.py,bridge/daemon/operator_commands.py,bridge/daemon/liveness.py
+STATE_MACHINE_TESTS := tests/bridge/daemon/test_supervisor.py tests/bridge/daemon/test_operator_commands.py \
+	tests/bridge/daemon/test_liveness.py
 
-# The safety envelope is held to 100% line and branch coverage by its own tests; measured apart, because
-# tracing the whole suite slows the real-time tests until their starved simulator trips the
-# daemon's input-rate checks
+# The safety envelope and the engage state machine are each held to 100% line and branch coverage
+# by their own tests; measured apart, because tracing the whole suite slows the real-time tests
+# until their starved simulator trips the daemon's input-rate checks
 test: venv
 	timeout --kill-after=30 $(TEST_TIMEOUT) $(BIN)/python -m pytest \
 		|| { rc=$$?; [ $$rc -ne 124 ] || echo "make test: the suite ran past $(TEST_TIMEOUT) s"; exit $$rc; }
 	$(BIN)/python -m coverage run -m pytest -q -p no:cacheprovider $(COVERED_TESTS)
 	$(BIN)/python -m coverage report --fail-under=100 --show-missing
+	$(BIN)/python -m coverage run --include=$(STATE_MACHINE) -m pytest -q -p no:cacheprovider $(STATE_MACHINE_TESTS)
+	$(BIN)/python -m coverage report --include=$(STATE_MACHINE) --fail-under=100 --show-missing
 
 test-vcan: venv
 	bash tests/vm/run_vcan.sh

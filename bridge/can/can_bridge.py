@@ -56,9 +56,10 @@ class CanBridge(AsyncService):
         """No usable request this step: hold the output, without refreshing the request's age."""
         self.sender.hold()
 
-    def engage(self) -> bool:
-        """Explicit engage from the measured actuator state; False if the ECUs are not reporting."""
-        now = asyncio.get_running_loop().time()
+    def engage(self, now: float | None = None) -> bool:
+        """Explicit engage from the measured actuator state; False if the ECUs are not reporting at
+        `now` (loop time; None: the loop's clock now)."""
+        now = asyncio.get_running_loop().time() if now is None else now
         steering, powertrain = self.status.steering, self.status.powertrain
         if steering is None or powertrain is None:
             return False

@@ -225,10 +225,10 @@ class Supervisor:
             return True  # already: the envelope must not be re-seeded while engaged
         if bridge.state is EngagementState.DEGRADED:
             return self._refuse([f"minimum-risk stop in progress ({bridge.envelope.reason}): engage at standstill"])
-        mono = time.monotonic()
+        mono, now = time.monotonic(), self._loop().time()
         remaining = self._core.health.clear_resolved(self.causes)
         reasons = self._core.health.degraded_reasons(mono)
-        reasons += self.ecu_problems(self._loop().time(), engaged=False)
+        reasons += self.ecu_problems(now, engaged=False)
         for name, cause in (
             (CONTROL_HUNG, self._liveness.hung(mono)),
             (CONTROL_INVALID, self._liveness.invalid()),
@@ -256,10 +256,12 @@ class Supervisor:
                 f"ECU in its safe state: {', '.join(safe)}; re-arming with Enable=0, engaging in {1e3 * delay:.0f} ms",
             )
             return False
-        if not self._core.bridge.engage():
-            self._core.event("warning", "safety", "engage refused by the envelope (ECUs not reporting?)")
-            return False
-        self._engaged_at = self._loop().time()
+        # the bridge refuses for ECUs not reporting at `now` (checked above, at the same time), a
+        # state other than DISENGAGED or SAFE_STOP (checked above; nothing since ran), or a
+        # non-finite measurement (a DBC-decoded value never is): it cannot refuse here
+        engaged = self._core.bridge.engage(now)
+        assert engaged, "the envelope refused an engage the supervisor had checked"
+        self._engaged_at = now
         self._auto_engaged = True  # engaged once, by whatever means: no auto-engage after this
         self._core.counters["engaged"] += 1
         self._core.event("info", "safety", f"engaged ({why})")
@@ -288,7 +290,7 @@ class Supervisor:
             elif self._rearm is not None:
                 self._last_action = "re-arming the ECUs in their safe state (Enable=0), then engaging"
             else:
-                self._last_action = "; ".join(self.reasons) or "engage refused by the envelope"
+                self._last_action = "; ".join(self.reasons)
             return done
         if self._rearm is not None:
             self._rearm.cancel()
@@ -313,13 +315,10 @@ class Supervisor:
     def on_engage_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: hand the command (its key and bytes, checked on the loop) to the loop, at
         most MAX_PENDING_COMMANDS at a time (a flood must not queue work on the loop without bound)."""
-        try:
-            key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        except Exception:  # never raise into Zenoh
-            return
         loop = self._core.loop
-        if loop is None or loop.is_closed():
+        if loop is None:  # not started yet
             return
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
         with self._pending_lock:
             if self._pending >= MAX_PENDING_COMMANDS:
                 self.commands_dropped += 1
@@ -327,7 +326,7 @@ class Supervisor:
             self._pending += 1
         try:
             loop.call_soon_threadsafe(self._command_on_loop, key, payload)
-        except RuntimeError:  # the loop closed meanwhile
+        except RuntimeError:  # the loop is closed (the daemon has shut down)
             with self._pending_lock:
                 self._pending -= 1
 
