@@ -50,9 +50,9 @@ COVERED_TESTS := tests/bridge/can/test_safety.py tests/bridge/can/test_safety_st
 	tests/bridge/can/test_safety_property.py
 # the supervisor's engage state machine: the supervisor, the gate of the signed operator commands
 # and their persisted counters, the control path's liveness (its fault causes), by their own tests
-STATE_MACHINE := bridge/daemon/supervisor.py,bridge/daemon/operator_commands.py,bridge/daemon/liveness.py
+STATE_MACHINE := bridge/daemon/supervisor.py,bridge/daemon/operator_commands.py,bridge/daemon/command_counters.py,bridge/daemon/liveness.py
 STATE_MACHINE_TESTS := tests/bridge/daemon/test_supervisor.py tests/bridge/daemon/test_operator_commands.py \
-	tests/bridge/daemon/test_liveness.py
+	tests/bridge/daemon/test_command_counters.py tests/bridge/daemon/test_liveness.py
 
 # The safety envelope and the engage state machine are each held to 100% line and branch coverage
 # by their own tests; measured apart, because tracing the whole suite slows the real-time tests

@@ -113,8 +113,13 @@ class EngageConfig(BaseModel):
         default=30.0,
         gt=0,
         le=3600,
-        description="a signed command that expires later than this from now is refused (s); it also bounds "
-        "how long a command captured before a daemon restart can be replayed (counters are not persisted)",
+        description="a signed command that expires later than this from now is refused (s)",
+    )
+    counter_file: Path | None = Field(
+        default=None,
+        description="where the highest accepted counter of each operator key is kept across restarts "
+        "(replay protection); null: operator-counters.json in log.directory. Unreadable: every remote "
+        "command is refused until it is repaired or removed",
     )
     shutdown_stop_s: float = Field(
         default=8.0,
@@ -258,6 +263,11 @@ class DaemonSettings(BaseSettings):
         if self.foxglove.enabled and not self.log.enabled:
             raise ValueError("foxglove: the live view serves what the log writes; it needs log.enabled")
         return self
+
+    @property
+    def counter_file(self) -> Path:
+        """The operator commands' counter file (`engage.counter_file`, by default in the log directory)."""
+        return self.engage.counter_file or self.log.directory / "operator-counters.json"
 
     @classmethod
     def settings_customise_sources(

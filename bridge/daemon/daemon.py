@@ -276,6 +276,14 @@ class Daemon(AsyncService):
         self.event("info", "daemon", f"started: policy {self.policy.name}, {self.params.name}, CAN {s.can.describe()}")
         if not s.engage.operator_keys:
             self.event("info", "daemon", "no operator keys (engage.operator_keys): remote engage/disengage refused")
+        counters_error = self.supervisor.gate.counters_error
+        if counters_error is not None:
+            self.event(
+                "error",
+                "daemon",
+                f"operator command counters unreadable ({counters_error}): remote engage/disengage refused until "
+                "the file is repaired or removed",
+            )
         notify_ready(f"policy {self.policy.name}")
 
     async def stop_vehicle(self, reason: str, timeout: float) -> bool:

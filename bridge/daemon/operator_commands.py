@@ -7,9 +7,11 @@ not expired nor expiring further ahead than `engage.command_max_validity_s`, and
 the last one accepted from that key. Every refusal has a reason (REFUSALS), counted on the status
 as `engage.refused.<reason>`.
 
-The last counter per key lives in memory only: after a restart the daemon accepts any counter
-again, so a command captured before the restart can be replayed until it expires; the validity cap
-bounds that window (and `lvd engage` signs for 10 s by default).
+The last counter per key is kept on disk too (`bridge.daemon.command_counters`), written before
+the command is obeyed: after a restart a command captured before it is still a replay. A counter
+file that does not load turns every remote command down (`counters_unreadable`); an engage whose
+counter cannot be written is refused (`counter_not_saved`: obeyed, it could be replayed after a
+restart), a disengage obeyed all the same (its replay could only stop the car again).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from dataclasses import dataclass
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
+from bridge.daemon.command_counters import CounterFileError, CounterStore
 from bridge.wire.signed import CommandDecodeError, SignedCommand, decode_command, verify
 
 REFUSALS = (
@@ -28,12 +31,14 @@ REFUSALS = (
     "malformed",  # a signed command's fields do not validate
     "wildcard_key",  # put on another key expression than lvd/<vehicle>/engage (lvd/*/engage, lvd/**)
     "no_operator_keys",  # the daemon has no operator keys: remote commands are off
+    "counters_unreadable",  # the counter file did not load: remote commands are off until it is repaired
     "unknown_key",  # key_id not configured
     "bad_signature",
     "wrong_vehicle",  # signed for another vehicle
     "expired",
     "too_far_future",  # expires later than now + command_max_validity_s
     "replayed",  # counter not above the last accepted from this key
+    "counter_not_saved",  # an engage whose counter could not be written to the counter file
 )
 
 
@@ -47,7 +52,8 @@ class Verdict:
 
 
 class CommandGate:
-    """Checks signed operator commands; remembers the last accepted counter per key."""
+    """Checks signed operator commands; remembers the last accepted counter per key (in `store`
+    too, when given: loaded now, written on each acceptance)."""
 
     def __init__(
         self,
@@ -55,13 +61,21 @@ class CommandGate:
         keys: Mapping[str, Ed25519PublicKey],
         max_validity_s: float,
         clock: Callable[[], float] = time.time,
+        store: CounterStore | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.key_expr = f"lvd/{vehicle}/engage"
         self._keys = dict(keys)
         self._max_validity = max_validity_s  # s
         self._clock = clock  # wall clock, s since the UNIX epoch (the expiry's)
+        self._store = store
         self.last_counter: dict[str, int] = {}
+        self.counters_error: str | None = None  # why the counter file did not load: every command refused
+        if store is not None:
+            try:
+                self.last_counter = store.load()
+            except CounterFileError as exc:
+                self.counters_error = str(exc)
 
     def check(self, key_expr: str, payload: bytes) -> Verdict:
         try:
@@ -72,6 +86,8 @@ class CommandGate:
             return Verdict(command, "wildcard_key", f"put on {key_expr!r}, not {self.key_expr!r}")
         if not self._keys:
             return Verdict(command, "no_operator_keys", "no operator keys configured (engage.operator_keys)")
+        if self.counters_error is not None:
+            return Verdict(command, "counters_unreadable", self.counters_error)
         key = self._keys.get(command.key_id)
         if key is None:
             return Verdict(command, "unknown_key", f"key id {command.key_id!r} is not configured")
@@ -90,4 +106,10 @@ class CommandGate:
             return Verdict(command, "replayed", f"counter {command.counter} not above {last} (key {command.key_id!r})")
         # authentic and fresh: its counter is used up, whatever the supervisor then decides
         self.last_counter[command.key_id] = command.counter
+        if self._store is not None:
+            try:
+                self._store.save(self.last_counter)
+            except OSError as exc:
+                if command.command == "engage":
+                    return Verdict(command, "counter_not_saved", f"{self._store.path}: {exc.strerror or exc}")
         return Verdict(command)

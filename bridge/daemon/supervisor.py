@@ -41,6 +41,7 @@ from typing import Literal
 import zenoh
 
 from bridge.can.safety import EngagementState
+from bridge.daemon.command_counters import CounterStore
 from bridge.daemon.core import Core
 from bridge.daemon.health import (
     CAN_LOST,
@@ -97,7 +98,8 @@ class Supervisor:
         }
         self._engaged_at: float | None = None  # loop time of the last engage
         engage = core.settings.engage
-        self._gate = CommandGate(core.settings.vehicle, engage.public_keys(), engage.command_max_validity_s)
+        store = CounterStore(core.settings.counter_file)
+        self.gate = CommandGate(core.settings.vehicle, engage.public_keys(), engage.command_max_validity_s, store=store)
         self.commands: collections.deque[CommandResult] = collections.deque(maxlen=COMMAND_RESULTS)
         self.on_command: Callable[[], None] | None = None  # after each command (the status goes out at once)
         self._last_action = ""  # what the last accepted engage/disengage did
@@ -338,7 +340,7 @@ class Supervisor:
     def handle_command(self, key: str, payload: bytes) -> CommandResult:
         """A command from the engage key: obeyed when the gate accepts it, else refused, counted
         (`engage.refused.<reason>`) and logged; the result goes on the status at once."""
-        verdict = self._gate.check(key, payload)
+        verdict = self.gate.check(key, payload)
         command = verdict.command
         outcome: Literal["accepted", "refused", "pending"]
         if verdict.reason is not None:

@@ -169,3 +169,48 @@ async def test_lvd_engage_exits_1_with_the_daemons_reason(
     # nothing listening at all
     assert await run_cli("--key", str(operator_key.private_path), "--zenoh-connect", endpoint, "--timeout", "1") == 1
     assert "lvd engage:" in capsys.readouterr().err
+
+
+async def _put_command(d: Drive, payload: bytes) -> None:
+    """An operator's client session puts `payload` on the engage key once the daemon's status is
+    routed to it (so that its put is routed to the daemon too)."""
+    vehicle = d.daemon.settings.vehicle
+    with open_session(ZenohSettings(mode="client", connect=[d.endpoint])) as operator:
+        async with LatestSubscriber(operator, vehicle, Status) as status:
+            await status.next(10.0)
+            operator.put(f"lvd/{vehicle}/engage", payload)
+            await asyncio.sleep(0.2)  # the put leaves before the session closes
+
+
+async def test_a_command_captured_before_a_restart_is_still_a_replay_after_it(
+    tmp_path: Path, operator_key: OperatorKey
+) -> None:
+    """The daemon keeps the highest counter per key in its counter file: restarted, it refuses an
+    engage captured before the restart (still within its validity); a fresh one engages. A
+    counter file that does not load: the daemon runs, says why, and refuses every remote command."""
+    overrides = (operator_key.override(),)
+    async with drive(tmp_path, overrides=overrides, engage_mode="manual") as d:
+        await ready(d)
+        captured = operator_key.payload(d.daemon.settings.vehicle, expires_in=29.0)
+        await _put_command(d, captured)
+        await d.wait_for(lambda: d.daemon.bridge.state is EngagementState.ENGAGED, 10, "the engage")
+        counter_file = d.daemon.settings.counter_file
+    assert counter_file.parent == tmp_path and counter_file.exists()
+    async with drive(tmp_path, overrides=overrides, engage_mode="manual") as d:  # the restart
+        await _put_command(d, captured)
+        await d.wait_for(lambda: refused(d).get("replayed", 0) == 1, 10, "the replay refused")
+        assert decode_command(captured).expires_at > time.time(), "the captured engage expired: no replay tested"
+        assert d.daemon.bridge.state is EngagementState.DISENGAGED and d.daemon.counters["engaged"] == 0
+        await ready(d)
+        await _put_command(d, operator_key.payload(d.daemon.settings.vehicle))
+        await d.wait_for(lambda: d.daemon.bridge.state is EngagementState.ENGAGED, 10, "the fresh engage")
+    counter_file.write_text(counter_file.read_text()[:-3])  # cut short
+    async with drive(tmp_path, overrides=overrides, engage_mode="manual") as d:
+        await ready(d)
+        await _put_command(d, operator_key.payload(d.daemon.settings.vehicle))
+        await d.wait_for(lambda: refused(d).get("counters_unreadable", 0) == 1, 10, "the command refused")
+        assert d.daemon.bridge.state is EngagementState.DISENGAGED
+        assert d.daemon.log is not None
+        log_dir = d.daemon.log.run_dir
+    texts = [str(r.value.get("text", "")) for r in read_log(log_dir) if r.topic == "/events"]
+    assert any(t.startswith("operator command counters unreadable") for t in texts), texts

@@ -166,6 +166,7 @@ async def test_only_the_named_certificates_reach_the_real_daemon(
             "can.interface": "virtual",
             "can.channel": f"lvd-mtls-{port}",
             "log.enabled": False,
+            "log.directory": str(tmp_path / "logs"),  # the operator commands' counter file
         },
     )
     assert settings.zenoh.allow_non_loopback and settings.zenoh.access_control is not None

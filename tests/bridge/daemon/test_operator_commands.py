@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 
+from bridge.daemon.command_counters import CounterStore
 from bridge.daemon.config import ConfigError, load_settings
 from bridge.daemon.operator_commands import CommandGate
 from tests.operator_keys import OperatorKey
@@ -89,3 +90,51 @@ def test_the_configuration_loads_keys_and_names_bad_ones(operator_key: OperatorK
         load_settings(overrides=(f'engage.operator_keys={{"x": "{tmp_path / "nope.pub"}"}}',))
     with pytest.raises(ConfigError, match=r"engage\.operator_keys\.bad id"):
         load_settings(overrides=(f'engage.operator_keys={{"bad id": "{operator_key.public_base64}"}}',))
+
+
+# -- counters persisted across restarts (bridge/daemon/command_counters.py) ---------------------
+
+
+def stored_gate(key: OperatorKey, path: Path) -> CommandGate:
+    """A gate on the counter file at `path`, as a (re)started daemon builds it."""
+    keys = {key.key_id: key.private.public_key()}
+    return CommandGate(VEHICLE, keys, max_validity_s=30.0, clock=lambda: NOW, store=CounterStore(path))
+
+
+def test_a_counter_accepted_before_a_restart_refuses_its_replay(operator_key: OperatorKey, tmp_path: Path) -> None:
+    path = tmp_path / "state" / "operator-counters.json"
+    first = stored_gate(operator_key, path)
+    assert first.last_counter == {}  # no file: a fresh start
+    engage = signed(operator_key, 7)
+    assert first.check(KEY, engage).reason is None
+    assert first.check(KEY, signed(operator_key, 3)).reason == "replayed"  # refused: nothing written
+    restarted = stored_gate(operator_key, path)
+    assert restarted.last_counter == {operator_key.key_id: 7}
+    assert restarted.check(KEY, engage).reason == "replayed"
+    assert restarted.check(KEY, signed(operator_key, 8)).reason is None
+    assert stored_gate(operator_key, path).last_counter == {operator_key.key_id: 8}
+
+
+def test_an_unreadable_counter_file_refuses_every_remote_command(operator_key: OperatorKey, tmp_path: Path) -> None:
+    path = tmp_path / "operator-counters.json"
+    path.write_text('{"version": 1, "counters": {"operator": 12')  # cut short (a full disk)
+    g = stored_gate(operator_key, path)
+    assert g.counters_error is not None and str(path) in g.counters_error
+    for command in ("engage", "disengage"):
+        payload = operator_key.payload(VEHICLE, command, counter=10**9, expires_at=NOW + 5)
+        verdict = g.check(KEY, payload)
+        assert (verdict.reason, verdict.detail) == ("counters_unreadable", g.counters_error)
+    assert g.check(KEY, b"engage").reason == "unsigned"  # garbage is still named as such
+    assert path.read_text().endswith("12")  # left for someone to look at
+
+
+def test_an_engage_whose_counter_cannot_be_written_is_refused_a_disengage_obeyed(
+    operator_key: OperatorKey, tmp_path: Path
+) -> None:
+    path = tmp_path / "operator-counters.json"
+    (tmp_path / f".{path.name}.tmp").mkdir()  # the write's temporary file cannot be created
+    g = stored_gate(operator_key, path)
+    verdict = g.check(KEY, signed(operator_key, 1))
+    assert (verdict.reason, verdict.detail) == ("counter_not_saved", f"{path}: Is a directory")
+    assert g.check(KEY, operator_key.payload(VEHICLE, "disengage", counter=2, expires_at=NOW + 5)).reason is None
+    assert g.check(KEY, signed(operator_key, 2)).reason == "replayed"  # used up, in memory at least
