@@ -8,7 +8,10 @@ frame with the odometry at its stamp and the route (`Inputs`, under their lock),
 the control step on it straight to the control thread (`ControlStep.submit_vision`) when that is
 idle, so the camera -> CAN path never waits for the loop and the next frame's perception overlaps
 this frame's control. The loop's bookkeeping is posted in order (`LoopPosts`): the frame before
-its result, the result only after its control step (the log keeps the frames' order).
+its result, the result only after its control step (the log keeps the frames' order). While
+that step hangs, the later frames' posts wait behind it: after MAX_WAITING_POSTS of them, new
+frames are dropped unperceived (`backlog_dropped`, counted with the overwritten ones) instead of
+being kept, each with its data, until the step returns (memory grew by every frame of a hang).
 
 It owns the perception child (`PerceptionProcess`: its pipe, and the restart of a dead child at
 most every PROCESS_RESTART_S) and the policy's perception state when it runs in this process.
@@ -26,12 +29,14 @@ from bridge.daemon.control_step import ControlStep, Step
 from bridge.daemon.core import Core, log
 from bridge.daemon.inputs import Inputs, vehicle_state
 from bridge.daemon.perception_process import BadFrameError, PerceptionProcess, PerceptionProcessError
+from bridge.runtime.handoff import Shared
 from bridge.runtime.latest_worker import LatestWorker
 from bridge.runtime.loop_posts import LoopPosts
 from bridge.wire.messages import CameraFrame
 from control.policies.interface import PerceptionOutput, RouteView, VehicleState, decode_camera_frame
 
 PROCESS_RESTART_S = 2.0  # s between restarts of a dead perception process
+MAX_WAITING_POSTS = 16  # posts waiting behind a control step that is not done (~8 frames)
 
 
 class CameraPath:
@@ -57,6 +62,8 @@ class CameraPath:
         self.frames: LatestWorker[CameraFrame] = LatestWorker(self.pool, self.frame_on_thread, "camera")
         # perception thread -> loop: the bookkeeping callbacks, in order
         self.posts = LoopPosts(books.guard)
+        # perception thread -> the status: frames dropped while MAX_WAITING_POSTS posts wait
+        self.backlog_dropped: Shared[int] = Shared("frames dropped behind a hung step", 0)
 
     def close(self) -> None:
         """Loop, at shutdown: refuse new frames, finish the one being perceived."""
@@ -67,6 +74,9 @@ class CameraPath:
         """Perception thread: one frame, perceived and (when fresh) controlled; the bookkeeping is
         posted to the loop (the frame before its result, so the log keeps that order)."""
         books = self._books
+        if self.posts.waiting() >= MAX_WAITING_POSTS:  # behind a hung control step: not kept
+            self.backlog_dropped.set(self.backlog_dropped.get() + 1)  # (this thread is the one writer)
+            return
         odo, (_, route) = self._inputs.odometry_at(frame.stamp), self._inputs.latest()
         if odo is None or route is None:
             self.posts.post(books.frame_before_state, frame)

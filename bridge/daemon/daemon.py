@@ -121,7 +121,7 @@ class Daemon(AsyncService):
         self.camera_books = CameraBookkeeping(core, self.control)  # loop
         self.camera = CameraPath(core, self.inputs, self.control_step, self.camera_books, perception_process)
         self.status_report = StatusReport(
-            core, self.inputs, self.control, self.supervisor, self.gc_monitor, lambda: self.camera.frames.overwritten
+            core, self.inputs, self.control, self.supervisor, self.gc_monitor, self._camera_unused
         )
         self.supervisor.on_command = self.status_report.publish  # confirm each command at once
         self._stack = contextlib.AsyncExitStack()
@@ -356,6 +356,10 @@ class Daemon(AsyncService):
         if odo is None or route is None or not health["odometry"].check(now).alive:
             return None
         return self._stop_steering.angle(odo.x, odo.y, odo.heading, odo.speed, route)
+
+    def _camera_unused(self) -> int:
+        """Frames the perception thread never perceived: overwritten unread, or dropped behind a hung step."""
+        return self.camera.frames.overwritten + self.camera.backlog_dropped.get()
 
     def _alive(self) -> bool:
         """For the systemd watchdog: the 100 Hz sender thread is still ticking and the control path

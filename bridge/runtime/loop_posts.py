@@ -47,6 +47,11 @@ class LoopPosts:
         if after is not None:  # its done callback flushes the queue (at once if it is done already)
             after.add_done_callback(self._flush)
 
+    def waiting(self) -> int:
+        """Posts not handed to the loop yet (behind a future that is not done)."""
+        with self._lock:
+            return len(self._posts)
+
     def _flush(self, _done: object = None) -> None:
         with self._lock:
             self._flush_locked()

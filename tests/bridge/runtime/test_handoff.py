@@ -116,8 +116,10 @@ async def test_loop_posts_run_in_order_behind_a_pending_future() -> None:
     # kept: a window in which nothing may run; the gated post and the one behind it wait for the future
     await asyncio.sleep(0.05)
     assert [s for s in seen if not s.startswith("guard:")] == ["first"]
+    assert posts.waiting() == 2  # what a hung step holds back (the camera path caps it)
     threading.Thread(target=gate.set_result, args=(1,)).start()  # done on a third thread
     await _drained(seen, 3)
+    assert posts.waiting() == 0
     assert [s for s in seen if not s.startswith("guard:")] == ["first", "gated", "behind the gate"]
     assert seen.count("guard:record") == 3  # every callback went through the guard
 
