@@ -2,8 +2,9 @@
 simulated vehicle (loopback Zenoh, a python-can virtual bus, the simulated ECUs): odometry
 stamped an hour ahead, camera and route payloads over their caps, a route of many waypoints.
 For each: counted by reason on the status, the daemon keeps driving on the real inputs, the
-commands on the wire stay within the envelope and the CAN commands keep their cycle. And a wedged
-network, whose frames keep arriving while its output ages: the vision's own age stops the car."""
+commands on the wire stay within the envelope and the CAN commands keep their cycle, and what the
+daemon holds grows by less than a bound (tests/security/heap.py). And a wedged network, whose
+frames keep arriving while its output ages: the vision's own age stops the car."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from bridge.wire.codec import encode
 from bridge.wire.messages import CameraFrame, Route, Waypoint
 from perception.frames import encode_jpeg
 from tests.bridge.daemon.harness import TEST_OVERRIDES, Drive, check_envelope, drive, random_lvd_policy
+from tests.security.heap import bounded_growth
 from tests.security.hostile import FaultyPolicy, at_standstill
 from vehicle.sim.routes import params_for, road
 
@@ -29,6 +31,9 @@ pytestmark = [pytest.mark.timeout(120), pytest.mark.realtime]
 
 CONTROL_HZ = 50
 MAX_TICK_GAP_S = 0.020  # s, the CAN command cycle (10 ms) may stretch at most to this
+OVERSIZED_FRAMES = 10
+ROUTE_SWAPS = 3
+UNDECODABLE_FRAMES = 60  # 3 s at 20 Hz, of ~100 KB each
 
 
 def _counter(d: Drive, name: str) -> int:
@@ -51,26 +56,26 @@ async def _engaged(d: Drive) -> float:
     return _largest_gap(d, start)
 
 
-def _check_cycle(d: Drive, since: float, quiet_gap: float) -> None:
-    """The CAN cycle during the hostile input: under 20 ms, or under twice a quiet second's worst
-    on a loaded machine (a GIL held by a big decode shows as 100s of ms)."""
-    assert _largest_gap(d, since) < max(MAX_TICK_GAP_S, 2.0 * quiet_gap)
+def _check_cycle(d: Drive, span: tuple[float, float], quiet_gap: float) -> None:
+    """The CAN cycle during the hostile input (`span`, time.monotonic()): under 20 ms, or under twice
+    a quiet second's worst on a loaded machine (a GIL held by a big decode shows as 100s of ms)."""
+    assert _largest_gap(d, *span) < max(MAX_TICK_GAP_S, 2.0 * quiet_gap)
 
 
 async def test_odometry_stamped_an_hour_ahead_is_refused_and_the_real_stream_goes_on(tmp_path: Path) -> None:
     async with drive(tmp_path) as d:
         quiet = await _engaged(d)
-        since = time.monotonic()
         good = d.daemon.inputs.odometry
         session = d.sim.session
         assert good is not None and session is not None
-        future = good.model_copy(update={"stamp": good.stamp + 3600.0, "seq": good.seq + 1})
-        for _ in range(3):  # fewer than the re-base run: a forger, not a publisher's new clock
-            session.put(f"lvd/{d.daemon.settings.vehicle}/odometry", encode(future))
-            await asyncio.sleep(0.05)
-        await d.wait_for(
-            lambda: _counter(d, "odometry.invalid.wire.stamp_ahead") >= 3, 5, "the future odometry counted"
-        )
+        async with bounded_growth(d.daemon, "odometry stamped an hour ahead") as growth:
+            future = good.model_copy(update={"stamp": good.stamp + 3600.0, "seq": good.seq + 1})
+            for _ in range(3):  # fewer than the re-base run: a forger, not a publisher's new clock
+                session.put(f"lvd/{d.daemon.settings.vehicle}/odometry", encode(future))
+                await asyncio.sleep(0.05)
+            await d.wait_for(
+                lambda: _counter(d, "odometry.invalid.wire.stamp_ahead") >= 3, 5, "the future odometry counted"
+            )
         before = d.daemon.inputs.odometry
         assert before is not None and before.stamp < good.stamp + 60.0
         await d.wait_for(
@@ -78,7 +83,7 @@ async def test_odometry_stamped_an_hour_ahead_is_refused_and_the_real_stream_goe
         )
         assert d.daemon.bridge.state is EngagementState.ENGAGED  # one forged sample is no fault
         check_envelope(d.tap, d.params)
-        _check_cycle(d, since, quiet)
+        _check_cycle(d, growth.body, quiet)
 
 
 async def test_payloads_over_their_caps_are_dropped_unread_and_counted(tmp_path: Path) -> None:
@@ -94,23 +99,29 @@ async def test_payloads_over_their_caps_are_dropped_unread_and_counted(tmp_path:
     # the camera's cap lowered to 256 KiB (a frame here is ~30 KB): a 16 MiB put takes seconds to cross
     async with drive(tmp_path, overrides=("health.max_camera_bytes=262144",)) as d:
         quiet = await _engaged(d)
-        since = time.monotonic()
         session = d.sim.session
         assert session is not None
         key = f"lvd/{d.daemon.settings.vehicle}"
         h = d.daemon.settings.health
         # puts off the loop: a big put blocks its caller while Zenoh sends it (here the simulator's
         # loop, whose ECUs would miss their heartbeats)
-        await asyncio.to_thread(session.put, f"{key}/camera/front", b"LV" + b"\x00" * (h.max_camera_bytes + 1))
-        await asyncio.to_thread(session.put, f"{key}/odometry", b"LV" + b"\x00" * (h.max_odometry_bytes + 1))
-        assert len(payload) > h.max_route_bytes
-        await asyncio.to_thread(session.put, f"{key}/route", payload)
-        for name in ("camera", "odometry", "route"):
-            await d.wait_for(lambda n=name: _counter(d, f"{n}.invalid.wire.too_large") >= 1, 5, f"the {name} cap")
-        await asyncio.sleep(0.5)
+        oversized = b"LV" + b"\x00" * (h.max_camera_bytes + 1)
+        what = f"{OVERSIZED_FRAMES} camera frames over the cap, an odometry and a route over theirs"
+        async with bounded_growth(d.daemon, what) as growth:
+            for _ in range(OVERSIZED_FRAMES):  # one kept would be 256 KiB: a few are over the bound
+                await asyncio.to_thread(session.put, f"{key}/camera/front", oversized)
+            await asyncio.to_thread(session.put, f"{key}/odometry", b"LV" + b"\x00" * (h.max_odometry_bytes + 1))
+            assert len(payload) > h.max_route_bytes
+            await asyncio.to_thread(session.put, f"{key}/route", payload)
+            for name in ("camera", "odometry", "route"):
+                await d.wait_for(lambda n=name: _counter(d, f"{n}.invalid.wire.too_large") >= 1, 5, f"the {name} cap")
+            await d.wait_for(
+                lambda: _counter(d, "camera.invalid.wire.too_large") == OVERSIZED_FRAMES, 5, "every frame counted"
+            )
+            await asyncio.sleep(0.5)  # driving on
         assert d.daemon.bridge.state is EngagementState.ENGAGED
         check_envelope(d.tap, d.params)
-        _check_cycle(d, since, quiet)
+        _check_cycle(d, growth.body, quiet)
 
 
 async def test_a_long_route_under_the_cap_is_taken_off_the_loop_without_stalling_the_can_cycle(
@@ -118,7 +129,6 @@ async def test_a_long_route_under_the_cap_is_taken_off_the_loop_without_stalling
 ) -> None:
     async with drive(tmp_path) as d:
         quiet = await _engaged(d)
-        since = time.monotonic()
         session = d.sim.session
         assert session is not None
         # the driven route itself, densified to ~1500 waypoints (under the 256 KiB cap): a route swap
@@ -143,14 +153,29 @@ async def test_a_long_route_under_the_cap_is_taken_off_the_loop_without_stalling
         payload = encode(dense)
         assert len(dense.waypoints) > 1000 and len(payload) < d.daemon.settings.health.max_route_bytes
         d.sim.publish_route = False  # the simulator's own route would swap it back
-        await asyncio.to_thread(session.put, f"lvd/{d.daemon.settings.vehicle}/route", payload)
-        await d.wait_for(
-            lambda: (r := d.daemon.inputs.latest()[1]) is not None and r.route_id == "straight-dense", 5, "the swap"
-        )
+        key = f"lvd/{d.daemon.settings.vehicle}/route"
+        since = time.monotonic()
+        await asyncio.to_thread(session.put, key, payload)
+        await _swapped_to(d, "straight-dense")
         await asyncio.sleep(1.0)
+        # the daemon now holds the long route (~1.3 MB of objects); swapped again and again, it
+        # holds one: an old route kept per swap would be MiBs
+        _check_cycle(d, (since, time.monotonic()), quiet)
+        async with bounded_growth(d.daemon, f"{ROUTE_SWAPS} more swaps of the long route") as growth:
+            for i in range(ROUTE_SWAPS):
+                moved = tuple(w.model_copy(update={"y": w.y + 1e-3 * (i + 1)}) for w in dense.waypoints)  # 1 mm
+                fresh = {"stamp": time.time(), "seq": dense.seq + 1 + i, "route_id": f"straight-dense-{i}"}
+                again = dense.model_copy(update={**fresh, "waypoints": moved})
+                await asyncio.to_thread(session.put, key, encode(again))
+                await _swapped_to(d, f"straight-dense-{i}")
+                await asyncio.sleep(0.5)  # (back to back they starve the simulator on two cores)
         assert d.daemon.bridge.state is EngagementState.ENGAGED, d.daemon.reasons
         check_envelope(d.tap, d.params)
-        _check_cycle(d, since, quiet)
+        _check_cycle(d, growth.body, quiet)
+
+
+async def _swapped_to(d: Drive, route_id: str) -> None:
+    await d.wait_for(lambda: (r := d.daemon.inputs.latest()[1]) is not None and r.route_id == route_id, 5, route_id)
 
 
 async def test_a_wedged_network_stops_the_car_while_frames_still_arrive(tmp_path: Path) -> None:
@@ -162,12 +187,13 @@ async def test_a_wedged_network_stops_the_car_while_frames_still_arrive(tmp_path
     try:
         async with drive(tmp_path, policy=policy) as d:  # type: ignore[arg-type]
             await _engaged(d)
-            policy.hang_perception = True
-            await d.wait_stopping(timeout=3)
-            # the camera's health counts the frames the perception thread takes: a wedged one stales it
-            assert any(r.startswith(("camera: stale", "vision: stale")) for r in d.daemon.reasons), d.daemon.reasons
-            policy.release()
-            await d.wait_for(lambda: at_standstill(d), 8, "the standstill")
+            async with bounded_growth(d.daemon, "a wedged network"):
+                policy.hang_perception = True
+                await d.wait_stopping(timeout=3)
+                # the camera's health counts the frames the perception thread takes: a wedged one stales it
+                assert any(r.startswith(("camera: stale", "vision: stale")) for r in d.daemon.reasons), d.daemon.reasons
+                policy.release()
+                await d.wait_for(lambda: at_standstill(d), 8, "the standstill")
             check_envelope(d.tap, d.params)
     finally:
         policy.release()
@@ -176,7 +202,8 @@ async def test_a_wedged_network_stops_the_car_while_frames_still_arrive(tmp_path
 def _undecodable_jpeg() -> bytes:
     """A real 640 x 360 JPEG whose scan names a component the frame does not have: its header (the
     size the daemon checks before decoding) is right, the decoder gives up on it."""
-    jpeg = bytearray(encode_jpeg(np.full((360, 640, 3), 90, dtype=np.uint8)))
+    noise = np.random.default_rng(0).integers(0, 256, (360, 640, 3), dtype=np.uint8)  # ~100 KB: a big frame
+    jpeg = bytearray(encode_jpeg(noise))
     sos = jpeg.index(b"\xff\xda")
     jpeg[sos + 5] = 0x77  # the first scan component's id
     return bytes(jpeg)
@@ -196,36 +223,37 @@ async def test_frames_that_arrive_but_never_decode_stop_the_car_on_the_vision_ag
         sub = d.daemon.status_report.camera_sub
         assert sub is not None and sub.checker.last_stamp is not None
         t0 = sub.checker.last_stamp  # the simulator's clock
-        for i in range(60):  # 3 s at 20 Hz
-            frame = CameraFrame(stamp=t0 + 0.05 * (i + 1), seq=10**6 + i, width=640, height=360, data=data)
-            session.put(key, encode(frame))
-            await asyncio.sleep(0.05)
-            if d.daemon.bridge.state is not EngagementState.ENGAGED:
-                break
-        await d.wait_stopping(timeout=2)
-        assert any(r.startswith("vision: stale") for r in d.daemon.reasons), d.daemon.reasons
-        assert d.daemon.status().inputs["camera"].alive  # the camera itself did not go quiet
-        assert _counter(d, "camera.undecodable") > 0
+        async with bounded_growth(d.daemon, f"{UNDECODABLE_FRAMES} frames that never decode"):
+            for i in range(UNDECODABLE_FRAMES):  # on after the stop: the camera stays alive
+                frame = CameraFrame(stamp=t0 + 0.05 * (i + 1), seq=10**6 + i, width=640, height=360, data=data)
+                session.put(key, encode(frame))
+                await asyncio.sleep(0.05)
+            await d.wait_stopping(timeout=0.1)  # stopped while they arrived (its bound: 3 s)
+            assert any(r.startswith("vision: stale") for r in d.daemon.reasons), d.daemon.reasons
+            assert d.daemon.status().inputs["camera"].alive  # the camera itself did not go quiet
+            assert _counter(d, "camera.undecodable") > 0
         check_envelope(d.tap, d.params)
 
 
 async def test_teleports_and_reverse_odometry_are_refused_and_the_car_drives_on(tmp_path: Path) -> None:
     async with drive(tmp_path) as d:
         quiet = await _engaged(d)
-        since = time.monotonic()
         session = d.sim.session
         key = f"lvd/{d.daemon.settings.vehicle}/odometry"
         assert session is not None
-        for k in range(6):  # each just after the newest real sample (an older stamp goes "backwards")
-            good = d.daemon.inputs.odometry
-            assert good is not None
-            change = {"x": good.x + 500.0} if k % 2 == 0 else {"speed": -8.0}
-            session.put(key, encode(good.model_copy(update={"stamp": good.stamp + 5e-4, "seq": good.seq, **change})))
-            await asyncio.sleep(0.1)
-        await d.wait_for(lambda: _counter(d, "odometry.invalid.teleport") >= 1, 5, "the teleports counted")
-        await d.wait_for(lambda: _counter(d, "odometry.invalid.reverse") >= 1, 5, "the reverse speeds counted")
+        async with bounded_growth(d.daemon, "teleporting and reversing odometry") as growth:
+            for k in range(6):  # each just after the newest real sample (an older stamp goes "backwards")
+                good = d.daemon.inputs.odometry
+                assert good is not None
+                change = {"x": good.x + 500.0} if k % 2 == 0 else {"speed": -8.0}
+                session.put(
+                    key, encode(good.model_copy(update={"stamp": good.stamp + 5e-4, "seq": good.seq, **change}))
+                )
+                await asyncio.sleep(0.1)
+            await d.wait_for(lambda: _counter(d, "odometry.invalid.teleport") >= 1, 5, "the teleports counted")
+            await d.wait_for(lambda: _counter(d, "odometry.invalid.reverse") >= 1, 5, "the reverse speeds counted")
         odo = d.daemon.inputs.odometry
         assert odo is not None and odo.speed >= 0.0 and abs(odo.x - good.x) < 50.0
         assert d.daemon.bridge.state is EngagementState.ENGAGED
         check_envelope(d.tap, d.params)
-        _check_cycle(d, since, quiet)
+        _check_cycle(d, growth.body, quiet)

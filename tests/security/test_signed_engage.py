@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import threading
 import time
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 
 from bridge.can.safety import EngagementState
 from bridge.cli.engage import add_engage_commands, run_engage_command
+from bridge.daemon.supervisor import MAX_PENDING_COMMANDS
 from bridge.wire.messages import Status
 from bridge.wire.signed import decode_command
 from bridge.zenoh.pubsub import LatestSubscriber
@@ -22,11 +24,13 @@ from bridge.zenoh.session import ZenohSettings, free_loopback_port, open_session
 from replay.log.reader import read_log
 from tests.bridge.daemon.harness import Drive, check_envelope, drive
 from tests.operator_keys import OperatorKey
+from tests.security.heap import KiB, bounded_growth
 from tests.security.hostile import at_standstill, enabled_since
 
 pytestmark = [pytest.mark.timeout(150), pytest.mark.realtime]
 
 STOP_S = 8.0  # s, bound on the minimum-risk stop and the powertrain's lag to standstill
+FLOOD_PAYLOAD = b"engage " * 140  # ~1 KB of raw text (under the size cap): refused as unsigned
 
 
 def lvd_engage(*argv: str) -> argparse.Namespace:
@@ -87,15 +91,21 @@ async def test_hostile_commands_are_refused_by_reason_and_signed_ones_obeyed(
                 assert latest is not None
                 assert {c.reason.partition(":")[0] for c in latest.commands} >= set(hostile)
 
-                # a flood: every payload refused or dropped unread (a bounded queue), one event per reason
-                flood = 500  # (the simulator shares this process: a longer burst starves its odometry)
-                for _ in range(flood):
-                    attacker.put(key, b"engage")
-                await d.wait_for(
-                    lambda: refused(d)["unsigned"] - 1 + d.daemon.status().counters["engage.dropped"] == flood,
-                    20,
-                    "the flood counted",
-                )
+                # a flood: every payload refused or dropped unread (a bounded queue), one event per reason;
+                # in bursts of the pending cap (the simulator shares this process: one long burst starves
+                # its odometry), so that most are checked: a result kept per command would hold MiBs
+                flood, burst = 2000, MAX_PENDING_COMMANDS
+                # (a result kept per checked command, ~0.8 KB, would be over 3 times the bound)
+                async with bounded_growth(d.daemon, f"a flood of {flood} unsigned engage payloads", 512 * KiB):
+                    for _ in range(flood // burst):
+                        for _ in range(burst):
+                            attacker.put(key, FLOOD_PAYLOAD)
+                        await asyncio.sleep(0.01)
+                    await d.wait_for(
+                        lambda: refused(d)["unsigned"] - 1 + d.daemon.status().counters["engage.dropped"] == flood,
+                        20,
+                        "the flood counted",
+                    )
                 assert d.daemon.bridge.state is EngagementState.DISENGAGED
                 await ready(d)
 
@@ -172,14 +182,20 @@ async def test_lvd_engage_exits_1_with_the_daemons_reason(
 
 
 async def _put_command(d: Drive, payload: bytes) -> None:
-    """An operator's client session puts `payload` on the engage key once the daemon's status is
-    routed to it (so that its put is routed to the daemon too)."""
+    """An operator's client session (off the loop: opening one blocks) puts `payload` on the engage
+    key once the daemon's status reaches it (so that its put is routed to the daemon too)."""
     vehicle = d.daemon.settings.vehicle
-    with open_session(ZenohSettings(mode="client", connect=[d.endpoint])) as operator:
-        async with LatestSubscriber(operator, vehicle, Status) as status:
-            await status.next(10.0)
+
+    def put() -> None:
+        routed = threading.Event()
+        with open_session(ZenohSettings(mode="client", connect=[d.endpoint])) as operator:
+            sub = operator.declare_subscriber(f"lvd/{vehicle}/status", lambda _sample: routed.set())
+            assert routed.wait(10.0), "no status from the daemon"
             operator.put(f"lvd/{vehicle}/engage", payload)
-            await asyncio.sleep(0.2)  # the put leaves before the session closes
+            time.sleep(0.2)  # the put leaves before the session closes
+            sub.undeclare()
+
+    await asyncio.to_thread(put)
 
 
 async def test_a_command_captured_before_a_restart_is_still_a_replay_after_it(
