@@ -122,7 +122,7 @@ class Daemon(AsyncService):
         self.camera_books = CameraBookkeeping(core, self.control)  # loop
         self.camera = CameraPath(core, self.inputs, self.control_step, self.camera_books, perception_process)
         self.status_report = StatusReport(
-            core, self.inputs, self.control, self.supervisor, self.gc_monitor, lambda: self.camera.frames.overwritten
+            core, self.inputs, self.control, self.supervisor, self.gc_monitor, self._camera_unused
         )
         self.supervisor.on_command = self.status_report.publish  # confirm each command at once
         self._stack = contextlib.AsyncExitStack()
@@ -278,6 +278,14 @@ class Daemon(AsyncService):
         self.event("info", "daemon", f"started: policy {self.policy.name}, {self.params.name}, CAN {s.can.describe()}")
         if not s.engage.operator_keys:
             self.event("info", "daemon", "no operator keys (engage.operator_keys): remote engage/disengage refused")
+        counters_error = self.supervisor.gate.counters_error
+        if counters_error is not None:
+            self.event(
+                "error",
+                "daemon",
+                f"operator command counters unreadable ({counters_error}): remote engage/disengage refused until "
+                "the file is repaired or removed",
+            )
         notify_ready(f"policy {self.policy.name}")
 
     async def stop_vehicle(self, reason: str, timeout: float) -> bool:
@@ -350,6 +358,10 @@ class Daemon(AsyncService):
         if odo is None or route is None or not health["odometry"].check(now).alive:
             return None
         return self._stop_steering.angle(odo.x, odo.y, odo.heading, odo.speed, route)
+
+    def _camera_unused(self) -> int:
+        """Frames the perception thread never perceived: overwritten unread, or dropped behind a hung step."""
+        return self.camera.frames.overwritten + self.camera.backlog_dropped.get()
 
     def _alive(self) -> bool:
         """For the systemd watchdog: the 100 Hz sender thread is still ticking and the control path
