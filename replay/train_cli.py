@@ -31,6 +31,7 @@ from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset
 from perception.train.imitation import ImitationResult, ImitationSettings, net_from_checkpoint, run_imitation
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import EvalEpisode, QSettings, run_policy, save_q_checkpoint, train_q
+from perception.train.relabel import relabel_dataset
 from perception.train.report import STANDARD_NOTES, DaggerRound, TrainingSummary, write_report
 from perception.weights import save_model
 from replay.eval.dagger import DaggerSettings, collect_round
@@ -94,6 +95,12 @@ def _add_all(sub: Any) -> None:
         default=0.5,
         help="the teacher's share of round 1, halved each round (default 0.5)",
     )
+    al.add_argument(
+        "--sight",
+        type=float,
+        default=None,
+        help="m of road the candidates trust the camera to show: relabel and fine-tune for it (default: the camera's)",
+    )
     al.add_argument("--dagger-lr", type=float, default=2.5e-4, help="Adam's learning rate of the fine-tuning")
     al.add_argument(
         "--dagger-seed", type=int, default=DAGGER_SEED, help=f"first training world of round 1 (default {DAGGER_SEED})"
@@ -135,6 +142,7 @@ def _weights_meta(
     data_dir: Path,
     last: ImitationResult | None,
     stage: str,
+    candidates: CandidateSettings | None = None,
 ) -> dict[str, Any]:
     """The metadata of a weight file: how it was made, its validation figures (`last`'s final epoch)
     and, unless the (c, w) Q-learning retrained the Q layers (the policy then drives the curvature
@@ -153,7 +161,7 @@ def _weights_meta(
         end = last.history[-1]
         meta.update(val_mae_c=end.val_mae_c, val_mae_w=end.val_mae_w, mean_mae_c=end.mean_mae_c)
     if stage != "imitation+qlearn":
-        meta["route_candidates"] = asdict(CandidateSettings())
+        meta["route_candidates"] = asdict(candidates or CandidateSettings())
     return meta
 
 
@@ -164,8 +172,9 @@ def dagger_stage(
     im_ckpt: Path,
     config: LvdNetConfig,
     summary: TrainingSummary,
-) -> Path:
-    """`--dagger-rounds` rounds after imitation (module docstring); returns the last round's checkpoint.
+) -> tuple[Path, list[Path], int]:
+    """`--dagger-rounds` rounds after imitation (module docstring); returns the last round's checkpoint,
+    the rounds' shard directories and the epochs trained so far.
 
     Each round drives with the network of the checkpoint before it (written as `dagger-<r>/learner.pt`,
     the int8 file the daemon loads), collects into `dagger-<r>/` and fine-tunes a copy of that
@@ -206,7 +215,40 @@ def dagger_stage(
         result = run_imitation([data_dir, *dirs], ckpt, config, tuned, resume=True)
         summary.dagger.append(DaggerRound(r, settings.beta(r), collected, result))
         before, epochs = ckpt, epochs + args.dagger_epochs
-    return before
+    return before, dirs, epochs
+
+
+def sight_stage(
+    args: argparse.Namespace,
+    work: Path,
+    data_dirs: list[Path],
+    before: Path,
+    epochs: int,
+    config: LvdNetConfig,
+    summary: TrainingSummary,
+) -> Path:
+    """`--sight`: the dataset and every DAgger round relabelled for candidates that trust the camera
+    `args.sight` m (`perception.train.relabel`; level 1 then drives slower where the road beyond is
+    unseen), and a copy of the last checkpoint fine-tuned `--dagger-epochs` on them; returns it."""
+    cands = CandidateSettings(sight=args.sight)
+    root = work / f"sight-{args.sight:g}"
+    relabelled = []
+    for d in data_dirs:
+        relabel_dataset(d, root / d.name, cands)
+        relabelled.append(root / d.name)
+    ckpt = work / f"sight-{args.sight:g}.ckpt"
+    if not ckpt.exists():
+        shutil.copyfile(before, ckpt)
+    tuned = ImitationSettings(
+        epochs=epochs + args.dagger_epochs,
+        seed=args.seed,
+        lr=args.dagger_lr,
+        schedule_start=epochs,
+        max_steps=args.max_steps,
+    )
+    summary.sight = args.sight
+    summary.sight_tuning = run_imitation(relabelled, ckpt, config, tuned, resume=True)
+    return ckpt
 
 
 def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
@@ -246,10 +288,15 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     summary.wall_s["imitation"] = max(time.perf_counter() - t0, epochs_s)
 
     t0 = time.perf_counter()
-    final_ckpt = im_ckpt
+    final_ckpt, epochs = im_ckpt, args.epochs
+    dagger_dirs: list[Path] = []
     if args.dagger_rounds > 0:
-        final_ckpt = dagger_stage(args, work, data_dir, im_ckpt, config, summary)
+        final_ckpt, dagger_dirs, epochs = dagger_stage(args, work, data_dir, im_ckpt, config, summary)
         summary.wall_s["dagger"] = time.perf_counter() - t0
+    if args.sight is not None:
+        t0 = time.perf_counter()
+        final_ckpt = sight_stage(args, work, [data_dir, *dagger_dirs], final_ckpt, epochs, config, summary)
+        summary.wall_s["sight"] = time.perf_counter() - t0
     net, _ = net_from_checkpoint(final_ckpt)
     if args.q_steps > 0:
         t0 = time.perf_counter()
@@ -276,7 +323,10 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
 
     last = summary.dagger[-1].result if summary.dagger else summary.imitation
     stage = "imitation+qlearn" if args.q_steps > 0 else "imitation+dagger" if summary.dagger else "imitation"
-    meta = _weights_meta(args, command, summary, data_dir, last, stage)
+    cands = CandidateSettings()
+    if args.sight is not None:
+        last, stage, cands = summary.sight_tuning, f"{stage}+sight", CandidateSettings(sight=args.sight)
+    meta = _weights_meta(args, command, summary, data_dir, last, stage, cands)
     summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=config, metadata=meta, int8=True)
     summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)
     summary.notes.append(

@@ -41,6 +41,8 @@ class TrainingSummary:
     dataset: dict[str, object] = field(default_factory=dict)
     imitation: ImitationResult | None = None
     dagger: list[DaggerRound] = field(default_factory=list)
+    sight: float | None = None  # m: `--sight`, the candidates' trusted camera range the last stage relabelled for
+    sight_tuning: ImitationResult | None = None  # that stage's fine-tuning
     qlearn: QResult | None = None
     pilotnet: PilotNetResult | None = None
     ablation: list[EvalEpisode] = field(default_factory=list)
@@ -174,6 +176,18 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
             "",
         ]
     lines += dagger_section(summary.dagger)
+    if summary.sight is not None:
+        lines += [
+            f"## Relabelled for a sight of {summary.sight:g} m",
+            "",
+            f"The dataset and every DAgger round relabelled (`lvd train relabel --sight {summary.sight:g}`: the "
+            "candidate scores, level 1 and w from the obstacles and the road within that distance), then "
+            "fine-tuned on them; the shipped weights' candidates carry that sight.",
+            "",
+        ]
+        tuned = summary.sight_tuning
+        if tuned is not None and tuned.history:
+            lines += [*epoch_table(tuned.history[-2:]), ""]
     q = summary.qlearn
     if q is not None:
         count = Counter(q.episode_outcomes)

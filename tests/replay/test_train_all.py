@@ -15,7 +15,7 @@ from perception.weights import load_lvd
 SMOKE = [
     "train", "all", "--seed", "0", "--episodes", "2", "--epochs", "1", "--pilot-epochs", "1",
     "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
-    "--dagger-epochs", "1", "--dagger-seed", "600000",
+    "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20",
 ]  # fmt: skip
 
 
@@ -34,18 +34,22 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     round_meta = json.loads((work / "dagger-1" / "meta.json").read_text())
     assert round_meta["episodes"] == 1 and round_meta["beta"] == 0.5 and round_meta["samples"] > 0
     assert (work / "dagger-1" / "learner.pt").exists()  # the network that drove the round
-    # the round's fine-tuning continued the imitation's epochs: 1 + 1
+    # the round's fine-tuning continued the imitation's epochs: 1 + 1, the sight's: + 1
     assert torch.load(work / "dagger-1.ckpt", weights_only=False)["epoch"] == 2
+    assert torch.load(work / "sight-20.ckpt", weights_only=False)["epoch"] == 3
+    for part in ("dataset", "dagger-1"):  # relabelled for the sight
+        assert json.loads((work / "sight-20" / part / "meta.json").read_text())["candidates"]["sight"] == 20.0
     _, meta = load_lvd(out / "lvd.pt")
-    assert meta["stage"] == "imitation+dagger" and "route_candidates" in meta
+    assert meta["stage"] == "imitation+dagger+sight" and meta["route_candidates"]["sight"] == 20.0
     assert "## DAgger" in report and "Round 1: the teacher's share beta 0.50" in report
-    assert "| dagger |" in report  # its wall time in the stage table
+    assert "## Relabelled for a sight of 20 m" in report
+    assert "| dagger |" in report and "| sight |" in report  # their wall times in the stage table
 
 
-def test_shipped_weights_are_the_last_rounds(trained: tuple[Path, Path, str]) -> None:
+def test_shipped_weights_are_the_last_stages(trained: tuple[Path, Path, str]) -> None:
     out, work, _ = trained
     net, _ = load_lvd(out / "lvd.pt")
-    tuned = torch.load(work / "dagger-1.ckpt", weights_only=False)["model"]
+    tuned = torch.load(work / "sight-20.ckpt", weights_only=False)["model"]
     imitation = torch.load(work / "imitation.ckpt", weights_only=False)["model"]
     name = "q_latent.weight"  # trained in imitation (the candidates' ranking) and in the fine-tuning
     assert not torch.equal(tuned[name], imitation[name])  # the fine-tuning moved the network
