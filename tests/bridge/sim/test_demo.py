@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.record.log_format import RAW_IMAGE_TOPIC, static_channels
+from bridge.record.log_format import RAW_IMAGE_TOPIC, SCENE_CANDIDATES_TOPIC, static_channels
 from bridge.sim.demo import DEFAULT_POLICY, DEFAULT_ROUTE, DEFAULT_SEED, MAX_REENGAGEMENTS, run_demo
 from replay.log.reader import read_log
 from vehicle.sim.routes import params_for, road
@@ -46,7 +46,12 @@ async def test_demo_reaches_the_goal_around_obstacles(tmp_path: Path) -> None:
         prev = last_seq.get(record.topic)
         assert prev is None or record.sequence > prev, (record.topic, prev, record.sequence)
         last_seq[record.topic] = record.sequence
-    expected = set(static_channels()) - {RAW_IMAGE_TOPIC}  # raw images only for rgb8 cameras
+    # raw images only for rgb8 cameras; candidate trajectories only from LVD-NMPC
+    expected = (
+        set(static_channels())
+        - {RAW_IMAGE_TOPIC}
+        - ({SCENE_CANDIDATES_TOPIC} if DEFAULT_POLICY != "lvd-nmpc" else set())
+    )
     expected |= {"/perception", "/mpc/solver", "/latency"}
     missing = {t for t in expected if counts[t] == 0}
     assert not missing, f"channels without messages: {sorted(missing)}"
