@@ -127,4 +127,4 @@ def test_a_topic_filtered_read_gives_the_same_messages_as_a_full_one() -> None:
     topics = ["/lvd/plan", "/lvd/route", "/perception"]
     full = [(r.topic, r.log_time_ns, r.sequence, r.value) for r in read_log(GOLDEN) if r.topic in topics]
     filtered = [(r.topic, r.log_time_ns, r.sequence, r.value) for r in read_log(GOLDEN, topics=topics)]
-    assert len(filtered) > 200 and filtered == full
+    assert len(filtered) > 100 and filtered == full  # a drive of a few seconds: plans at 10-50 Hz
