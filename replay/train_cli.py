@@ -39,10 +39,11 @@ from vehicle.params import preset
 from vehicle.progress import Progress
 from vehicle.sim.world import evaluation_seeds
 
-# m: the road the shipped network's candidates trust the camera to show. The camera's 60 m is the
-# classical detector's range; the network ranks far obstacles poorly, and at level 1 from 60 m of
-# sight it drove 18 m/s into boxes it saw 15 m ahead. With 35 m (level 1 ~14 m/s on a straight):
-# Table I worlds crash 54 -> 47 %, goal 42 -> 53 %, avg speed 10.45 m/s (the camera-limited expert 9.76)
+# m: the road the shipped network's candidates trust the camera to show (the weights' metadata; the
+# policy's level 1 stops within it). The camera's 60 m is the classical detector's range; the network
+# ranks far obstacles late, and with level 1 from 60 m it drove 18 m/s into boxes it ranked only
+# 15 m ahead. docs/training/report.md has the ablation (relabelling and fine-tuning for the sight,
+# `--sight-tune`, did worse than the sight alone)
 SIGHT = 35.0
 DAGGER_SEED = 600_000  # first training world of DAgger round 1 (apart from the dataset's 0 .. episodes)
 
@@ -91,7 +92,7 @@ def _add_all(sub: Any) -> None:
     )
     al.add_argument("--c-horizon", type=float, default=3.0, help="s of path the curvature label is fit over")
 
-    al.add_argument("--dagger-rounds", type=int, default=1, help="DAgger rounds after imitation (default 1)")
+    al.add_argument("--dagger-rounds", type=int, default=0, help="DAgger rounds after imitation (default 0)")
     al.add_argument("--dagger-episodes", type=int, default=48, help="episodes per DAgger round (default 48)")
     al.add_argument("--dagger-epochs", type=int, default=2, help="fine-tuning epochs per DAgger round (default 2)")
     al.add_argument(
@@ -104,8 +105,13 @@ def _add_all(sub: Any) -> None:
         "--sight",
         type=float,
         default=SIGHT,
-        help=f"m of road the candidates trust the camera to show: relabel and fine-tune for it (default {SIGHT:g}; "
-        "0: the camera's detector range, no relabelling)",
+        help=f"m of road the driven candidates trust the camera to show (default {SIGHT:g}; 0: the camera's "
+        "detector range)",
+    )
+    al.add_argument(
+        "--sight-tune",
+        action="store_true",
+        help="also relabel the dataset and the DAgger rounds for --sight and fine-tune on them",
     )
     al.add_argument("--dagger-lr", type=float, default=2.5e-4, help="Adam's learning rate of the fine-tuning")
     al.add_argument(
@@ -202,7 +208,13 @@ def dagger_stage(
                 learner,
                 config=config,
                 metadata=_weights_meta(
-                    args, summary.command, summary, data_dir, None, "imitation" if r == 1 else "imitation+dagger"
+                    args,
+                    summary.command,
+                    summary,
+                    data_dir,
+                    None,
+                    "imitation" if r == 1 else "imitation+dagger",
+                    CandidateSettings(sight=args.sight or None),  # it drives as the shipped weights will
                 ),
                 int8=True,
             )
@@ -233,7 +245,7 @@ def sight_stage(
     config: LvdNetConfig,
     summary: TrainingSummary,
 ) -> Path:
-    """`--sight`: the dataset and every DAgger round relabelled for candidates that trust the camera
+    """`--sight-tune`: the dataset and every DAgger round relabelled for candidates that trust the camera
     `args.sight` m (`perception.train.relabel`; level 1 then drives slower where the road beyond is
     unseen), and a copy of the last checkpoint fine-tuned `--dagger-epochs` on them; returns it."""
     cands = CandidateSettings(sight=args.sight)
@@ -299,7 +311,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if args.dagger_rounds > 0:
         final_ckpt, dagger_dirs, epochs = dagger_stage(args, work, data_dir, im_ckpt, config, summary)
         summary.wall_s["dagger"] = time.perf_counter() - t0
-    if args.sight:
+    if args.sight and args.sight_tune:
         t0 = time.perf_counter()
         final_ckpt = sight_stage(args, work, [data_dir, *dagger_dirs], final_ckpt, epochs, config, summary)
         summary.wall_s["sight"] = time.perf_counter() - t0
@@ -331,7 +343,9 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     stage = "imitation+qlearn" if args.q_steps > 0 else "imitation+dagger" if summary.dagger else "imitation"
     cands = CandidateSettings()
     if args.sight:
-        last, stage, cands = summary.sight_tuning, f"{stage}+sight", CandidateSettings(sight=args.sight)
+        cands = CandidateSettings(sight=args.sight)
+    if summary.sight_tuning is not None:
+        last, stage = summary.sight_tuning, f"{stage}+sight"
     meta = _weights_meta(args, command, summary, data_dir, last, stage, cands)
     summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=config, metadata=meta, int8=True)
     summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)

@@ -15,7 +15,7 @@ from perception.weights import load_lvd
 SMOKE = [
     "train", "all", "--seed", "0", "--episodes", "2", "--epochs", "1", "--pilot-epochs", "1",
     "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
-    "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20",
+    "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune",
 ]  # fmt: skip
 
 
