@@ -221,16 +221,7 @@ def dagger_stage(
         collected = collect_round(learner, rdir, r, routes, settings, DatasetSettings(), config)
         dirs.append(rdir)
         ckpt = work / f"dagger-{r}.ckpt"
-        if not ckpt.exists():
-            shutil.copyfile(before, ckpt)
-        tuned = ImitationSettings(
-            epochs=epochs + args.dagger_epochs,
-            seed=args.seed,
-            lr=args.dagger_lr,
-            schedule_start=epochs,
-            max_steps=args.max_steps,
-        )
-        result = run_imitation([data_dir, *dirs], ckpt, config, tuned, resume=True)
+        result = fine_tune(args, before, ckpt, [data_dir, *dirs], epochs, config)
         summary.dagger.append(DaggerRound(r, settings.beta(r), collected, result))
         before, epochs = ckpt, epochs + args.dagger_epochs
     return before, dirs, epochs
@@ -255,6 +246,16 @@ def sight_stage(
         relabel_dataset(d, root / d.name, cands)
         relabelled.append(root / d.name)
     ckpt = work / f"sight-{args.sight:g}.ckpt"
+    summary.sight = args.sight
+    summary.sight_tuning = fine_tune(args, before, ckpt, relabelled, epochs, config)
+    return ckpt
+
+
+def fine_tune(
+    args: argparse.Namespace, before: Path, ckpt: Path, data: list[Path], epochs: int, config: LvdNetConfig
+) -> ImitationResult | None:
+    """`--dagger-epochs` more epochs on `data` into `ckpt`, a copy of the checkpoint `before` made
+    once (a resumed run continues it), at `--dagger-lr` with the schedule restarted at `epochs`."""
     if not ckpt.exists():
         shutil.copyfile(before, ckpt)
     tuned = ImitationSettings(
@@ -264,9 +265,7 @@ def sight_stage(
         schedule_start=epochs,
         max_steps=args.max_steps,
     )
-    summary.sight = args.sight
-    summary.sight_tuning = run_imitation(relabelled, ckpt, config, tuned, resume=True)
-    return ckpt
+    return run_imitation(data, ckpt, config, tuned, resume=True)
 
 
 def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:

@@ -6,7 +6,7 @@ so |delta| <= atan(a L / v^2)) and its rate by a lateral jerk j (v^2 d(delta)/dt
 is None, or below CAP_MIN_SPEED, the fixed lock and rate limit hold alone.
 
 `angle_cap` and `rate_cap` are plain scalar arithmetic on floats, an absent cap passed as inf
-(`lateral_limits`): the bridge's envelope calls them from Python, `control.mpc.kernels` compiles
+(`lateral_limits`): the bridge's envelope calls them from Python, `control.mpc.cap_kernels` compiles
 these same functions with numba for the MPC's per-step bounds (so both enforce one formula).
 """
 

@@ -58,7 +58,7 @@ The safety envelope's speed caps (vehicle.steer_caps: |delta| <= atan(a L / v^2)
 j L / v^2, the preset's max_lateral_accel / max_lateral_jerk) bound the plan too, so that where they
 bind the envelope does not override it: step k's |omega_k| and omega rate are bounded by the caps
 converted to slip at the faster end of the step along the linearization, max(vbar_k-1, vbar_k)
-(kernels.cap_bounds, every linearization), and the applied input by those at the faster of the last
+(cap_kernels.cap_bounds, every linearization), and the applied input by those at the faster of the last
 and the applied speed (the envelope's own rule). A slip already beyond the cap (the speed rose)
 keeps the QP feasible: the range admits the return at the rate limit. Without caps in the preset
 the bounds are the fixed ones above, bit for bit.
@@ -77,6 +77,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control.mpc import cap_kernels
 from control.mpc import kernels as kern
 from control.mpc.result import MpcResult, MpcStats, ProblemData
 from control.mpc.settings import MpcSettings
@@ -252,7 +253,7 @@ class Mpc(OsqpWorkspace):
         lo_v, lo_o, hi_v, hi_o, min_v, min_o, max_v, max_o = self._first_bounds
         v0 = min(max(v0, ul_v + lo_v, min_v), ul_v + hi_v, max_v)
         if self._caps is not None:  # the envelope's caps at the faster of its last and this speed
-            lo_o, hi_o, min_o, max_o = kern.first_slip_bounds(max(ul_v, v0), ul_o, self._caps)
+            lo_o, hi_o, min_o, max_o = cap_kernels.first_slip_bounds(max(ul_v, v0), ul_o, self._caps)
         o0 = min(max(o0, ul_o + lo_o, min_o), ul_o + hi_o, max_o)
         inputs[0] = (v0, o0)
         self._prev_states = states
@@ -384,7 +385,7 @@ class Mpc(OsqpWorkspace):
         u0 = np.clip(u0, self._u_min, self._u_max)
         if self._caps is not None:  # the speed caps, as on a solved tick
             ul_v, ul_o = self._u_last.tolist()
-            lo_r, hi_r, lo_o, hi_o = kern.first_slip_bounds(max(ul_v, float(u0[0])), ul_o, self._caps)
+            lo_r, hi_r, lo_o, hi_o = cap_kernels.first_slip_bounds(max(ul_v, float(u0[0])), ul_o, self._caps)
             u0[1] = min(max(float(u0[1]), ul_o + lo_r, lo_o), ul_o + hi_r, hi_o)
         if not np.all(np.isfinite(u0)):
             u0 = np.zeros(2)
@@ -434,7 +435,7 @@ def load_kernels(params: VehicleParams) -> None:
     if _kernels_loaded:
         return
     _kernels_loaded = True  # first: the throwaway controllers below call this too
-    kern.refresh_caps()  # runs the cap kernels too, whether or not `params` has caps
+    cap_kernels.refresh_caps()  # runs the cap kernels too, whether or not `params` has caps
     n_h, dt, v = 8, 0.1, 1.0
     desired = np.zeros((n_h, 3))
     desired[:, 0] = v * dt * np.arange(1, n_h + 1)

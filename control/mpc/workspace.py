@@ -15,12 +15,13 @@ import numpy as np
 import osqp
 from numpy.typing import NDArray
 
+from control.mpc import cap_kernels
 from control.mpc import kernels as kern
+from control.mpc.cap_kernels import cap_vector
 from control.mpc.problem import QpScaling, QpStructure, build_structure, ruiz_scaling
 from control.mpc.settings import MpcSettings
 from vehicle.model import max_slip
 from vehicle.params import VehicleParams
-from vehicle.steer_caps import lateral_limits
 
 FloatArray = NDArray[np.float64]
 
@@ -145,7 +146,7 @@ class OsqpWorkspace:
         hi_t[0, 2:] = self._du0_qp_max
         self._fixed_lo = lo_t
         self._fixed_hi = hi_t
-        # with the speed caps, their per-step copy (kernels.cap_bounds refills the slip's columns);
+        # with the speed caps, their per-step copy (cap_kernels.cap_bounds refills the slip's columns);
         # _bound_lo/hi: the bounds of the last fill, the capped or the fixed ones
         self._cap_lo = lo_t.copy()
         self._cap_hi = hi_t.copy()
@@ -153,23 +154,9 @@ class OsqpWorkspace:
         self._bound_hi = hi_t
         self._capped = False  # the last fill bounded the slip by the speed caps
         self._relaxed = False  # this tick gave the caps up (see _fill_solve)
-        # the safety envelope's speed caps on the steering (vehicle.steer_caps), as kernels.cap_bounds
+        # the safety envelope's speed caps on the steering (vehicle.steer_caps), as cap_kernels.cap_bounds
         # reads them; None where the preset has neither cap: the bounds above stay as they are
-        accel, jerk = lateral_limits(params)
-        self._caps: FloatArray | None = None
-        if params.max_lateral_accel is not None or params.max_lateral_jerk is not None:
-            caps = np.empty(kern.CAP_SIZE)
-            caps[kern.CAP_LOCK] = params.max_steer
-            caps[kern.CAP_RATE] = params.max_steer_rate
-            caps[kern.CAP_WHEELBASE] = params.wheelbase
-            caps[kern.CAP_LR] = params.cg_to_rear
-            caps[kern.CAP_ACCEL] = accel
-            caps[kern.CAP_JERK] = jerk
-            caps[kern.CAP_SLIP_MAX] = self._slip_max
-            caps[kern.CAP_FIRST] = first
-            caps[kern.CAP_DT] = s.dt
-            caps[kern.CAP_PERIOD] = period
-            self._caps = caps
+        self._caps = cap_vector(params, self._slip_max, first, s.dt, period)
         self._x_ws = np.zeros(st.n)
         self._e_inv = np.ones(st.m)
         self._e_min_inv = 1.0
@@ -257,7 +244,7 @@ class OsqpWorkspace:
         d_k = f(zbar_k, ubar_k) + h - zbar_k+1 the guess's defect (dz_0 = 0); the input, rate and
         tracking bounds are shifted by the guess, and OSQP's scaled copies refilled (mpc_kernels.fill_qp,
         one call). With the speed caps (and `capped`), the slip's range and rate bounds per step first
-        follow the guess's speeds (kernels.cap_bounds): fill_qp writes every input and rate row from
+        follow the guess's speeds (cap_kernels.cap_bounds): fill_qp writes every input and rate row from
         them and scales them with the fixed row scaling E (the rows' A entries are constant, so E
         still fits); without, the fixed bounds.
         """
@@ -269,7 +256,7 @@ class OsqpWorkspace:
         self._capped = (
             capped
             and self._caps is not None
-            and kern.cap_bounds(ubar, self._u_last, self._caps, self._cap_lo, self._cap_hi)
+            and cap_kernels.cap_bounds(ubar, self._u_last, self._caps, self._cap_lo, self._cap_hi)
         )
         if self._capped:
             self._bound_lo, self._bound_hi = self._cap_lo, self._cap_hi

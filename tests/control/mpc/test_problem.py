@@ -98,7 +98,7 @@ def test_filled_cost_and_bounds_are_the_problem_at_a_step_from_the_guess() -> No
         assert j_qp == pytest.approx(j, rel=1e-12)
         ax = a @ x
         # inputs: l <= du <= u is u_min <= ubar + du <= u_max, the slip's per step within the speed
-        # caps at the guess's speeds (kernels.cap_bounds, tested there)
+        # caps at the guess's speeds (cap_kernels.cap_bounds, tested there)
         lo, hi = ax - mpc._l, mpc._u - ax
         inp = slice(st.r_inp, st.r_rate)
         u_min, u_max = mpc._bound_lo[:, :2], mpc._bound_hi[:, :2]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bridge.can.safety import ActuatorRequest, SafetyEnvelope
-from control.mpc import kernels as kern
+from control.mpc import cap_kernels
 from control.mpc.result import MpcResult
 from control.mpc.settings import MpcSettings
 from control.mpc.solver import Mpc
@@ -115,7 +115,7 @@ def test_at_low_speed_the_same_request_is_bounded_by_the_lock_only() -> None:
 @pytest.mark.parametrize("params", [MODEL_CAR, PASSENGER_CAR], ids=lambda p: p.name)
 @pytest.mark.parametrize("mode", ["rti", "converged"])
 def test_caps_that_never_bind_leave_the_plans_bit_for_bit(params: VehicleParams, mode: str) -> None:
-    # the capped path (kernels.cap_bounds, first_slip_bounds) with caps past the lock everywhere
+    # the capped path (cap_kernels.cap_bounds, first_slip_bounds) with caps past the lock everywhere
     # reproduces the fixed bounds exactly: the same plans as without caps, on a curve at the lock
     huge = params.model_copy(update={"max_lateral_accel": 1e9, "max_lateral_jerk": 1e9})
     v = 1.5 if params is MODEL_CAR else 12.0
@@ -197,7 +197,7 @@ def test_steering_beyond_the_cap_returns_at_the_rate_limit_and_still_solves(left
 
 
 def test_cap_bounds_per_step_and_the_return_funnel() -> None:
-    """kernels.cap_bounds against vehicle.steer_caps: each step's slip range and rate at the faster
+    """cap_kernels.cap_bounds against vehicle.steer_caps: each step's slip range and rate at the faster
     end of the step, widened to a return at the rate from a slip beyond the cap."""
     mpc = Mpc(P)
     caps = mpc._caps
@@ -207,10 +207,10 @@ def test_cap_bounds_per_step_and_the_return_funnel() -> None:
     ubar = np.column_stack((speeds, np.zeros(n)))
     lo = np.zeros((n, 4))
     hi = np.zeros((n, 4))
-    first = caps[kern.CAP_FIRST]
+    first = caps[cap_kernels.CAP_FIRST]
     ratio = P.cg_to_rear / P.wheelbase
     for slip_last in (0.0, 0.2, -0.2):
-        kern.cap_bounds(ubar, np.array([18.0, slip_last]), caps, lo, hi)
+        cap_kernels.cap_bounds(ubar, np.array([18.0, slip_last]), caps, lo, hi)
         v_prev, hi_prev, lo_prev = 18.0, slip_last, slip_last
         for k in range(n):
             v = max(v_prev, speeds[k])
@@ -224,7 +224,7 @@ def test_cap_bounds_per_step_and_the_return_funnel() -> None:
             assert hi[k, 1] >= hi_prev - d - 1e-15 and lo[k, 1] <= lo_prev + d + 1e-15
             v_prev, hi_prev, lo_prev = speeds[k], hi[k, 1], lo[k, 1]
         assert hi[-1, 1] == max_slip(P)  # standstill: the lock
-    assert not kern.caps_stale()
+    assert not cap_kernels.caps_stale()
 
 
 def test_a_fallback_is_capped_too() -> None:
