@@ -34,7 +34,16 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from perception.candidates import SCORE_TEMPERATURE, Candidates
+from perception.candidates import (
+    SCORE_TEMPERATURE,
+    Candidates,
+    CandidateSettings,
+    allowed_speed,
+    build_candidates,
+    sight_of,
+)
+from vehicle.params import VehicleParams
+from vehicle.sim.routes import Road
 from vehicle.sim.world import World
 
 FloatArray = NDArray[np.float64]
@@ -244,3 +253,44 @@ __all__ = [
     "soft_targets",
     "traversable_width",
 ]
+
+
+def route_waypoints(rd: Road, params: VehicleParams) -> FloatArray:
+    """[K, 2] route waypoints as the live route topic carries them."""
+    out: FloatArray = np.ascontiguousarray(rd.vehicle_waypoints(params)[:, :2], dtype=float)
+    return out
+
+
+def truth_labels(
+    world: World,
+    t: NDArray[np.float64],
+    poses: NDArray[np.float64],
+    speeds: NDArray[np.float64],
+    horizon: float,
+    candidates: CandidateSettings | None = None,
+) -> dict[str, NDArray[np.float32]]:
+    """The labels of a drive's frames (times t [N] s, world-frame poses [N, 3], speeds [N] m/s) that
+    come from the simulator's truth, not from a teacher's drive: `w` (the traversable width over the
+    next `horizon` s at the frame's speed), `allowed` (the candidates' level 1, m/s) and `scores`
+    [N, K] (the teacher's score of every candidate of `candidates`, default `CandidateSettings()`):
+    `dataset.label_frames` and `relabel.relabel_dataset` both call it."""
+    rd, params = world.road, world.params
+    cand_cfg = candidates or CandidateSettings()
+    route_xy = route_waypoints(rd, params)
+    n_frames = len(t)
+    scores = np.empty((n_frames, cand_cfg.count), np.float32)
+    widths = np.empty(n_frames, np.float32)
+    allowed = np.empty(n_frames, np.float32)
+    # the teacher ranks on the obstacles a camera of the detector's range could have shown
+    scorer = CandidateScorer(world, sight_of(cand_cfg, params))
+    brake = cand_cfg.brake_fraction * params.max_decel
+    for k in range(n_frames):
+        tk = float(t[k])
+        pose = (float(poses[k, 0]), float(poses[k, 1]), float(poses[k, 2]))
+        v = float(speeds[k])
+        # m/s, the candidates' level 1, from what the daemon knows too (the route, its limit, the pose)
+        allowed[k] = allowed_speed(route_xy, pose, v, rd.speed_limit, params, cand_cfg)
+        cand = build_candidates(route_xy, pose, v, float(allowed[k]), params, cand_cfg)
+        scores[k] = scorer.score(cand, tk, float(allowed[k]), cand_cfg.dt, brake)
+        widths[k] = scorer.width(cand.s0, tk, max(horizon * v, 2.0 * params.length))
+    return {"w": widths, "allowed": allowed, "scores": scores}

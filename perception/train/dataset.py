@@ -43,19 +43,18 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from perception.candidates import CandidateSettings, allowed_speed, build_candidates, sight_of
+from perception.candidates import CandidateSettings
 from perception.frames import INPUT_HEIGHT, INPUT_WIDTH, Fovea, decode_jpeg, encode_jpeg, network_frame
 from perception.lvd_net import LvdNetConfig
 from perception.memory import history_indices, reference_extent, reference_window, states_in_frame
 from perception.pilotnet import PILOTNET_HEIGHT, PILOTNET_WIDTH, pilotnet_preprocess
-from perception.train.candidate_scores import CandidateScorer
-from vehicle.params import VehicleParams
+from perception.train.candidate_scores import route_waypoints, truth_labels
 from vehicle.progress import Progress
 from vehicle.sim.expert import Episode as DrivenEpisode
 from vehicle.sim.expert import Expert, ExpertConfig, run_episode
 from vehicle.sim.limited_expert import LimitedExpert
 from vehicle.sim.render import make_camera
-from vehicle.sim.routes import ROUTES, Road, params_for, road, route_names
+from vehicle.sim.routes import ROUTES, params_for, road, route_names
 from vehicle.sim.world import EVAL_SEED_START, World, make_world
 
 FloatArray = NDArray[np.float64]
@@ -90,12 +89,6 @@ class DatasetSettings:
     def __post_init__(self) -> None:
         if self.teacher not in TEACHERS:
             raise ValueError(f"teacher must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
-
-
-def route_waypoints(rd: Road, params: VehicleParams) -> FloatArray:
-    """[K, 2] route waypoints as the live route topic carries them."""
-    out: FloatArray = np.ascontiguousarray(rd.vehicle_waypoints(params)[:, :2], dtype=float)
-    return out
 
 
 def resize_frame(rgb: U8, fovea: Fovea | None = None) -> U8:
@@ -229,35 +222,6 @@ class Drive:
     steer: FloatArray
 
 
-def truth_labels(
-    world: World, drive: Drive, horizon: float, candidates: CandidateSettings | None = None
-) -> dict[str, F32]:
-    """The labels of a drive's frames that come from the simulator's truth, not from a teacher's
-    drive: `w` (the traversable width over the next `horizon` s at the frame's speed), `allowed`
-    (the candidates' level 1, m/s) and `scores` [N, K] (the teacher's score of every candidate of
-    `candidates`, default `CandidateSettings()`): `label_frames` and `relabel_dataset` both call it."""
-    rd, params = world.road, world.params
-    cand_cfg = candidates or CandidateSettings()
-    route_xy = route_waypoints(rd, params)
-    n_frames = len(drive.t)
-    scores = np.empty((n_frames, cand_cfg.count), np.float32)
-    widths = np.empty(n_frames, np.float32)
-    allowed = np.empty(n_frames, np.float32)
-    # the teacher ranks on the obstacles a camera of the detector's range could have shown
-    scorer = CandidateScorer(world, sight_of(cand_cfg, params))
-    brake = cand_cfg.brake_fraction * params.max_decel
-    for k in range(n_frames):
-        t = float(drive.t[k])
-        pose = (float(drive.x[k]), float(drive.y[k]), float(drive.heading[k]))
-        v = float(drive.speed[k])
-        # m/s, the candidates' level 1, from what the daemon knows too (the route, its limit, the pose)
-        allowed[k] = allowed_speed(route_xy, pose, v, rd.speed_limit, params, cand_cfg)
-        cand = build_candidates(route_xy, pose, v, float(allowed[k]), params, cand_cfg)
-        scores[k] = scorer.score(cand, t, float(allowed[k]), cand_cfg.dt, brake)
-        widths[k] = scorer.width(cand.s0, t, max(horizon * v, 2.0 * params.length))
-    return {"w": widths, "allowed": allowed, "scores": scores}
-
-
 def label_frames(
     world: World,
     seed: int,
@@ -292,7 +256,14 @@ def label_frames(
         "pilot": pilot,
         "states": states.astype(np.float32),
         "reference": reference,
-        **truth_labels(world, drive, settings.horizon, candidates),
+        **truth_labels(
+            world,
+            drive.t,
+            np.column_stack((drive.x, drive.y, drive.heading)),
+            drive.speed,
+            settings.horizon,
+            candidates,
+        ),
         "t": drive.t.astype(np.float32),
         "route": np.array(rd.name),
         "seed": np.array(seed),

@@ -19,7 +19,6 @@ averages the gradients of all of it; a DistributedSampler shards the chunks over
 
 from __future__ import annotations
 
-import json
 import math
 import time
 import warnings
@@ -33,13 +32,14 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, DistributedSampler
 
 from perception.candidates import CandidateSettings, candidate_descriptors
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.train.candidate_scores import TEMPERATURE, decision_weights, soft_target_loss
 from perception.train.checkpoint import write_checkpoint
-from perception.train.dataset import LvdDataset, to_input, window_indices, window_states
+from perception.train.chunks import ChunkSet, collate, stack_scores
+from perception.train.dataset import LvdDataset
 from perception.train.distributed import DistInfo, all_mean, barrier, init_from_env, shutdown, spawn, wrap
 from vehicle.progress import Progress, is_quiet, set_quiet
 from vehicle.progress import say as say_line
@@ -74,65 +74,6 @@ class ImitationSettings:
     log_every: int = 20  # steps between progress lines
     threads: int = 1  # torch threads of a single process (1 measured 2x faster than 2 on the shared cores)
     nproc: int = 1  # >1: spawn that many DDP processes
-
-
-def c_unit(length: float) -> float:
-    """Curvature error unit of the loss, 1/m: 0.2 / vehicle length."""
-    return 0.2 / length
-
-
-class ChunkSet(Dataset[dict[str, NDArray[Any]]]):
-    """Chunks (episode, start) of `chunk` consecutive targets over the chosen episodes."""
-
-    def __init__(self, data: LvdDataset, episodes: list[int], chunk: int, lengths: dict[str, float]) -> None:
-        self.data = data
-        self.chunk = chunk
-        self.lengths = lengths
-        self.items = [(e, s) for e in episodes for s in range(0, len(data.episodes[e]), chunk)]
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def __getitem__(self, i: int) -> dict[str, NDArray[Any]]:
-        e, start = self.items[i]
-        ep = self.data.episodes[e]
-        tau = self.data.config.tau_i
-        ends = np.arange(start, min(start + self.chunk, len(ep)), dtype=np.int64)
-        lo = max(0, int(ends[0]) - tau + 1)
-        idx = window_indices(ends, tau)
-        states = np.stack([window_states(ep.states, int(end), tau, self.data.config.state_dim) for end in ends])
-        return {
-            "frames": ep.frames[lo : int(ends[-1]) + 1],
-            "index": idx - lo,
-            "states": states,
-            "reference": ep.reference[ends],
-            "c": ep.c[ends],
-            "w": ep.w[ends],
-            "c_unit": np.full(len(ends), c_unit(self.lengths[ep.vehicle]), np.float32),
-            "scores": np.zeros((len(ends), 0), np.float32) if ep.scores is None else ep.scores[ends],
-        }
-
-
-def collate(items: list[dict[str, NDArray[Any]]]) -> dict[str, Tensor]:
-    """Concatenate chunks: frames stacked, window indices shifted into the stacked frames."""
-    offsets = np.cumsum([0] + [len(it["frames"]) for it in items[:-1]])
-    return {
-        "frames": to_input(np.concatenate([it["frames"] for it in items])),
-        "index": torch.from_numpy(np.concatenate([it["index"] + off for it, off in zip(items, offsets, strict=True)])),
-        "states": torch.from_numpy(np.concatenate([it["states"] for it in items])),
-        "reference": torch.from_numpy(np.concatenate([it["reference"] for it in items])),
-        "c": torch.from_numpy(np.concatenate([it["c"] for it in items])),
-        "w": torch.from_numpy(np.concatenate([it["w"] for it in items])),
-        "c_unit": torch.from_numpy(np.concatenate([it["c_unit"] for it in items])),
-        "scores": torch.from_numpy(_stack_scores([it["scores"] for it in items])),
-    }
-
-
-def _stack_scores(parts: list[NDArray[np.float32]]) -> NDArray[np.float32]:
-    """The chunks' teacher scores stacked; [B, 0] unless every chunk has them."""
-    if any(p.shape[1] == 0 for p in parts):
-        return np.zeros((sum(len(p) for p in parts), 0), np.float32)
-    return np.concatenate(parts)
 
 
 class ChunkModel(nn.Module):
@@ -250,7 +191,7 @@ def evaluate(
             routes += [data.episodes[chunks.items[i][0]].route] * len(pred)
     model.train()
     p, y = np.concatenate(preds), np.concatenate(labels)
-    return Evaluation(sum(losses) / max(len(p), 1), p, y, _stack_scores(scores), routes)
+    return Evaluation(sum(losses) / max(len(p), 1), p, y, stack_scores(scores), routes)
 
 
 def vehicle_lengths() -> dict[str, float]:
@@ -506,7 +447,3 @@ def run_imitation(
         )
     finally:
         shutdown(info)
-
-
-def history_json(result: ImitationResult) -> str:
-    return json.dumps([asdict(r) for r in result.history], indent=2)

@@ -40,8 +40,8 @@ from perception.frames import preprocess
 from perception.geometry import candidate_set, desired_path, to_world
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.memory import AugmentedMemory
+from perception.train.candidate_scores import route_waypoints
 from perception.train.checkpoint import write_checkpoint
-from perception.train.dataset import route_waypoints
 from vehicle.params import VehicleParams
 from vehicle.progress import Progress
 from vehicle.sim.expert import run_episode

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from perception.candidates import CandidateSettings
-from perception.train.dataset import META_FILE, Drive, truth_labels
+from perception.train.candidate_scores import truth_labels
+from perception.train.dataset import META_FILE
 from vehicle.progress import Progress, Report
 from vehicle.sim.routes import params_for, road
 from vehicle.sim.world import make_world
@@ -30,8 +31,7 @@ def relabel_shard(data: dict[str, np.ndarray], horizon: float, candidates: Candi
     route, seed = str(data["route"]), int(data["seed"])
     world = make_world(road(route), params_for(route), seed)
     st = data["states"].astype(float)
-    drive = Drive(data["t"].astype(float), st[:, 0], st[:, 1], st[:, 2], st[:, 3], st[:, 4])
-    return {**data, **truth_labels(world, drive, horizon, candidates)}
+    return {**data, **truth_labels(world, data["t"].astype(float), st[:, :3], st[:, 3], horizon, candidates)}
 
 
 def relabel_dataset(

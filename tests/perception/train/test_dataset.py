@@ -86,7 +86,7 @@ def test_windows_pad_like_the_augmented_memory(tiny: Path) -> None:
     ep = data.episodes[0]
     mem = AugmentedMemory(cfg, PASSENGER_CAR.max_speed)
     rd = road(ep.route)
-    from perception.train.dataset import route_waypoints
+    from perception.train.candidate_scores import route_waypoints
 
     route_xy = route_waypoints(rd, PASSENGER_CAR)
     for k in range(8):

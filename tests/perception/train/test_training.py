@@ -115,7 +115,8 @@ def test_lvd_train_subcommands_parse_and_run(tmp_path: Path) -> None:
 def test_frames_without_a_curvature_label_train_only_the_others(tiny: Path) -> None:
     """DAgger's frames carry NaN for c: the loss is the labelled samples' c term plus every sample's w
     and ranking terms, finite, and the same as without those samples' c."""
-    from perception.train.imitation import ChunkSet, collate, imitation_loss
+    from perception.train.chunks import ChunkSet, collate
+    from perception.train.imitation import imitation_loss
 
     torch.manual_seed(0)
     net = LvdNet(tiny_config())
