@@ -17,10 +17,13 @@ hypervisor gave to other guests: a slow spell that is not ours), and RSS growth 
 (a soak: the route is driven again from the start whenever it ends).
 With `--foxglove`, the peers are the default with the live view off and the same with the live
 view on (`foxglove.enabled`, a loopback port) and a Foxglove client connected and subscribed to
-every channel (`bench/live_view_client.py`, in a process of its own), each for `--minutes`: the
-issue's target is camera -> CAN p99 with the view on within 1 ms of off. `--rounds N` splits each
-peer's drive into N parts driven in turn (off, on, on, off, ...): a shared machine's load drifts
-over minutes, and interleaving gives both peers the same share of it; the parts are pooled.
+every channel (`bench/live_view_client.py`, in a process of its own, at niceness +19 unless
+`--viewer-nice` says otherwise: Foxglove normally runs on the engineer's computer through an SSH
+tunnel, not on the vehicle's), each for `--minutes`: the issue's target is camera -> CAN p99 with
+the view on within 1 ms of off. `--rounds N` splits each peer's drive into N parts driven in turn
+(off, on, on, off, ...): a shared machine's load drifts over minutes, and interleaving gives both
+peers the same share of it; the parts are pooled, and the mean of the rounds' p99 differences is
+given with its 95 % interval. The CPU of the view's process and of the client are printed.
 Targets (docs/architecture.md, "Timing budget"): camera -> CAN p99 <= 15 ms, tick jitter p99 <= 2 ms with no
 missed ticks, RSS growth < 20 MB over a 10-minute soak.
 
@@ -76,6 +79,8 @@ class Row:
     stops: int  # minimum-risk stops the daemon made (a stop during the soak is a finding, not noise)
     steal_pct: float  # % of the host's CPU time its hypervisor gave to others during the drive (/proc/stat)
     viewer: str = ""  # the live view's client: its last `received MESSAGES BYTES` line
+    view_cpu_pct: float = 0.0  # the live view's own process (its server), % of one core
+    viewer_cpu_pct: float = 0.0  # the client process, % of one core
 
 
 def pooled(parts: list[Row]) -> Row:
@@ -107,7 +112,21 @@ def pooled(parts: list[Row]) -> Row:
         stops=sum(p.stops for p in parts),
         steal_pct=float(np.mean([p.steal_pct for p in parts])),
         viewer=parts[-1].viewer,
+        view_cpu_pct=float(np.mean([p.view_cpu_pct for p in parts])),
+        viewer_cpu_pct=float(np.mean([p.viewer_cpu_pct for p in parts])),
     )
+
+
+def paired_difference(on: list[Row], off: list[Row]) -> tuple[float, float]:
+    """The mean over rounds of p99(on part) - p99(off part), and its 95 % half-width (Student t): the
+    parts of a round were driven back to back, so the load they shared cancels."""
+    diffs = np.array([_pct(a.camera_to_can, 99) - _pct(b.camera_to_can, 99) for a, b in zip(on, off, strict=True)])
+    if diffs.size < 2:
+        return float(diffs.mean()), float("nan")
+    from scipy import stats
+
+    half = float(stats.t.ppf(0.975, diffs.size - 1) * diffs.std(ddof=1) / math.sqrt(diffs.size))
+    return float(diffs.mean()), half
 
 
 def interleaved(names: list[str], rounds: int) -> list[str]:
@@ -135,7 +154,14 @@ def _pct(a: np.ndarray, q: float) -> float:
 
 
 async def _drive(
-    name: str, policy: str, route: str, seconds: float, overrides: tuple[str, ...], out: Path, view: bool = False
+    name: str,
+    policy: str,
+    route: str,
+    seconds: float,
+    overrides: tuple[str, ...],
+    out: Path,
+    view: bool = False,
+    viewer_nice: int = 0,
 ) -> Row:
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     view_port = free_loopback_port()
@@ -177,10 +203,13 @@ async def _drive(
 
     daemon.can_ticks.on_sent = on_sent
 
-    async with sim, daemon, _viewer(view_port if view else None) as viewer:
+    async with sim, daemon, _viewer(view_port if view else None, viewer_nice) as viewer:
         daemon.bridge.sender.on_tick = on_tick  # after start(), which installs the daemon's own
         t0 = time.monotonic()
         cpu0 = proc.cpu_times()
+        others = [psutil.Process(daemon.live_view.pid)] if daemon.live_view is not None else []
+        others += [psutil.Process(viewer.process.pid)] if viewer.process is not None else []
+        others_cpu0 = [sum(p.cpu_times()[:2]) for p in others]
         steal0 = _cpu_counters()
         last_report = t0
         while (now := time.monotonic()) - t0 < seconds:
@@ -206,6 +235,7 @@ async def _drive(
                 )
         wall = time.monotonic() - t0
         cpu1 = proc.cpu_times()
+        others_pct = [100.0 * (sum(p.cpu_times()[:2]) - c) / wall for p, c in zip(others, others_cpu0, strict=True)]
         steal1 = _cpu_counters()
         rss_end = proc.memory_info().rss
         # the cadence after the warm-up (start-up: the child's torch import, first inferences)
@@ -239,6 +269,8 @@ async def _drive(
         stops=stops,
         steal_pct=100.0 * (steal1[0] - steal0[0]) / max(steal1[1] - steal0[1], 1.0),
         viewer=viewer.last,
+        view_cpu_pct=others_pct[0] if others_pct else 0.0,
+        viewer_cpu_pct=others_pct[1] if len(others_pct) > 1 else 0.0,
     )
 
 
@@ -254,15 +286,17 @@ class _Viewer:
 
 
 @contextlib.asynccontextmanager
-async def _viewer(port: int | None) -> AsyncIterator[_Viewer]:
-    """A Foxglove client process subscribed to everything on the live view at `port` (None: none)."""
+async def _viewer(port: int | None, nice: int = 0) -> AsyncIterator[_Viewer]:
+    """A Foxglove client process subscribed to everything on the live view at `port` (None: none),
+    at niceness `nice` above ours."""
     viewer = _Viewer()
     if port is None:
         yield viewer
         return
     client = Path(__file__).with_name("live_view_client.py")
+    command = [sys.executable, str(client), f"ws://127.0.0.1:{port}"]
     viewer.process = await asyncio.create_subprocess_exec(
-        sys.executable, str(client), f"ws://127.0.0.1:{port}", stdout=asyncio.subprocess.PIPE
+        *(["nice", "-n", str(nice)] if nice else []), *command, stdout=asyncio.subprocess.PIPE
     )
     reader = asyncio.ensure_future(viewer._read())
     try:
@@ -297,13 +331,18 @@ async def _main(args: argparse.Namespace) -> int:
         for name in order:
             _, overrides, length, view = by_name[name]
             print(f"driving {name} for {length:.0f} s ...", flush=True)
-            r = await _drive(name, args.policy, args.route, length, overrides, Path(tmp), view)
+            r = await _drive(name, args.policy, args.route, length, overrides, Path(tmp), view, args.viewer_nice)
             parts.setdefault(name, []).append(r)
             print(
                 f"  {name}: camera_to_can p50/p99 {_pct(r.camera_to_can, 50):.2f}/{_pct(r.camera_to_can, 99):.2f} ms, "
                 f"jitter p99 "
                 f"{r.jitter_p99_ms:.3f} ms, missed {r.missed} ({r.missed_total} with the warm-up), "
-                f"minimum-risk stops {r.stops}" + (f"; viewer {r.viewer}" if r.viewer else ""),
+                f"minimum-risk stops {r.stops}"
+                + (
+                    f"; view CPU {r.view_cpu_pct:.1f} %, viewer CPU {r.viewer_cpu_pct:.1f} %, {r.viewer}"
+                    if view
+                    else ""
+                ),
                 flush=True,
             )
         rows = [pooled(parts[p[0]]) for p in peers]
@@ -332,8 +371,17 @@ async def _main(args: argparse.Namespace) -> int:
     best = rows[0]
     extra = ""
     if args.foxglove:  # the issue's figure: p99 with the view on less p99 with it off
-        extra = f" view_on_p99_ms={_pct(rows[1].camera_to_can, 99):.2f} view_cost_p99_ms=" + (
-            f"{_pct(rows[1].camera_to_can, 99) - _pct(best.camera_to_can, 99):.2f}"
+        paired, half = paired_difference(parts["view on + client"], parts["view off"])
+        pooled_cost = _pct(rows[1].camera_to_can, 99) - _pct(best.camera_to_can, 99)
+        print(
+            f"view on - off, p99 of the pooled parts {pooled_cost:.2f} ms; "
+            f"mean over the {args.rounds} rounds of the p99 difference {paired:.2f} +- {half:.2f} ms (95 %); "
+            f"the view's process {rows[1].view_cpu_pct:.1f} % CPU, the client (nice +{args.viewer_nice}) "
+            f"{rows[1].viewer_cpu_pct:.1f} %"
+        )
+        extra = (
+            f" view_on_p99_ms={_pct(rows[1].camera_to_can, 99):.2f} view_cost_p99_ms={pooled_cost:.2f}"
+            f" view_cost_paired_ms={paired:.2f}"
         )
     print(
         f"camera_to_can_p99_ms={_pct(best.camera_to_can, 99):.2f} tick_jitter_p99_ms={best.jitter_p99_ms:.3f} "
@@ -353,6 +401,11 @@ def main() -> int:
     parser.add_argument(
         "--rounds", type=int, default=1, help="with --foxglove: drive each peer in this many interleaved parts"
     )
+    parser.add_argument(
+        "--viewer-nice", type=int, default=19, metavar="N",
+        help="with --foxglove: the client's niceness above the bench's (default 19: a viewer is a guest on a "
+        "vehicle computer; it normally runs on another host through an SSH tunnel; 0: an equal share)",
+    )  # fmt: skip
     args = parser.parse_args()
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")

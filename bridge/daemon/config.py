@@ -22,6 +22,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 from bridge.can.bus import CanSettings
 from bridge.daemon.perception_process import PerceptionSpec
 from bridge.record.live_view import DEFAULT_ENDPOINT as LIVE_VIEW_ENDPOINT
+from bridge.record.live_view import DEFAULT_NICE as LIVE_VIEW_NICE
 from bridge.record.live_view import parse_endpoint
 from bridge.wire.signed import KeyId, load_public_key
 from bridge.zenoh.session import ZenohSettings
@@ -187,6 +188,12 @@ class LiveViewConfig(BaseModel):
     endpoint: str = Field(default=LIVE_VIEW_ENDPOINT, description="HOST:PORT to serve on (port 0: any free one)")
     allow_non_loopback: bool = Field(
         default=False, description="allow a host other than loopback; deployments must opt in explicitly"
+    )
+    nice: int = Field(
+        default=LIVE_VIEW_NICE,
+        ge=0,
+        le=19,
+        description="niceness added to the view's own process: higher, it yields more CPU to the control path",
     )
 
     @model_validator(mode="after")

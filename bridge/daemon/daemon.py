@@ -200,7 +200,9 @@ class Daemon(AsyncService):
         core.loop = self.camera.posts.loop = asyncio.get_running_loop()
         try:
             if s.foxglove.enabled:  # before the log: its writer mirrors every record to the view
-                self.live_view = LiveView.open(s.foxglove.endpoint, allow_non_loopback=s.foxglove.allow_non_loopback)
+                self.live_view = LiveView.open(
+                    s.foxglove.endpoint, allow_non_loopback=s.foxglove.allow_non_loopback, nice=s.foxglove.nice
+                )
                 stack.callback(self.live_view.close)  # after the log's close (LIFO): its last records go out
             if s.log.enabled:
                 core.log = self.can_ticks.log = LogWriter(

@@ -6,34 +6,44 @@
     writer.close(); view.close()
 
 `LiveView` is a `RecordSink` of the log writer: the writer thread hands it each record it has just
-written to the MCAP file (the same topic, schema, encoding and payload bytes), so the daemon's
-control path does nothing more with the view on than with it off, and Foxglove shows live exactly
-what it shows when it opens the log. The view uses a `foxglove.Context` of its own with the
-WebSocket server as its only sink: the SDK writes no MCAP file and opens no socket but the one
-listener. Channels are advertised at start (the fixed ones) or on their first record (the
-`write_json` ones). `Channel.log` costs next to nothing while no client subscribes to the channel;
-a slow client loses the oldest data messages (the SDK's per-client backlog), never blocks the writer.
+written to the MCAP file (the same topic, schema, encoding and payload bytes), so Foxglove shows
+live exactly what it shows when it opens the log. The WebSocket server runs in a process of its own
+(`bridge.record.live_view_server`, at a lower CPU priority, `nice`): serving a client costs the
+SDK's runtime threads and the socket work CPU, and on a 2-core vehicle computer that CPU is taken
+from the control path unless the scheduler may put the view last. The daemon's share is appending
+each record to a buffer and one non-blocking write of a writer batch to a local socket; the writer
+never waits for the view. When the view falls behind by more than `backlog_bytes`, whole batches
+are dropped (counted in `dropped`); a slow client loses the oldest data messages (the SDK's
+per-client backlog). Channels are announced at start (the fixed ones) or before their first record
+(the `write_json` ones). If the view's process dies, the log goes on without it (logged once).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import logging
+import select
+import socket
+import subprocess
+import sys
 import threading
-from typing import TYPE_CHECKING, Final
+import time
+from typing import Final
 
+from bridge.record.live_view_wire import MAX_CHANNELS, WireChannel, encode_channel, encode_message
 from bridge.record.log_format import ChannelSpec, static_channels
-
-if TYPE_CHECKING:
-    import foxglove
 
 log = logging.getLogger(__name__)
 
 DEFAULT_HOST: Final = "127.0.0.1"
 DEFAULT_PORT: Final = 8765  # Foxglove's default for a WebSocket connection
 DEFAULT_ENDPOINT: Final = f"{DEFAULT_HOST}:{DEFAULT_PORT}"
-SERVER_NAME: Final = "lvd-nmpc"
-BACKLOG: Final = 256  # data messages buffered per client before the oldest is dropped
+DEFAULT_NICE: Final = 10  # the view's process's niceness: CFS gives it ~1/10 of a nice-0 thread's share
+BACKLOG_BYTES: Final = 2 << 20  # bytes the view may lag beyond the socket's buffer before batches drop (~1.5 s)
+AUTO_FLUSH_BYTES: Final = 256 << 10  # a batch this large is sent without waiting for `flush`
+START_TIMEOUT_S: Final = 30.0  # s for the view's process to listen (an interpreter start and the SDK import)
+SOCKET_BUFFER: Final = 512 << 10  # bytes asked of the kernel for the local socket (Linux doubles it)
 
 
 def is_loopback(host: str) -> bool:
@@ -70,65 +80,187 @@ def parse_endpoint(text: str, *, allow_non_loopback: bool = False) -> tuple[str,
 
 
 class LiveView:
-    """A Foxglove WebSocket server serving log records (see the module docstring). Thread-safe."""
+    """The daemon's side of the live view (see the module docstring). Thread-safe."""
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_non_loopback: bool = False) -> None:
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        *,
+        allow_non_loopback: bool = False,
+        nice: int = DEFAULT_NICE,
+        backlog_bytes: int = BACKLOG_BYTES,
+    ) -> None:
         if not allow_non_loopback and not is_loopback(host):
             raise ValueError(f"live view host {host} is not loopback; pass allow_non_loopback to serve it")
-        import foxglove  # only with the view on: the SDK starts its runtime when used
-
-        self._foxglove = foxglove
-        self._context = foxglove.Context()  # ours alone: no MCAP sink, no other server
-        self._lock = threading.Lock()
-        self._channels: dict[str, foxglove.Channel] = {}
-        try:
-            self._server = foxglove.start_server(
-                name=SERVER_NAME, host=host, port=port, context=self._context, message_backlog_size=BACKLOG
-            )
-        except Exception as exc:  # the SDK's own error type; say what could not be served
-            raise OSError(f"live view: cannot serve on {host}:{port}: {exc}") from exc
         self.host = host
-        self.port: int = self._server.port
-        for spec in static_channels().values():
-            self._channel(spec)
+        self.backlog_bytes = backlog_bytes
+        self.served = 0  # records handed to the view's process
+        self.dropped = 0  # records dropped: the view fell behind by backlog_bytes, or its process ended
+        self._lock = threading.Lock()
+        self._ids: dict[str, int] = {}  # topic -> channel id on the wire
+        self._announced: set[int] = set()  # channel ids whose announcement is in the stream
+        self._pending: list[bytes] = []  # the current batch's records
+        self._pending_bytes = 0
+        self._pending_records = 0
+        self._pending_new: set[int] = set()  # channels this batch announces
+        self._out = bytearray()  # accepted, not yet taken by the socket
+        self._failed = False
         self._closed = False
-        log.info("live view: Foxglove WebSocket on ws://%s:%d", host, self.port)
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
+            command = [sys.executable, "-m", "bridge.record.live_view_server", "--fd", str(theirs.fileno())]
+            command += ["--host", host, "--port", str(port), "--nice", str(nice)]
+            self._process = subprocess.Popen(
+                command, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True
+            )
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()
+        self._socket = ours
+        try:
+            self.port = self._await_ready(host, port)
+        except BaseException:
+            ours.close()
+            self._stop_process(0.0)
+            raise
+        ours.setblocking(False)
+        for spec in static_channels().values():
+            self._channel_id(spec)
+        self.flush()
+        log.info("live view: Foxglove WebSocket on ws://%s:%d (process %d)", host, self.port, self.pid)
 
     @classmethod
-    def open(cls, endpoint: str = DEFAULT_ENDPOINT, *, allow_non_loopback: bool = False) -> LiveView:
+    def open(
+        cls, endpoint: str = DEFAULT_ENDPOINT, *, allow_non_loopback: bool = False, nice: int = DEFAULT_NICE
+    ) -> LiveView:
         host, port = parse_endpoint(endpoint, allow_non_loopback=allow_non_loopback)
-        return cls(host, port, allow_non_loopback=allow_non_loopback)
+        return cls(host, port, allow_non_loopback=allow_non_loopback, nice=nice)
 
     @property
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"ws://{host}:{self.port}"
 
-    def _channel(self, spec: ChannelSpec) -> foxglove.Channel:
-        with self._lock:
-            channel = self._channels.get(spec.topic)
-            if channel is None:
-                schema = self._foxglove.Schema(
-                    name=spec.schema_name, encoding=spec.schema_encoding, data=spec.schema_data
-                )
-                channel = self._foxglove.Channel(
-                    spec.topic, schema=schema, message_encoding=spec.message_encoding, context=self._context
-                )
-                self._channels[spec.topic] = channel
-            return channel
+    @property
+    def pid(self) -> int:
+        """The view's process."""
+        return self._process.pid
+
+    def _await_ready(self, host: str, port: int) -> int:
+        """The port the view's process listens on, once it says so; OSError if it cannot serve."""
+        stdout = self._process.stdout
+        assert stdout is not None
+        ready, _, _ = select.select([stdout], [], [], START_TIMEOUT_S)
+        line = stdout.readline().strip() if ready else ""
+        stdout.close()  # it prints nothing more
+        if line.startswith("ready "):
+            return int(line.split()[1])
+        if line.startswith("error: "):
+            raise OSError(f"live view: {line.removeprefix('error: ')}")
+        if not ready:
+            raise OSError(f"live view: no server on {host}:{port} after {START_TIMEOUT_S:.0f} s")
+        raise OSError(f"live view: cannot serve on {host}:{port}: its process ended (rc {self._process.wait()})")
+
+    def _channel_id(self, spec: ChannelSpec) -> int:
+        """The topic's id, announcing the channel in the current batch unless the stream has it."""
+        channel_id = self._ids.get(spec.topic)
+        if channel_id is None:
+            if len(self._ids) >= MAX_CHANNELS:
+                raise ValueError(f"live view: more than {MAX_CHANNELS} channels")
+            channel_id = self._ids[spec.topic] = len(self._ids)
+        if channel_id not in self._announced and channel_id not in self._pending_new:
+            fields = (spec.topic, spec.message_encoding, spec.schema_name, spec.schema_encoding, spec.schema_data)
+            self._append(encode_channel(WireChannel(channel_id, *fields)))
+            self._pending_new.add(channel_id)
+        return channel_id
+
+    def _append(self, record: bytes) -> None:
+        self._pending.append(record)
+        self._pending_bytes += len(record)
 
     def write(self, spec: ChannelSpec, log_time: int, payload: bytes) -> None:
-        """Serve one record (`RecordSink`): `log_time` ns since the epoch, `payload` as logged."""
-        channel = self._channels.get(spec.topic) or self._channel(spec)
-        channel.log(payload, log_time=log_time)
-
-    def close(self) -> None:
-        """Stop the server (clients are disconnected) and close the channels. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        self._server.stop()
+        """Serve one record (`RecordSink`): `log_time` ns since the epoch, `payload` as logged. It goes
+        out with the batch, on `flush` (or at once once the batch holds AUTO_FLUSH_BYTES)."""
         with self._lock:
-            for channel in self._channels.values():
-                channel.close()
-            self._channels.clear()
+            if self._failed or self._closed:
+                self.dropped += 1
+                return
+            self._append(encode_message(self._channel_id(spec), log_time, payload))
+            self._pending_records += 1
+            if self._pending_bytes >= AUTO_FLUSH_BYTES:
+                self._flush_locked()
+
+    def flush(self) -> None:
+        """Hand the batch to the view's process without waiting (`RecordSink`: after each writer batch)."""
+        with self._lock:
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        if self._pending:
+            if not self._failed and len(self._out) + self._pending_bytes <= self.backlog_bytes:
+                self._out += b"".join(self._pending)
+                self._announced |= self._pending_new
+                self.served += self._pending_records
+            else:
+                if not self._failed and self.dropped == 0:
+                    log.warning("live view: %d bytes behind; dropping batches until it catches up", len(self._out))
+                self.dropped += self._pending_records
+            self._pending.clear()
+            self._pending_new.clear()
+            self._pending_bytes = self._pending_records = 0
+        self._send()
+
+    def _send(self) -> None:
+        """Give the socket what it takes now; never waits."""
+        while self._out and not self._failed:
+            try:
+                sent = self._socket.send(self._out)
+            except BlockingIOError:
+                return
+            except OSError as exc:  # the view's process ended: the log goes on without it
+                self._fail(exc)
+                return
+            del self._out[:sent]
+
+    def _fail(self, exc: BaseException) -> None:
+        self._failed = True
+        rc = self._process.poll()
+        log.error("live view stopped (%s; its process %s); the log goes on without it", exc,
+                  "still running" if rc is None else f"ended with rc {rc}")  # fmt: skip
+        self._out.clear()
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Send what is left (for up to `timeout` s), end the stream and the view's process (its clients
+        are disconnected). Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._flush_locked()
+            self._closed = True
+            deadline = time.monotonic() + timeout
+            if self._out and not self._failed:
+                try:
+                    self._socket.settimeout(timeout)
+                    self._socket.sendall(self._out)
+                except OSError as exc:
+                    self._fail(exc)
+            self._out.clear()
+        with contextlib.suppress(OSError):
+            self._socket.shutdown(socket.SHUT_WR)  # end of stream: the process stops its server and exits
+        self._socket.close()
+        self._stop_process(max(0.5, deadline - time.monotonic()))
+        log.info("live view closed: %d records served, %d dropped", self.served, self.dropped)
+
+    def _stop_process(self, timeout: float) -> None:
+        """Wait for the view's process to end (it does at the end of the stream), killing it after `timeout` s."""
+        try:
+            self._process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self._process.kill()  # ours, by its handle
+            self._process.wait()
+        if self._process.stdout is not None:
+            self._process.stdout.close()

@@ -65,10 +65,13 @@ class ItemKind(enum.IntEnum):
 
 
 class RecordSink(Protocol):
-    """Something that is given every record the writer writes, on the writer thread (the live view).
-    It must not block: it runs between the writer's MCAP writes."""
+    """Something that is given every record the writer writes, on the writer thread (the live view),
+    and told when a batch of them is complete. It must not block: it runs between the writer's MCAP
+    writes."""
 
     def write(self, spec: ChannelSpec, log_time: int, payload: bytes) -> None: ...
+
+    def flush(self) -> None: ...
 
 
 @dataclass(slots=True)
@@ -224,6 +227,7 @@ class LogThread:
                     self._rotate()
             with self._cond:
                 self._queued_bytes -= sum(item.size for item in batch)
+            self._flush_sink()
             self._check_timers()
             self._cpu_s = time.thread_time()
             if closing:
@@ -364,6 +368,15 @@ class LogThread:
             return
         try:
             self._sink.write(spec, log_time, payload)
+        except Exception:  # the live view must never stop the log
+            self._sink_failed = True
+            log.exception("the live view failed; the log goes on without it")
+
+    def _flush_sink(self) -> None:
+        if self._sink is None or self._sink_failed:
+            return
+        try:
+            self._sink.flush()
         except Exception:  # the live view must never stop the log
             self._sink_failed = True
             log.exception("the live view failed; the log goes on without it")

@@ -78,14 +78,17 @@ class LiveMirror:
             log_time = raw.message.log_time
             if not player.segment_start_ns <= log_time <= player.segment_end_ns:
                 continue
-            while not self._ready(index, log_time):
-                if self._stop.wait(POLL_S):
-                    return
+            if not self._ready(index, log_time):
+                self.view.flush()  # what the player has reached goes out before the wait
+                while not self._ready(index, log_time):
+                    if self._stop.wait(POLL_S):
+                        return
             spec = specs.get(raw.channel.id)
             if spec is None:
                 spec = specs[raw.channel.id] = _spec(raw)
             self.view.write(spec, log_time + shift_ns, bytes(raw.message.data))
             self.served += 1
+        self.view.flush()
 
     def _ready(self, index: int, log_time: int) -> bool:
         """The player has published its inputs up to `log_time` in pass `index` (or is past that pass)."""

@@ -9,14 +9,12 @@ import base64
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 from contextlib import closing
 from pathlib import Path
 
-import psutil
 import pytest
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -275,19 +273,3 @@ async def test_lvd_run_serves_the_live_view_at_the_address_it_prints(tmp_path: P
         assert got[topic], (topic, {t: len(v) for t, v in got.items()})
     assert PoseInFrame.FromString(got[POSE_TOPIC][0].payload).frame_id == "map"
     assert json.loads(got["/lvd/status"][0].payload)["state"]
-
-
-def test_the_view_opens_one_loopback_listener_and_writes_no_file(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.chdir(tmp_path)  # where an SDK's own MCAP sink would write
-    me = psutil.Process()
-
-    def sockets() -> set[tuple[int, str, int, str]]:
-        return {(c.type, c.laddr.ip, c.laddr.port, c.status) for c in me.net_connections(kind="inet")}
-
-    before = sockets()
-    with closing(LiveView("127.0.0.1", 0)) as view:
-        added = sockets() - before
-    assert added == {(socket.SOCK_STREAM, "127.0.0.1", view.port, psutil.CONN_LISTEN)}, added
-    assert list(tmp_path.iterdir()) == []
