@@ -77,10 +77,14 @@ class Row:
     event_sends: int  # commands sent at once (can.event_send) rather than at the next tick
     missed_total: int  # missed ticks including the warm-up
     stops: int  # minimum-risk stops the daemon made (a stop during the soak is a finding, not noise)
+    fallbacks: int  # MPC ticks that fell back (a failed or late solve: 5 in a row stop the car)
     steal_pct: float  # % of the host's CPU time its hypervisor gave to others during the drive (/proc/stat)
     viewer: str = ""  # the live view's client: its last `received MESSAGES BYTES` line
     view_cpu_pct: float = 0.0  # the live view's own process (its server), % of one core
     viewer_cpu_pct: float = 0.0  # the client process, % of one core
+    stop_after_lap_s: tuple[
+        tuple[float, float], ...
+    ] = ()  # s from the drive's start and from the last restart of the route to each stop
 
 
 def pooled(parts: list[Row]) -> Row:
@@ -110,6 +114,8 @@ def pooled(parts: list[Row]) -> Row:
         event_sends=sum(p.event_sends for p in parts),
         missed_total=sum(p.missed_total for p in parts),
         stops=sum(p.stops for p in parts),
+        fallbacks=sum(p.fallbacks for p in parts),
+        stop_after_lap_s=sum((p.stop_after_lap_s for p in parts), ()),
         steal_pct=float(np.mean([p.steal_pct for p in parts])),
         viewer=parts[-1].viewer,
         view_cpu_pct=float(np.mean([p.view_cpu_pct for p in parts])),
@@ -117,16 +123,17 @@ def pooled(parts: list[Row]) -> Row:
     )
 
 
-def paired_difference(on: list[Row], off: list[Row]) -> tuple[float, float]:
-    """The mean over rounds of p99(on part) - p99(off part), and its 95 % half-width (Student t): the
-    parts of a round were driven back to back, so the load they shared cancels."""
+def paired_difference(on: list[Row], off: list[Row]) -> tuple[float, float, float]:
+    """The mean over rounds of p99(on part) - p99(off part), its 95 % half-width (Student t) and the
+    median (one round with a stall moves the mean, not the median): the parts of a round were
+    driven back to back, so the load they shared cancels."""
     diffs = np.array([_pct(a.camera_to_can, 99) - _pct(b.camera_to_can, 99) for a, b in zip(on, off, strict=True)])
     if diffs.size < 2:
-        return float(diffs.mean()), float("nan")
+        return float(diffs.mean()), float("nan"), float(diffs.mean())
     from scipy import stats
 
     half = float(stats.t.ppf(0.975, diffs.size - 1) * diffs.std(ddof=1) / math.sqrt(diffs.size))
-    return float(diffs.mean()), half
+    return float(diffs.mean()), half, float(np.median(diffs))
 
 
 def interleaved(names: list[str], rounds: int) -> list[str]:
@@ -177,6 +184,8 @@ async def _drive(
     ticks_seen: list[tuple[float, bool]] = []  # (s monotonic, event-triggered) of each tick after the warm-up
     publish_to_can: list[float] = []
     laps = 0
+    lap_at = 0.0  # s monotonic of the last restart of the route (the drive's start first)
+    stop_after_lap: list[tuple[float, float]] = []
     sim = SimService(
         ZenohSettings(listen=[endpoint]),
         CanSettings(interface="virtual", channel=channel),
@@ -211,7 +220,8 @@ async def _drive(
         others += [psutil.Process(viewer.process.pid)] if viewer.process is not None else []
         others_cpu0 = [sum(p.cpu_times()[:2]) for p in others]
         steal0 = _cpu_counters()
-        last_report = t0
+        last_report = lap_at = t0
+        degrades = int(daemon.bridge.envelope.counters["degrades"])
         while (now := time.monotonic()) - t0 < seconds:
             await asyncio.sleep(0.5)
             if rss_base is None and now - t0 >= min(WARMUP_S, 0.3 * seconds):
@@ -224,6 +234,10 @@ async def _drive(
                 sim.s = 0.0
                 sim.outcome = Outcome.RUNNING
                 laps += 1
+                lap_at = now
+            if int(daemon.bridge.envelope.counters["degrades"]) > degrades:  # a minimum-risk stop (0.5 s resolution)
+                degrades = int(daemon.bridge.envelope.counters["degrades"])
+                stop_after_lap.append((now - t0, now - lap_at))
             if now - last_report >= 30.0:
                 last_report = now
                 lat = daemon.latency.summary()
@@ -267,6 +281,8 @@ async def _drive(
         event_sends=event_sends,
         missed_total=int(missed_total),
         stops=stops,
+        fallbacks=int(daemon.counters["mpc.fallback"]),
+        stop_after_lap_s=tuple(stop_after_lap),
         steal_pct=100.0 * (steal1[0] - steal0[0]) / max(steal1[1] - steal0[1], 1.0),
         viewer=viewer.last,
         view_cpu_pct=others_pct[0] if others_pct else 0.0,
@@ -337,7 +353,12 @@ async def _main(args: argparse.Namespace) -> int:
                 f"  {name}: camera_to_can p50/p99 {_pct(r.camera_to_can, 50):.2f}/{_pct(r.camera_to_can, 99):.2f} ms, "
                 f"jitter p99 "
                 f"{r.jitter_p99_ms:.3f} ms, missed {r.missed} ({r.missed_total} with the warm-up), "
-                f"minimum-risk stops {r.stops}"
+                f"MPC fallbacks {r.fallbacks}, minimum-risk stops {r.stops}"
+                + (
+                    " (at " + ", ".join(f"{t:.1f} s, {a:.1f} s after a restart" for t, a in r.stop_after_lap_s) + ")"
+                    if r.stop_after_lap_s
+                    else ""
+                )
                 + (
                     f"; view CPU {r.view_cpu_pct:.1f} %, viewer CPU {r.viewer_cpu_pct:.1f} %, {r.viewer}"
                     if view
@@ -371,17 +392,18 @@ async def _main(args: argparse.Namespace) -> int:
     best = rows[0]
     extra = ""
     if args.foxglove:  # the issue's figure: p99 with the view on less p99 with it off
-        paired, half = paired_difference(parts["view on + client"], parts["view off"])
+        paired, half, median = paired_difference(parts["view on + client"], parts["view off"])
         pooled_cost = _pct(rows[1].camera_to_can, 99) - _pct(best.camera_to_can, 99)
         print(
             f"view on - off, p99 of the pooled parts {pooled_cost:.2f} ms; "
-            f"mean over the {args.rounds} rounds of the p99 difference {paired:.2f} +- {half:.2f} ms (95 %); "
+            f"mean over the {args.rounds} rounds of the p99 difference {paired:.2f} +- {half:.2f} ms (95 %), "
+            f"median {median:.2f} ms; "
             f"the view's process {rows[1].view_cpu_pct:.1f} % CPU, the client (nice +{args.viewer_nice}) "
             f"{rows[1].viewer_cpu_pct:.1f} %"
         )
         extra = (
             f" view_on_p99_ms={_pct(rows[1].camera_to_can, 99):.2f} view_cost_p99_ms={pooled_cost:.2f}"
-            f" view_cost_paired_ms={paired:.2f}"
+            f" view_cost_paired_ms={paired:.2f} view_cost_median_ms={median:.2f}"
         )
     print(
         f"camera_to_can_p99_ms={_pct(best.camera_to_can, 99):.2f} tick_jitter_p99_ms={best.jitter_p99_ms:.3f} "

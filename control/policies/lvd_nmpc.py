@@ -45,6 +45,7 @@ from vehicle.camera import CameraGeometry
 from vehicle.params import VehicleParams
 
 STOP_WIDTH = 0.1  # w below this: no corridor admits the car (its label is 0 there), drive the stop
+JUMP_DISTANCE = 20.0  # m from the route: further, the pose jumped (a road is < 10 m wide) and is searched afresh
 
 
 class LvdNmpcPolicy:
@@ -209,10 +210,16 @@ class LvdNmpcPolicy:
         return out
 
     def _project(self, state: VehicleState, route: RouteView) -> float:
-        """Arc length (m) of the vehicle's projection on the route, searched near the last one."""
+        """Arc length (m) of the vehicle's projection on the route, searched near the last one, or
+        along the whole route when the nearby foot point is further than JUMP_DISTANCE (the pose
+        jumped: a relocalization, a soak restarting the route): searching only near the last one,
+        the projection would take several ticks to catch up, each planning from a wrong place."""
         path = route.path
+        xy = np.array(state.pose[:2])
         window = max(4.0 * self.params.max_speed, 10.0 * self.params.length)  # m around the last projection
-        s0 = float(path.project(np.array(state.pose[:2]), self._hint, window if self._hint is not None else np.inf))
+        s0 = float(path.project(xy, self._hint, window if self._hint is not None else np.inf))
+        if self._hint is not None and float(np.hypot(*(path.sample(s0)[:2] - xy))) > JUMP_DISTANCE:
+            s0 = float(path.project(xy))
         self._hint = s0
         return s0
 

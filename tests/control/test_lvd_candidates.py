@@ -116,3 +116,22 @@ def test_a_new_route_starts_the_lateral_move_afresh_at_the_car() -> None:
     out = policy.control(on, route2, _perception(_scores(k)))
     assert abs(out.desired[0, 1]) < 0.2  # the ramp starts at the car, flat
     assert out.desired[-1, 1] > 1.0  # towards the target
+
+
+def test_a_pose_jump_back_along_the_route_is_projected_afresh_at_once() -> None:
+    """A soak restarting the route (or a relocalization) moves the car 340 m back: the next step
+    looks up the speed limits ahead of where the car now is, not ahead of the edge of the search
+    window round its last projection (120 m from it, in a slow zone the car is not near)."""
+    limit = np.where((XY[:, 0] >= 215.0) & (XY[:, 0] <= 260.0), 5.0, 25.0)  # m/s, a slow zone mid-route
+    route = RouteView.from_points("slow-zone", XY, width=np.full(201, 7.0), speed_limit=limit)
+    policy = _policy()
+    offsets, levels = candidate_grid(CFG)
+    k = int(np.flatnonzero((offsets == 0.0) & (levels == 1.0))[0])
+    for i in range(3):
+        state = VehicleState(stamp=1.0 + 0.1 * i, x=350.0 + 1.2 * i, y=0.0, heading=0.0, speed=12.0)
+        policy.control(state, route, PerceptionOutput(1.0 + 0.1 * i, 0.0, 0.8, 0.0, scores=_scores(k)))
+    start = VehicleState(stamp=1.5, x=10.0, y=0.5, heading=0.0, speed=12.0)
+    out = policy.control(start, route, PerceptionOutput(1.5, 0.0, 0.8, 0.0, scores=_scores(k)))
+    assert policy.last_drive is not None
+    assert policy.last_drive.allowed == allowed_speed(XY, start.pose, start.speed, 25.0, P, CFG)
+    assert not out.stop_requested
