@@ -358,3 +358,20 @@ def test_fifty_hertz_ticks_follow_a_path_that_speeds_up_at_the_limit(params: Veh
     assert v_cmd >= 0.9 * expected, (v_cmd, expected)  # it accelerated with the profile
     # 40: the RTI cap (an iterate then near feasible is taken); before, up to 300-460 on these
     assert max(iters) <= 40, max(iters)
+
+
+@pytest.mark.parametrize("mode", ["rti", "converged"])
+def test_a_pose_jump_back_along_the_path_is_solved_from_the_new_pose(mode: str) -> None:
+    """A relocalization (or a soak's restart) moves the car 300 m back along its path: the last
+    plan, one tick on, is then 300 m from the car. The tick after the jump still solves, planned
+    from the new pose, and the car drives on along the path."""
+    params, v = PASSENGER_CAR, 12.0
+    mpc = Mpc(params, MpcSettings(mode=mode))
+    mpc.reset((v, 0.0))
+    path = straight(600.0)
+    results, _ = _run(mpc, params, path, v, 10, z0=(300.0, 0.0, 0.0))
+    assert not any(r.fallback for r in results)
+    after, z = _run(mpc, params, path, v, 5, z0=(2.0, 0.3, 0.0))
+    assert not any(r.fallback for r in after), [r.stats.fallback_reason for r in after]
+    assert after[0].states[1, 0] == pytest.approx(2.0 + v * mpc.settings.dt, abs=0.5)  # planned from the car
+    assert abs(z[1]) < 0.3 and 2.0 + 4 * v * mpc.settings.dt < z[0] < 2.0 + 6 * v * mpc.settings.dt
