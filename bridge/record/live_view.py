@@ -20,6 +20,7 @@ per-client backlog). Channels are announced at start (the fixed ones) or before 
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ipaddress
 import logging
@@ -95,7 +96,7 @@ class LiveView:
             raise ValueError(f"live view host {host} is not loopback; pass allow_non_loopback to serve it")
         self.host = host
         self.backlog_bytes = backlog_bytes
-        self.served = 0  # records handed to the view's process
+        self.served = 0  # records the view's process was given (their batch wholly sent to its socket)
         self.dropped = 0  # records dropped: the view fell behind by backlog_bytes, or its process ended
         self._lock = threading.Lock()
         self._ids: dict[str, int] = {}  # topic -> channel id on the wire
@@ -105,6 +106,7 @@ class LiveView:
         self._pending_records = 0
         self._pending_new: set[int] = set()  # channels this batch announces
         self._out = bytearray()  # accepted, not yet taken by the socket
+        self._out_batches: collections.deque[list[int]] = collections.deque()  # [bytes left, records] in _out
         self._failed = False
         self._closed = False
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -203,8 +205,8 @@ class LiveView:
         if self._pending:
             if not self._failed and len(self._out) + self._pending_bytes <= self.backlog_bytes:
                 self._out += b"".join(self._pending)
+                self._out_batches.append([self._pending_bytes, self._pending_records])
                 self._announced |= self._pending_new
-                self.served += self._pending_records
             else:
                 if not self._failed and self.dropped == 0:
                     log.warning("live view: %d bytes behind; dropping batches until it catches up", len(self._out))
@@ -225,12 +227,27 @@ class LiveView:
                 self._fail(exc)
                 return
             del self._out[:sent]
+            self._taken(sent)
+
+    def _taken(self, sent: int) -> None:
+        """`sent` bytes went to the socket: the batches wholly sent count as served."""
+        batches = self._out_batches
+        while sent > 0 and batches:
+            head = batches[0]
+            used = min(sent, head[0])
+            head[0] -= used
+            sent -= used
+            if head[0] == 0:
+                self.served += head[1]
+                batches.popleft()
 
     def _fail(self, exc: BaseException) -> None:
         self._failed = True
         rc = self._process.poll()
         log.error("live view stopped (%s; its process %s); the log goes on without it", exc,
                   "still running" if rc is None else f"ended with rc {rc}")  # fmt: skip
+        self.dropped += sum(records for _, records in self._out_batches)  # never reached the view
+        self._out_batches.clear()
         self._out.clear()
 
     def close(self, timeout: float = 5.0) -> None:
@@ -246,6 +263,7 @@ class LiveView:
                 try:
                     self._socket.settimeout(timeout)
                     self._socket.sendall(self._out)
+                    self._taken(len(self._out))
                 except OSError as exc:
                     self._fail(exc)
             self._out.clear()
