@@ -280,5 +280,3 @@ class LiveView:
         except subprocess.TimeoutExpired:
             self._process.kill()  # ours, by its handle
             self._process.wait()
-        if self._process.stdout is not None:
-            self._process.stdout.close()
