@@ -17,13 +17,14 @@ hypervisor gave to other guests: a slow spell that is not ours), and RSS growth 
 (a soak: the route is driven again from the start whenever it ends).
 With `--foxglove`, the peers are the default with the live view off and the same with the live
 view on (`foxglove.enabled`, a loopback port) and a Foxglove client connected and subscribed to
-every channel (`bench/live_view_client.py`, in a process of its own, at niceness +19 unless
-`--viewer-nice` says otherwise: Foxglove normally runs on the engineer's computer through an SSH
-tunnel, not on the vehicle's), each for `--minutes`: the issue's target is camera -> CAN p99 with
-the view on within 1 ms of off. `--rounds N` splits each peer's drive into N parts driven in turn
-(off, on, on, off, ...): a shared machine's load drifts over minutes, and interleaving gives both
-peers the same share of it; the parts are pooled, and the mean of the rounds' p99 differences is
-given with its 95 % interval. The CPU of the view's process and of the client are printed.
+every channel (`bench/live_view_client.py`, in a process of its own, at niceness +19 and in the
+SCHED_IDLE class unless `--viewer-nice` / `--viewer-class` say otherwise: Foxglove normally runs
+on the engineer's computer through an SSH tunnel, not on the vehicle's), each for `--minutes`: the
+issue's target is camera -> CAN p99 with the view on within 1 ms of off. `--rounds N` splits
+each peer's drive into N parts driven in turn (off, on, on, off, ...): a shared machine's load
+drifts over minutes, and interleaving gives both peers the same share of it; the parts are pooled,
+and the mean of the rounds' p99 differences is given with its 95 % interval. The CPU of the
+view's process and of the client are printed.
 Targets (docs/architecture.md, "Timing budget"): camera -> CAN p99 <= 15 ms, tick jitter p99 <= 2 ms with no
 missed ticks, RSS growth < 20 MB over a 10-minute soak.
 
@@ -169,6 +170,7 @@ async def _drive(
     out: Path,
     view: bool = False,
     viewer_nice: int = 0,
+    viewer_idle: bool = False,
 ) -> Row:
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     view_port = free_loopback_port()
@@ -212,7 +214,7 @@ async def _drive(
 
     daemon.can_ticks.on_sent = on_sent
 
-    async with sim, daemon, _viewer(view_port if view else None, viewer_nice) as viewer:
+    async with sim, daemon, _viewer(view_port if view else None, viewer_nice, viewer_idle) as viewer:
         daemon.bridge.sender.on_tick = on_tick  # after start(), which installs the daemon's own
         t0 = time.monotonic()
         cpu0 = proc.cpu_times()
@@ -302,15 +304,15 @@ class _Viewer:
 
 
 @contextlib.asynccontextmanager
-async def _viewer(port: int | None, nice: int = 0) -> AsyncIterator[_Viewer]:
+async def _viewer(port: int | None, nice: int = 0, idle: bool = False) -> AsyncIterator[_Viewer]:
     """A Foxglove client process subscribed to everything on the live view at `port` (None: none),
-    at niceness `nice` above ours."""
+    at niceness `nice` above ours, in the SCHED_IDLE class with `idle`."""
     viewer = _Viewer()
     if port is None:
         yield viewer
         return
     client = Path(__file__).with_name("live_view_client.py")
-    command = [sys.executable, str(client), f"ws://127.0.0.1:{port}"]
+    command = [sys.executable, str(client), f"ws://127.0.0.1:{port}", *(["--idle"] if idle else [])]
     viewer.process = await asyncio.create_subprocess_exec(
         *(["nice", "-n", str(nice)] if nice else []), *command, stdout=asyncio.subprocess.PIPE
     )
@@ -347,7 +349,9 @@ async def _main(args: argparse.Namespace) -> int:
         for name in order:
             _, overrides, length, view = by_name[name]
             print(f"driving {name} for {length:.0f} s ...", flush=True)
-            r = await _drive(name, args.policy, args.route, length, overrides, Path(tmp), view, args.viewer_nice)
+            r = await _drive(
+                name, args.policy, args.route, length, overrides, Path(tmp), view, args.viewer_nice, args.viewer_idle
+            )
             parts.setdefault(name, []).append(r)
             print(
                 f"  {name}: camera_to_can p50/p99 {_pct(r.camera_to_can, 50):.2f}/{_pct(r.camera_to_can, 99):.2f} ms, "
@@ -398,7 +402,8 @@ async def _main(args: argparse.Namespace) -> int:
             f"view on - off, p99 of the pooled parts {pooled_cost:.2f} ms; "
             f"mean over the {args.rounds} rounds of the p99 difference {paired:.2f} +- {half:.2f} ms (95 %), "
             f"median {median:.2f} ms; "
-            f"the view's process {rows[1].view_cpu_pct:.1f} % CPU, the client (nice +{args.viewer_nice}) "
+            f"the view's process {rows[1].view_cpu_pct:.1f} % CPU, the client (nice +{args.viewer_nice}, "
+            f"{args.viewer_class} class) "
             f"{rows[1].viewer_cpu_pct:.1f} %"
         )
         extra = (
@@ -428,7 +433,13 @@ def main() -> int:
         help="with --foxglove: the client's niceness above the bench's (default 19: a viewer is a guest on a "
         "vehicle computer; it normally runs on another host through an SSH tunnel; 0: an equal share)",
     )  # fmt: skip
+    parser.add_argument(
+        "--viewer-class", choices=("idle", "normal"), default="idle",
+        help="with --foxglove: the client's scheduling class (default idle: SCHED_IDLE, as the view's own "
+        "process runs by default, foxglove.idle; normal: the niceness alone)",
+    )  # fmt: skip
     args = parser.parse_args()
+    args.viewer_idle = args.viewer_class == "idle"
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
     return asyncio.run(_main(args))

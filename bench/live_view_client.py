@@ -2,7 +2,8 @@
 to every channel it advertises (also those advertised later) and reads everything, as Foxglove's app
 would, in a process of its own (a viewer never shares the daemon's interpreter).
 
-Usage: .venv/bin/python bench/live_view_client.py ws://127.0.0.1:PORT
+Usage: .venv/bin/python bench/live_view_client.py ws://127.0.0.1:PORT [--idle]
+(--idle: in Linux's SCHED_IDLE class, as the live view's own process runs by default.)
 Prints `subscribed N` once subscribed, then `received MESSAGES BYTES` every second.
 """
 
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import signal
 import sys
 import time
@@ -58,4 +60,6 @@ async def _read(ws: ClientConnection) -> None:
 
 
 if __name__ == "__main__":
+    if "--idle" in sys.argv[2:]:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # before any thread starts
     asyncio.run(main(sys.argv[1]))

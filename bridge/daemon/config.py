@@ -195,6 +195,11 @@ class LiveViewConfig(BaseModel):
         le=19,
         description="niceness added to the view's own process: higher, it yields more CPU to the control path",
     )
+    idle: bool = Field(
+        default=True,
+        description="run the view's process in Linux's SCHED_IDLE class: it gets only the CPU time the control "
+        "path leaves and never delays a waking control thread (false: the niceness alone)",
+    )
 
     @model_validator(mode="after")
     def _check_endpoint(self) -> LiveViewConfig:

@@ -201,7 +201,10 @@ class Daemon(AsyncService):
         try:
             if s.foxglove.enabled:  # before the log: its writer mirrors every record to the view
                 self.live_view = LiveView.open(
-                    s.foxglove.endpoint, allow_non_loopback=s.foxglove.allow_non_loopback, nice=s.foxglove.nice
+                    s.foxglove.endpoint,
+                    allow_non_loopback=s.foxglove.allow_non_loopback,
+                    nice=s.foxglove.nice,
+                    idle=s.foxglove.idle,
                 )
                 stack.callback(self.live_view.close)  # after the log's close (LIFO): its last records go out
             if s.log.enabled:

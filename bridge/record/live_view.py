@@ -8,7 +8,8 @@
 `LiveView` is a `RecordSink` of the log writer: the writer thread hands it each record it has just
 written to the MCAP file (the same topic, schema, encoding and payload bytes), so Foxglove shows
 live exactly what it shows when it opens the log. The WebSocket server runs in a process of its own
-(`bridge.record.live_view_server`, at a lower CPU priority, `nice`): serving a client costs the
+(`bridge.record.live_view_server`, at a lower CPU priority: `nice`, and with `idle` Linux's
+SCHED_IDLE class, so it runs only on CPU time the control path leaves): serving a client costs the
 SDK's runtime threads and the socket work CPU, and on a 2-core vehicle computer that CPU is taken
 from the control path unless the scheduler may put the view last. The daemon's share is appending
 each record to a buffer and one non-blocking write of a writer batch to a local socket; the writer
@@ -90,6 +91,7 @@ class LiveView:
         *,
         allow_non_loopback: bool = False,
         nice: int = DEFAULT_NICE,
+        idle: bool = True,
         backlog_bytes: int = BACKLOG_BYTES,
     ) -> None:
         if not allow_non_loopback and not is_loopback(host):
@@ -113,7 +115,7 @@ class LiveView:
         try:
             ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
             command = [sys.executable, "-m", "bridge.record.live_view_server", "--fd", str(theirs.fileno())]
-            command += ["--host", host, "--port", str(port), "--nice", str(nice)]
+            command += ["--host", host, "--port", str(port), "--nice", str(nice)] + (["--idle"] if idle else [])
             self._process = subprocess.Popen(
                 command, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True
             )
@@ -137,10 +139,15 @@ class LiveView:
 
     @classmethod
     def open(
-        cls, endpoint: str = DEFAULT_ENDPOINT, *, allow_non_loopback: bool = False, nice: int = DEFAULT_NICE
+        cls,
+        endpoint: str = DEFAULT_ENDPOINT,
+        *,
+        allow_non_loopback: bool = False,
+        nice: int = DEFAULT_NICE,
+        idle: bool = True,
     ) -> LiveView:
         host, port = parse_endpoint(endpoint, allow_non_loopback=allow_non_loopback)
-        return cls(host, port, allow_non_loopback=allow_non_loopback, nice=nice)
+        return cls(host, port, allow_non_loopback=allow_non_loopback, nice=nice, idle=idle)
 
     @property
     def url(self) -> str:

@@ -1,12 +1,15 @@
 """The live view's own process: a Foxglove WebSocket server (foxglove-sdk) fed by the daemon.
 
-    python -m bridge.record.live_view_server --fd FD --host 127.0.0.1 --port 8765 [--nice 10]
+    python -m bridge.record.live_view_server --fd FD --host 127.0.0.1 --port 8765 [--nice 10] [--idle]
 
 Started by `bridge.record.live_view.LiveView`, never by hand: it reads the records of
 `bridge.record.live_view_wire` from the inherited stream socket FD and serves each on its channel.
 It prints one line on stdout once it listens, `ready PORT`, or `error: WHY` and exits 2. It lowers
-its own CPU priority first (`--nice`; its threads inherit it), so that encoding and sending to
-clients yields to the control path on a small vehicle computer. It ends when the stream ends (the
+its own CPU priority first, before the SDK starts its threads (they inherit it), so that encoding
+and sending to clients yields to the control path on a small vehicle computer: `--nice` adds to its
+niceness, and `--idle` (Linux) puts it in the SCHED_IDLE class, which runs only on CPU time no
+other class wants: a waking control thread preempts it at once, where under CFS a niced thread
+already running may keep the core for the rest of its slice. It ends when the stream ends (the
 daemon closed it, or died), stopping the server and so disconnecting the clients.
 """
 
@@ -65,6 +68,20 @@ class FoxgloveServer:
             channel.close()
 
 
+def take_idle_class() -> bool:
+    """This process (and the threads it starts from now on) in the SCHED_IDLE class; False where the
+    platform has none (the niceness alone then applies). Lowering the class needs no privilege."""
+    idle = getattr(os, "SCHED_IDLE", None)
+    if idle is None:
+        return False
+    try:
+        os.sched_setscheduler(0, idle, os.sched_param(0))
+    except OSError as exc:  # a seccomp profile may refuse it: the niceness alone then applies
+        log.warning("live view: SCHED_IDLE refused (%s); running niced only", exc)
+        return False
+    return True
+
+
 def serve(stream: socket.socket, server: FoxgloveServer) -> int:
     """Serve what the daemon sends until it closes the stream; the number of messages served."""
     served = 0
@@ -84,10 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", required=True, help="the address to listen on (the daemon checked it)")
     parser.add_argument("--port", type=int, required=True, help="the port to listen on (0: any free one)")
     parser.add_argument("--nice", type=int, default=0, help="added to this process's niceness (0-19)")
+    parser.add_argument("--idle", action="store_true", help="run in the SCHED_IDLE scheduling class (Linux)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s", stream=sys.stderr)
     if args.nice:
         os.nice(args.nice)
+    if args.idle:
+        take_idle_class()
     stream = socket.socket(fileno=args.fd)
     try:
         server = FoxgloveServer(args.host, args.port)

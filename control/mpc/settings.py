@@ -49,6 +49,15 @@ class MpcSettings(BaseModel):
     slack_l2: float = Field(default=10.0, gt=0, description="L2 penalty of the cross-track slack, per m^2")
     deadline_s: float | None = Field(default=None, ge=0, description="a tick slower than this falls back")
     failure_limit: int = Field(default=5, ge=1, description="consecutive failures before stop_requested")
+    # a start this far from where the previous plan put the car is a pose jump (a relocalization; the
+    # simulator's restart of a route): the old plan, linearized about another place and heading, is
+    # no guess for the new one (from it OSQP took 1000-6000 iterations, 45 ms, five ticks running)
+    replan_distance: float = Field(
+        default=2.0, gt=0, description="a start this far from the previous plan's drops it as the guess, m"
+    )
+    replan_heading: float = Field(
+        default=0.5, gt=0, description="a start's heading this far from the previous plan's drops it too, rad"
+    )
     osqp_max_iter: int = Field(default=10000, ge=1, description="OSQP iterations of a solve at most")
     # 40: on the bench's closed loops 99 % of ticks converge within 40 iterations and the rest are
     # within rti_max_residual of feasible there (p99 0.59 -> 0.42 ms, the same tracking)

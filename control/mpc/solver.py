@@ -14,7 +14,10 @@ Problem (per tick, horizon N steps of dt):
 f is linearized about a guess trajectory (zbar, ubar) and the QP is solved by OSQP. Its variables
 are the steps from the guess (dz_k+1 = A_k dz_k + B_k du_k - d_k, d_k the guess's defect), so they
 are small whatever the speed and position and OSQP's absolute tolerance is the one that matters.
-RTI mode (default) solves one QP per tick about the previous solution shifted by one step.
+RTI mode (default) solves one QP per tick about the previous solution shifted by one step. A start
+further than `replan_distance` / `replan_heading` from where that plan has the car (a pose jump) is
+solved as a first tick, about a rollout of u_d and without the old dual (`replans` counts them):
+linearized about another place and heading, the QP took OSQP thousands of iterations.
 Converged mode re-linearizes (SQP) until the input step is below `sqp_step_tol` (or, with
 `sqp_cost_tol`, a full step lands where the QP predicted): each QP gives a direction on the inputs,
 the step is halved until the nonlinear cost (states from a rollout, so the iterate stays dynamically
@@ -106,6 +109,7 @@ class Mpc(OsqpWorkspace):
         self._prev_states: FloatArray | None = None  # [N + 1, 3] world frame
         self._prev_inputs: FloatArray | None = None  # [N, 2]
         self._failures = 0
+        self.replans = 0  # ticks whose start jumped off the previous plan (replan_distance): solved afresh
         self._problem_args: tuple[Any, ...] | None = None
         self._steer_ratio = params.wheelbase / params.cg_to_rear
         self._no_states = np.empty((0, 3))  # "no previous plan" for tick_setup
@@ -173,6 +177,16 @@ class Mpc(OsqpWorkspace):
             return self._fallback(t0, f"error: {exc!r}", None)
 
     # ------------------------------------------------------------------ internals
+    def _jumped(self, z0: FloatArray, prev_z: FloatArray) -> bool:
+        """z0 is further than replan_distance / replan_heading from where the previous plan has the
+        car now (its states interpolated `_shift_frac` of a step on)."""
+        s, f = self.settings, self._shift_frac
+        x0, y0, h0 = prev_z[0].tolist()
+        x1, y1, h1 = prev_z[1].tolist()
+        x, y, h = z0.tolist()
+        off = math.hypot(x - (x0 + f * (x1 - x0)), y - (y0 + f * (y1 - y0)))
+        return off > s.replan_distance or abs(math.remainder(h - (h0 + f * (h1 - h0)), math.tau)) > s.replan_heading
+
     def _shifted(self) -> tuple[FloatArray, FloatArray]:
         """The previous plan one tick on (`_shift_frac` of a step); its last input held."""
         assert self._prev_states is not None and self._prev_inputs is not None
@@ -190,6 +204,10 @@ class Mpc(OsqpWorkspace):
             zd[:, 2] = align_heading(zd[:, 2], float(z0[2]))
         # else already unwrapped (the usual case): tick_setup shifts it by 2 pi k only
         prev_z, prev_u = self._prev_states, self._prev_inputs
+        if prev_z is not None and self._jumped(z0, prev_z):
+            prev_z = prev_u = None  # the guess is then a rollout of u_d from z0, as at a first tick
+            self._have_dual = False
+            self.replans += 1
         if prev_z is None or prev_u is None:
             prev_z, prev_u = self._no_states, self._no_inputs
         # the guess (the shifted previous plan, else a rollout of u_d), u_d, the heading normals into A

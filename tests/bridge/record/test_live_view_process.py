@@ -50,7 +50,7 @@ def test_the_stream_round_trips_and_a_broken_one_is_an_error() -> None:
         list(read_records(io.BytesIO(b"X" + stream)))
 
 
-def test_the_view_runs_niced_in_its_own_process_with_one_loopback_listener(
+def test_the_view_runs_niced_and_idle_class_in_its_own_process_with_one_loopback_listener(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.chdir(tmp_path)  # where an SDK's own MCAP sink would write
@@ -61,11 +61,17 @@ def test_the_view_runs_niced_in_its_own_process_with_one_loopback_listener(
         assert process.ppid() == os.getpid() and process.nice() == me.nice() + 7
         threads = [t.id for t in process.threads()]
         assert len(threads) > 1 and all(psutil.Process(t).nice() == me.nice() + 7 for t in threads)  # the SDK's too
+        if hasattr(os, "SCHED_IDLE"):  # all its threads in the idle class, ours left as they were
+            assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_IDLE}
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER
         listening = {(c.type, c.laddr.ip, c.laddr.port, c.status) for c in process.net_connections(kind="inet")}
         assert listening == {(socket.SOCK_STREAM, "127.0.0.1", view.port, psutil.CONN_LISTEN)}
         assert {(c.laddr.ip, c.laddr.port) for c in me.net_connections(kind="inet")} == before  # none in ours
     assert not psutil.pid_exists(view.pid) or psutil.Process(view.pid).status() == psutil.STATUS_ZOMBIE
     assert list(tmp_path.iterdir()) == []
+    if hasattr(os, "SCHED_IDLE"):
+        with closing(LiveView("127.0.0.1", 0, idle=False)) as view:  # foxglove.idle = false: the niceness alone
+            assert {os.sched_getscheduler(t.id) for t in psutil.Process(view.pid).threads()} == {os.SCHED_OTHER}
 
 
 async def test_a_stalled_view_drops_batches_without_blocking_and_recovers() -> None:

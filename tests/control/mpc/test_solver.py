@@ -360,6 +360,34 @@ def test_fifty_hertz_ticks_follow_a_path_that_speeds_up_at_the_limit(params: Veh
     assert max(iters) <= 40, max(iters)
 
 
+def test_a_pose_jump_to_another_place_and_heading_is_solved_afresh_not_from_the_old_plan() -> None:
+    """The simulator's restart of a circular route after a collision: the car, at 10 m/s, 2 rad
+    round the circle, is put back at its start, heading 0. Linearized about the old plan (another
+    place and heading) the tick's QP took OSQP 10 500 iterations (the daemon's 40 ms deadline, five
+    ticks running: a minimum-risk stop); the jump drops the old plan and solves the tick as a first
+    one, in no more iterations than a fresh MPC's first tick (40 here)."""
+    params, v, radius = PASSENGER_CAR, 10.0, 60.0
+    settings = MpcSettings(control_period=0.02)  # the daemon's 50 Hz ticks
+    path = arc(radius, 2.5)
+    mpc = Mpc(params, settings)
+    mpc.reset((v, 0.0))
+    z = np.array([radius * math.sin(1.9), radius * (1.0 - math.cos(1.9)), 1.9])  # on the circle
+    for _ in range(40):  # 0.8 s driven: the plan is warm
+        zd = path.desired_trajectory(z, v, settings.horizon_steps, settings.dt, cg_to_rear=params.cg_to_rear)
+        r = mpc.step(z, zd, w=0.7)
+        z = step(z, [r.speed, r.slip], 0.02, params.cg_to_rear)
+    assert not r.fallback and mpc.replans == 0
+    start = np.array([1.3, -0.1, 0.0])
+    zd = path.desired_trajectory(start, v, settings.horizon_steps, settings.dt, cg_to_rear=params.cg_to_rear)
+    jumped = mpc.step(start, zd, w=0.7)
+    fresh = Mpc(params, settings)
+    fresh.reset(r.inputs[0])
+    first = fresh.step(start, zd, w=0.7)
+    assert jumped.stats.qp_iterations <= max(2 * first.stats.qp_iterations, 80), (jumped.stats, first.stats)
+    assert not jumped.fallback and not first.fallback and mpc.replans == 1
+    assert jumped.states[1, 0] == pytest.approx(1.3 + v * settings.dt, abs=0.5)  # planned from the car
+
+
 @pytest.mark.parametrize("mode", ["rti", "converged"])
 def test_a_pose_jump_back_along_the_path_is_solved_from_the_new_pose(mode: str) -> None:
     """A relocalization (or a soak's restart) moves the car 300 m back along its path: the last
