@@ -56,6 +56,9 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     ev.add_argument("--policies", type=_policies, default=None,
                     help="comma-separated (default: every method with --fast, else the daemon's policies)")  # fmt: skip
     ev.add_argument("--no-audit", action="store_true", help="no scenario audit in the report")
+    ev.add_argument("--choice-audit", action="store_true",
+                    help="judge LVD-NMPC's candidate at every frame on the simulator's truth: why it crashed "
+                    "(--fast; a report section)")  # fmt: skip
     ev.add_argument("--fresh", action="store_true",
                     help="run every trial again (default: reuse the finished trials kept in OUT/trials)")  # fmt: skip
     ev.add_argument("--routes", default="all", help="comma-separated route names, or all (the 10-route set)")
@@ -148,7 +151,10 @@ def _closed_loop(args: argparse.Namespace) -> int:
             lvd_weights=args.lvd_weights,
             pilotnet_weights=args.pilotnet_weights,
             overrides=tuple(args.overrides),
+            choice_audit=args.choice_audit,
         )
+        if args.choice_audit and not args.fast:
+            raise EvaluationError("--choice-audit needs --fast (it judges each frame on the simulated world)")
         for name in args.policies:  # fail before the first trial if a policy cannot be built
             if not is_world_method(name):  # (a world method is built per trial's world)
                 _maker(args, name, params_for(routes[0]))

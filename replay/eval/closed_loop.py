@@ -45,10 +45,12 @@ from pathlib import Path
 import numpy as np
 
 from control.policies.factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGHTS
-from control.policies.interface import DrivingPolicy
+from control.policies.interface import DrivingPolicy, PerceptionOutput, VehicleState
+from perception.candidates import CandidateSettings
 from perception.geometry import desired_path, to_world
 from replay.eval.causes import transport_cause
 from replay.eval.checkpoints import TrialStore
+from replay.eval.choice_audit import ChoiceAudit
 from replay.eval.fast_trial import fast_trial
 from replay.eval.methods import build_world_method, is_world_method, method_names
 from replay.eval.trial_setup import (
@@ -67,7 +69,7 @@ from replay.eval.trial_setup import (
 from vehicle.params import VehicleParams
 from vehicle.progress import Progress
 from vehicle.sim.routes import ROUTES, params_for, road
-from vehicle.sim.trial_record import TrialRecord
+from vehicle.sim.trial_record import CRASH_OUTCOMES, TrialRecord
 from vehicle.sim.world import World, make_world
 
 
@@ -89,6 +91,7 @@ def run_trial(
     on_frame: FrameHook | None = None,
     log_dir: Path | None = None,
     overrides: Sequence[str] = (),
+    choice_audit: bool = False,
 ) -> TrialRecord:
     """One trial of `policy_name` on `route`'s world of `seed` (or the given `world`), as a
     `TrialRecord` with one sample per control step (true pose, actuated speed and steering),
@@ -98,7 +101,9 @@ def run_trial(
     `policy`: an already built policy (default: built from the shipped weights); `on_frame`
     sees every perception output (plots). Transport mode needs a named route and shipped weights
     (the daemon builds its own policy); its daemon log goes to `log_dir` (a temporary folder) and
-    `overrides` (`key=value`, as `lvd run --set`) change the daemon's configuration."""
+    `overrides` (`key=value`, as `lvd run --set`) change the daemon's configuration. `choice_audit`
+    (fast mode, a policy driving route candidates): `extra["choice_audit"]`, the candidates driven
+    judged on the truth (`replay.eval.choice_audit`)."""
     warn_seed(seed)
     if world is None:
         if route not in ROUTES:
@@ -120,10 +125,32 @@ def run_trial(
             policy = make_policy(
                 policy_name, p, lvd_weights=lvd_weights, pilotnet_weights=pilotnet_weights, torch_threads=torch_threads
             )
-        record = fast_trial(policy_name, route, seed, world, policy, limit, camera_hz, on_frame)
+        audit = _choice_audit(world, policy) if choice_audit else None
+        hook = on_frame if audit is None else _both(audit, on_frame)
+        record = fast_trial(policy_name, route, seed, world, policy, limit, camera_hz, hook)
+        if audit is not None:
+            end = float(record.t[-1]) if len(record.t) else 0.0
+            record.extra["choice_audit"] = audit.summary(end, record.outcome in CRASH_OUTCOMES)
     if reference:
         record.reference = expert_reference(world)
     return record
+
+
+def _choice_audit(world: World, policy: DrivingPolicy) -> ChoiceAudit | None:
+    """The audit of a policy that drives route candidates (LVD-NMPC's candidate weights), else None."""
+    settings = getattr(policy, "candidates", None)
+    return ChoiceAudit(world, settings) if isinstance(settings, CandidateSettings) else None
+
+
+def _both(first: FrameHook, second: FrameHook | None) -> FrameHook:
+    if second is None:
+        return first
+
+    def hook(policy: DrivingPolicy, t: float, state: VehicleState, out: PerceptionOutput) -> None:
+        first(policy, t, state, out)
+        second(policy, t, state, out)
+
+    return hook
 
 
 def _transport_trial(
@@ -224,6 +251,7 @@ def _run_job(job: TrialJob) -> TrialRecord:
         lvd_weights=job.lvd_weights,
         pilotnet_weights=job.pilotnet_weights,
         overrides=job.overrides,
+        choice_audit=job.choice_audit,
     )
 
 
@@ -238,6 +266,7 @@ def plan_jobs(
     lvd_weights: Path = DEFAULT_LVD_WEIGHTS,
     pilotnet_weights: Path = DEFAULT_PILOTNET_WEIGHTS,
     overrides: tuple[str, ...] = (),
+    choice_audit: bool = False,
 ) -> list[TrialJob]:
     """Every (policy, route, seed) trial, grouped by world so that the methods meet the same ones."""
     for name in policies:
@@ -249,7 +278,7 @@ def plan_jobs(
         raise EvaluationError("no policies given")
     seeds = trial_seeds(seed, trials)
     return [
-        TrialJob(pol, r, s, fast, max_time, lvd_weights, pilotnet_weights, overrides)
+        TrialJob(pol, r, s, fast, max_time, lvd_weights, pilotnet_weights, overrides, choice_audit)
         for r in routes
         for s in seeds
         for pol in policies

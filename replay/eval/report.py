@@ -21,6 +21,7 @@ from typing import Any
 
 from replay.eval.audit import Audit, format_audit
 from replay.eval.candidate_figure import CandidateCapture, plot_candidates
+from replay.eval.choice_audit import audit_rows
 from replay.eval.closed_loop import run_trial
 from replay.eval.figures import route_figures as _route_figures
 from replay.eval.plots import (
@@ -252,6 +253,9 @@ def render_markdown(
         lines += ["Obstacles hit:", "", *hits, ""]
     if audit is not None:
         lines += ["## Scenario audit (the evaluation worlds and the reference drivers)", "", format_audit(audit)]
+    choices = audit_rows(list(records))
+    if choices:
+        lines += ["## Why LVD-NMPC crashed: its candidates against the truth (`--choice-audit`)", "", *choices, ""]
     lines += ["## DWA-NMPC's obstacle detector (measured)", ""]
     if detector:
         lines += [

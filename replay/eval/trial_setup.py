@@ -214,3 +214,4 @@ class TrialJob:
     lvd_weights: Path = DEFAULT_LVD_WEIGHTS
     pilotnet_weights: Path = DEFAULT_PILOTNET_WEIGHTS
     overrides: tuple[str, ...] = ()  # daemon configuration (transport mode)
+    choice_audit: bool = False  # LVD-NMPC's candidates judged on the truth each frame (`replay.eval.choice_audit`)
