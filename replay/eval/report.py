@@ -196,6 +196,12 @@ def report_data(
         "paper_gridsim": PAPER_GRIDSIM,
         "detector": {k: v for k, v in (detector or {}).items() if k != "table"} or None,
         "audit": None if audit is None else audit.to_json(),
+        "choice_audit": [
+            {"method": r.method, "route": r.route, "seed": r.seed, **r.extra["choice_audit"]}
+            for r in records
+            if isinstance(r.extra.get("choice_audit"), dict)
+        ]
+        or None,
         "trials": [trial_row(r) for r in records],
         "figures": [p.name for p in figures.paths],
     }

@@ -11,6 +11,7 @@ from control.policies.interface import DrivingPolicy, PerceptionOutput, VehicleS
 from perception.candidates import CandidateSettings, candidate_grid
 from replay.eval.choice_audit import CLASSES, ChoiceAudit, audit_rows
 from replay.eval.closed_loop import run_trial
+from replay.eval.report import Figures, RunInfo, report_data
 from vehicle.sim.routes import params_for, road
 from vehicle.sim.world import EVAL_SEED_START, Box, StaticObstacle, World
 
@@ -79,3 +80,9 @@ def test_an_audited_trial_carries_its_summary_and_the_report_its_section() -> No
         f"| lvd-nmpc | 1 | {audit['frames']} |"
     )
     assert audit_rows([dwa]) == []
+    run = RunInfo(
+        command="test", wall_s=0.0, seed=EVAL_SEED_START, trials=1, fast=True, policies=[], routes=[], workers=1
+    )
+    data = report_data([lvd, dwa], run, None, Figures())
+    assert data["choice_audit"] == [{"method": "lvd-nmpc", "route": "straight", "seed": EVAL_SEED_START, **audit}]
+    assert report_data([dwa], run, None, Figures())["choice_audit"] is None
