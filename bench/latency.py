@@ -350,7 +350,15 @@ async def _main(args: argparse.Namespace) -> int:
             _, overrides, length, view = by_name[name]
             print(f"driving {name} for {length:.0f} s ...", flush=True)
             r = await _drive(
-                name, args.policy, args.route, length, overrides, Path(tmp), view, args.viewer_nice, args.viewer_idle
+                name,
+                args.policy,
+                args.route,
+                length,
+                overrides,
+                Path(tmp),
+                view,
+                args.viewer_nice,
+                args.viewer_class == "idle",
             )
             parts.setdefault(name, []).append(r)
             print(
@@ -439,7 +447,6 @@ def main() -> int:
         "process runs by default, foxglove.idle; normal: the niceness alone)",
     )  # fmt: skip
     args = parser.parse_args()
-    args.viewer_idle = args.viewer_class == "idle"
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
     return asyncio.run(_main(args))

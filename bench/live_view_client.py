@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
 import sys
 import time
 
 from websockets.asyncio.client import ClientConnection, connect
+
+from bridge.record.live_view_server import take_idle_class
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
@@ -61,5 +62,5 @@ async def _read(ws: ClientConnection) -> None:
 
 if __name__ == "__main__":
     if "--idle" in sys.argv[2:]:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # before any thread starts
+        take_idle_class()  # before any thread starts
     asyncio.run(main(sys.argv[1]))

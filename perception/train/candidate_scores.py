@@ -117,6 +117,13 @@ class CandidateScorer:
     def score(self, cand: Candidates, t: float, allowed_speed: float, dt: float, brake: float) -> FloatArray:
         return _score(self.world, self._obstacles, cand, t, allowed_speed, dt, brake, self.sight)
 
+    def hits(self, cand: Candidates, t: float, dt: float, brake: float) -> NDArray[np.bool_]:
+        """[K] whether each candidate meets an obstacle or leaves the road within its horizon (the
+        hits that `score` charges COLLISION and OFF_ROAD for)."""
+        hit, off, _ = _contacts(self.world, self._obstacles, cand, t, dt, brake, self.sight)
+        out: NDArray[np.bool_] = np.isfinite(hit) | np.isfinite(off)
+        return out
+
     def width(self, s0: float, t: float, ahead: float) -> float:
         """`traversable_width` at the car's arc length s0 (m), time t, over `ahead` m, within sight."""
         return traversable_width(self.world, self._obstacles, s0, t, ahead, self.sight)
@@ -133,16 +140,11 @@ def score_candidates(
     return _score(world, _Obstacles(world), cand, t, allowed_speed, dt, brake, sight)
 
 
-def _score(
-    world: World,
-    obstacles: _Obstacles,
-    cand: Candidates,
-    t: float,
-    allowed_speed: float,
-    dt: float,
-    brake: float,
-    sight: float,
-) -> FloatArray:
+def _contacts(
+    world: World, obstacles: _Obstacles, cand: Candidates, t: float, dt: float, brake: float, sight: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """[K] each candidate's first point meeting an obstacle (hit) and leaving the road (off), inf
+    where none, and its smallest lateral clearance alongside an obstacle (gap, m; inf: none)."""
     p = world.params
     k_count, n = cand.s.shape
     half_l, half_w = 0.5 * p.length, 0.5 * p.width
@@ -170,6 +172,21 @@ def _score(
         ahead = (s_end + tail + half_l >= sp.s_lo) & (s_end - half_l <= sp.s_hi)
         on_line = np.maximum(sp.d_lo - (d_end + half_w), (d_end - half_w) - sp.d_hi) < margin
         hit = np.where(ahead & on_line & ~np.isfinite(hit), n - 1, hit)
+    return hit, off, gap
+
+
+def _score(
+    world: World,
+    obstacles: _Obstacles,
+    cand: Candidates,
+    t: float,
+    allowed_speed: float,
+    dt: float,
+    brake: float,
+    sight: float,
+) -> FloatArray:
+    k_count, n = cand.s.shape
+    hit, off, gap = _contacts(world, obstacles, cand, t, dt, brake, sight)
     # progress counts only up to the first hit (standing short of a block beats driving into it)
     last = np.where(np.isfinite(hit), np.maximum(hit - 1, -1), n - 1).astype(int)
     gained = np.where(last >= 0, cand.s[np.arange(k_count), np.maximum(last, 0)] - cand.s0, 0.0)
@@ -248,6 +265,7 @@ def decision_weights(scores: Tensor, default: int, boost: float, margin: float =
 __all__ = [
     "CandidateScorer",
     "decision_weights",
+    "frame_candidates",
     "score_candidates",
     "soft_target_loss",
     "soft_targets",
@@ -259,6 +277,20 @@ def route_waypoints(rd: Road, params: VehicleParams) -> FloatArray:
     """[K, 2] route waypoints as the live route topic carries them."""
     out: FloatArray = np.ascontiguousarray(rd.vehicle_waypoints(params)[:, :2], dtype=float)
     return out
+
+
+def frame_candidates(
+    rd: Road,
+    route_xy: FloatArray,
+    pose: tuple[float, float, float],
+    speed: float,
+    params: VehicleParams,
+    cfg: CandidateSettings,
+) -> tuple[Candidates, float]:
+    """The candidates of a frame at `pose` and `speed` (m/s), and their level 1 (m/s), from what the
+    daemon knows too: the route (`route_waypoints`), its speed limit, the pose."""
+    allowed = allowed_speed(route_xy, pose, speed, rd.speed_limit, params, cfg)
+    return build_candidates(route_xy, pose, speed, allowed, params, cfg), allowed
 
 
 def truth_labels(
@@ -288,9 +320,7 @@ def truth_labels(
         tk = float(t[k])
         pose = (float(poses[k, 0]), float(poses[k, 1]), float(poses[k, 2]))
         v = float(speeds[k])
-        # m/s, the candidates' level 1, from what the daemon knows too (the route, its limit, the pose)
-        allowed[k] = allowed_speed(route_xy, pose, v, rd.speed_limit, params, cand_cfg)
-        cand = build_candidates(route_xy, pose, v, float(allowed[k]), params, cand_cfg)
+        cand, allowed[k] = frame_candidates(rd, route_xy, pose, v, params, cand_cfg)
         scores[k] = scorer.score(cand, tk, float(allowed[k]), cand_cfg.dt, brake)
         widths[k] = scorer.width(cand.s0, tk, max(horizon * v, 2.0 * params.length))
     return {"w": widths, "allowed": allowed, "scores": scores}

@@ -24,21 +24,21 @@ the network's score gap then (its best score less its best clear candidate's: sm
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-import perception.train.candidate_scores as teacher
 from control.policies.interface import DrivingPolicy, PerceptionOutput, VehicleState
-from perception.candidates import CandidateSettings, allowed_speed, build_candidates, sight_of
-from vehicle.sim.trial_record import CRASH_OUTCOMES
-from vehicle.sim.world import World
+from perception.candidates import CandidateSettings, sight_of
+from perception.train.candidate_scores import CandidateScorer, frame_candidates, route_waypoints
+from vehicle.sim.trial_record import CRASH_OUTCOMES, TrialRecord
+from vehicle.sim.world import World, default_cause
 
 WINDOW_S = 4.0  # s before the end of a trial: what the crash summary counts
 CLASSES = ("clear", "ranked", "kept", "late")
-_HIT = 100.0  # score lost by a hit in the audit's scoring: hits and clear candidates cannot overlap
-_HIT_BELOW = -10.0  # an audit score below this hits or leaves the road
 
 
 @dataclass
@@ -57,23 +57,15 @@ class ChoiceAudit:
     frames: list[_Frame] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self._scorer = teacher.CandidateScorer(self.world, sight_of(self.settings, self.world.params))
-        self._route_xy = teacher.route_waypoints(self.world.road, self.world.params)
+        self._scorer = CandidateScorer(self.world, sight_of(self.settings, self.world.params))
+        self._route_xy = route_waypoints(self.world.road, self.world.params)
 
-    def hits(self, t: float, state: VehicleState) -> np.ndarray:
+    def hits(self, t: float, state: VehicleState) -> NDArray[np.bool_]:
         """[K] whether each candidate built at this state hits or leaves the road (the truth)."""
         p, cfg = self.world.params, self.settings
         pose = (state.x, state.y, state.heading)
-        allowed = allowed_speed(self._route_xy, pose, state.speed, self.world.road.speed_limit, p, cfg)
-        cand = build_candidates(self._route_xy, pose, state.speed, allowed, p, cfg)
-        saved = teacher.COLLISION, teacher.OFF_ROAD
-        teacher.COLLISION = teacher.OFF_ROAD = _HIT  # the teacher's own scoring, hits made unmistakable
-        try:
-            scores = self._scorer.score(cand, t, allowed, cfg.dt, cfg.brake_fraction * p.max_decel)
-        finally:
-            teacher.COLLISION, teacher.OFF_ROAD = saved
-        out: np.ndarray = scores < _HIT_BELOW
-        return out
+        cand, _ = frame_candidates(self.world.road, self._route_xy, pose, state.speed, p, cfg)
+        return self._scorer.hits(cand, t, cfg.dt, cfg.brake_fraction * p.max_decel)
 
     def __call__(self, policy: DrivingPolicy, t: float, state: VehicleState, out: PerceptionOutput) -> None:
         if out.scores is None or not out.fresh:
@@ -121,7 +113,7 @@ class ChoiceAudit:
         return out
 
 
-def audit_rows(records: list[Any]) -> list[str]:
+def audit_rows(records: Sequence[TrialRecord]) -> list[str]:
     """The report's section body: a table per method over its audited trials, then one line per crash."""
     audited = [r for r in records if isinstance(r.extra.get("choice_audit"), dict)]
     if not audited:
@@ -156,7 +148,8 @@ def audit_rows(records: list[Any]) -> list[str]:
             win = ", ".join(f"{k} {a['window'][k]}" for k in CLASSES)
             lead = a["lead_s"]
             lead_text = "no avoidable run" if lead is None else f"avoidable for {lead:.2f} s (gap {a['gap']})"
-            crash_lines.append(f"- {method} on {r.route} seed {r.seed} ({r.cause.value}): {win}; {lead_text}")
+            cause = (r.cause or default_cause(r.outcome)).value
+            crash_lines.append(f"- {method} on {r.route} seed {r.seed} ({cause}): {win}; {lead_text}")
     return [*lines, "", *crash_lines]
 
 

@@ -259,7 +259,7 @@ def render_markdown(
         lines += ["Obstacles hit:", "", *hits, ""]
     if audit is not None:
         lines += ["## Scenario audit (the evaluation worlds and the reference drivers)", "", format_audit(audit)]
-    choices = audit_rows(list(records))
+    choices = audit_rows(records)
     if choices:
         lines += ["## Why LVD-NMPC crashed: its candidates against the truth (`--choice-audit`)", "", *choices, ""]
     lines += ["## DWA-NMPC's obstacle detector (measured)", ""]
