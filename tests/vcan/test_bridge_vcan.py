@@ -95,6 +95,10 @@ async def ecus() -> AsyncIterator[EcuService]:
         await service.close()
 
 
+# against the wall clock: the ECU simulator's process times its command stream (a gap past the
+# powertrain's timeout puts it in its safe state); the VM's vCPUs stall now and then (once in ~6
+# runs: SAFE_STATE/TIMEOUT after 0.7 s), so it is rerun like the host's real-time tests
+@pytest.mark.realtime
 async def test_bench_against_ecu_sim_in_another_process() -> None:
     proc = _lvd("ecu-sim", "--interface", "socketcan", "--channel", CHANNEL, "--duration", "120")
     try:
