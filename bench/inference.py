@@ -3,7 +3,8 @@
 Renders real camera frames (vehicle.sim.render, the expert's drive along one route, the world's
 obstacles drawn, 640 x 360 RGB), then times per frame, after a warm-up, on the same frames:
   lvd cached    - perception.inference.LvdPerception.on_frame: preprocess, one CNN encode, the
-                  augmented memory, the LSTMs and heads, the large layers in int8
+                  augmented memory, the LSTMs and heads (c, w, the 36 candidates' scores, the
+                  free distances: the shipped network's shape), the large layers in int8
                   (perception.int8_linear: what the daemon runs on x86)
   lvd float32   - the same network in float32 throughout (the peer of int8)
   lvd re-encode - float32 with reencode=True: the CNN runs on all tau_i frames every frame (the peer)
@@ -31,10 +32,12 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from perception.candidates import CandidateSettings
 from perception.inference import DEFAULT_THREADS, LvdPerception, PilotNetPerception
 from perception.int8_linear import available, quantize_for_inference
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.pilotnet import PilotNet, PilotNetConfig
+from perception.train.candidate_scores import FREE_RANGE
 from vehicle.params import VehicleParams, preset
 from vehicle.sim.expert import run_episode
 from vehicle.sim.render import Camera
@@ -42,6 +45,7 @@ from vehicle.sim.routes import road
 from vehicle.sim.world import make_world, training_seeds
 
 PACED_PERIOD = 0.1  # s, the daemon runs the network at the 10 Hz its memory was trained on
+CANDIDATES = CandidateSettings(sight=FREE_RANGE)  # the shipped weights' route candidates
 PACED_CALLS = 150  # calls per paced run (15 s each)
 
 Frame = tuple[NDArray[np.uint8], float, NDArray[np.float64]]
@@ -106,12 +110,16 @@ def main() -> None:
     frames, route_xy = render_frames(args.route, params, args.frames)
     print(f"rendered {len(frames)} frames of {args.route} ({args.preset}) in {time.perf_counter() - t0:.1f} s")
     torch.manual_seed(0)
-    config = LvdNetConfig.for_vehicle(params)
+    # the shipped shape: the free-distance head, and the candidates' scores computed every frame
+    config = LvdNetConfig.for_vehicle(params, free_outputs=len(CANDIDATES.offsets), free_range=FREE_RANGE)
     lvd = LvdNet(config).eval()
     lvd8 = quantize_for_inference(lvd) if available() else lvd
     pilot = PilotNet(PilotNetConfig(steer_scale=params.max_steer)).eval()
     n_frames = len(frames)
     print(f"input {config.image_width}x{config.image_height}, tau_i={config.tau_i}, features={lvd.feature_dim}")
+
+    def lvd_perception(net: LvdNet, threads: int, reencode: bool = False) -> LvdPerception:
+        return LvdPerception(net, config, params, num_threads=threads, reencode=reencode, candidates=CANDIDATES)
 
     def lvd_call(p: LvdPerception) -> Callable[[int], object]:
         def call(k: int) -> object:
@@ -134,9 +142,9 @@ def main() -> None:
     for threads in thread_counts:
         for rep in range(args.repeats):
             calls: list[tuple[str, Callable[[int], object]]] = [
-                ("lvd cached", lvd_call(LvdPerception(lvd8, config, params, num_threads=threads))),
-                ("lvd float32", lvd_call(LvdPerception(lvd, config, params, num_threads=threads))),
-                ("lvd re-encode", lvd_call(LvdPerception(lvd, config, params, num_threads=threads, reencode=True))),
+                ("lvd cached", lvd_call(lvd_perception(lvd8, threads))),
+                ("lvd float32", lvd_call(lvd_perception(lvd, threads))),
+                ("lvd re-encode", lvd_call(lvd_perception(lvd, threads, reencode=True))),
                 ("pilotnet", pilot_call(PilotNetPerception(pilot, num_threads=threads))),
             ]
             for name, call in calls:
@@ -151,7 +159,7 @@ def main() -> None:
     # paced as in the daemon (the network at 10 Hz): the caches lose the weights between calls
     paced_calls = min(args.calls, PACED_CALLS)
     for name, net in (("lvd cached", lvd8), ("lvd float32", lvd)):
-        call = lvd_call(LvdPerception(net, config, params, num_threads=DEFAULT_THREADS))
+        call = lvd_call(LvdPerception(net, config, params, num_threads=DEFAULT_THREADS, candidates=CANDIDATES))
         ms, cpu = time_calls(call, paced_calls, args.warmup, args.max_seconds, period=PACED_PERIOD)
         med, p99, mx = (float(v) for v in np.percentile(ms, [50, 99, 100]))
         cpu_med, cpu_p99 = (float(v) for v in np.percentile(cpu, [50, 99]))

@@ -188,6 +188,28 @@ def allowed_speed(
     return max(0.0, cap)
 
 
+def free_speed_cap(
+    free: float, speed: float, params: VehicleParams, settings: CandidateSettings | None = None
+) -> tuple[float, float]:
+    """(cap m/s, brake fraction): the highest speed from which the car stops at `sight_decel` of
+    max_decel, after the speed loop's lag, `standoff` lengths short of an obstacle `free` m ahead on
+    the offset driven (its free distance: `perception.train.candidate_scores.free_distances`, the
+    network's free-distance head live), allowed_speed's stop within the seen road with the obstacle
+    as the end of it; and the share of max_decel (at least `brake_fraction`, at most 1) that stops
+    the car from `speed` (m/s) within that gap, for the driven candidate's speed profile. A free
+    distance that is not finite: no cap (inf) and the planning deceleration."""
+    cfg = settings or CandidateSettings()
+    if not math.isfinite(free):
+        return math.inf, cfg.brake_fraction
+    v = max(0.0, speed)
+    gap = free - cfg.standoff * params.length - v * params.speed_time_constant
+    cap = math.sqrt(2.0 * cfg.sight_decel * params.max_decel * max(0.0, gap))
+    if v <= cap:
+        return cap, cfg.brake_fraction
+    need = v * v / (2.0 * max(gap, 1e-3)) / params.max_decel
+    return cap, min(1.0, max(cfg.brake_fraction, need))
+
+
 def manoeuvre(
     line: Polyline, s: FloatArray, start_s: float, start_d: float, target: ArrayLike, length: ArrayLike
 ) -> tuple[FloatArray, FloatArray]:
@@ -254,6 +276,7 @@ __all__ = [
     "candidate_descriptors",
     "candidate_grid",
     "candidate_settings",
+    "free_speed_cap",
     "lateral_ramp",
     "manoeuvre",
     "sight_of",

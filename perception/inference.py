@@ -39,6 +39,9 @@ from vehicle.params import VehicleParams
 
 FloatArray = NDArray[np.float64]
 DEFAULT_THREADS = 1
+# of the free-distance head's range: a prediction above this reads as nothing in the way (inf), so
+# that the head's error near its ceiling does not cap the speed where the road is clear
+CLEAR_FRACTION = 0.9
 
 
 class PerceptionError(ValueError):
@@ -61,6 +64,9 @@ class VisionOutput:
     # build_candidates' order): the paper's Q(s, z_d), in the teacher's score units relative to
     # the best (0; `SCORE_TEMPERATURE`); None without candidate settings (the curvature path)
     scores: FloatArray | None = None
+    # [O] m per candidate offset (ascending): how far the car can go on it before an obstacle (the
+    # free-distance head; inf where it sees nothing within CLEAR_FRACTION of its range); None: no head
+    free: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -175,15 +181,20 @@ class LvdPerception:
             if self._descriptors is not None:
                 logits = self.net.route_values(latent, self._descriptors)[0].cpu().numpy().astype(float)
                 scores = SCORE_TEMPERATURE * (logits - float(np.max(logits)))  # score units, the best at 0
+            free: FloatArray | None = None
+            if self.net.free_head is not None:
+                free = self.net.free_distance(latent)[0].cpu().numpy().astype(float)
+                free = np.where(free >= CLEAR_FRACTION * self.config.free_range, np.inf, free)
         c, w = float(out[0]), float(out[1])
         self.frames += 1
-        if not (math.isfinite(c) and math.isfinite(w) and (scores is None or bool(np.all(np.isfinite(scores))))):
+        finite = (scores is None or bool(np.all(np.isfinite(scores)))) and (free is None or not np.isnan(free).any())
+        if not (math.isfinite(c) and math.isfinite(w) and finite):
             raise self._fail(
                 "non_finite", f"non-finite network output c={c}, w={w} at stamp {stamp}", NonFiniteOutputError
             )
         self._last_inputs = (feats, states, ref)
         result = VisionOutput(
-            c, w, float(stamp), time.perf_counter() - t0, not self.reencode, self.memory.ready, scores
+            c, w, float(stamp), time.perf_counter() - t0, not self.reencode, self.memory.ready, scores, free
         )
         self._last = result
         return result

@@ -63,6 +63,11 @@ class LvdNetConfig:
     # the horizon row over the frame height of the camera trained on: the input's foveated layout
     # (perception.frames.Fovea: far obstacles at 2.5x the pixels); None: the uniform 4x frame
     fovea_horizon: float | None = None
+    # the free-distance head (`LvdNet.free_distance`): one output per candidate offset, each how far
+    # the car can go on that offset before an obstacle, as a fraction of free_range (m, the sight the
+    # labels were made for); 0 outputs: no head (the weights trained before it)
+    free_outputs: int = 0
+    free_range: float = 35.0
 
     def __post_init__(self) -> None:
         positive = ("tau_i", "ref_points", "state_dim", "image_height", "image_width", "latent", "reduced")
@@ -74,6 +79,10 @@ class LvdNetConfig:
                 raise ValueError(f"LvdNetConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.state_dim < 5:
             raise ValueError("LvdNetConfig.state_dim must be >= 5 (x, y, heading, speed, steer)")
+        if self.free_outputs < 0 or not self.free_range > 0.0:
+            raise ValueError(
+                f"LvdNetConfig needs free_outputs >= 0 and free_range > 0, got {self.free_outputs}, {self.free_range}"
+            )
         self.fovea  # noqa: B018 -- a horizon the fovea does not fit round raises here
 
     @property
@@ -247,6 +256,11 @@ class LvdNet(nn.Module):
         self.q_out = nn.Sequential(
             nn.ReLU(), nn.Linear(cfg.q_hidden, cfg.q_hidden), nn.ReLU(), nn.Linear(cfg.q_hidden, 1)
         )
+        self.free_head: nn.Module | None = None
+        if cfg.free_outputs > 0:
+            self.free_head = nn.Sequential(
+                nn.Linear(cfg.reduced, cfg.q_hidden), nn.ReLU(), nn.Linear(cfg.q_hidden, cfg.free_outputs)
+            )
         # Input normalisation (constants of the config, saved with it, not learned).
         scale = torch.ones(cfg.state_dim)
         scale[:2] = cfg.length_scale
@@ -354,6 +368,17 @@ class LvdNet(nn.Module):
         if d.dim() != 3 or d.shape[-1] != 2 or d.shape[0] != z.shape[0]:
             raise ValueError(f"route_values expects descriptors [K, 2] or [B, K, 2], got {tuple(descriptors.shape)}")
         return self._q(z, d.to(z.dtype))
+
+    def free_distance(self, latent: Tensor) -> Tensor:
+        """The free-distance head: latent [B, T, reduced] (the last step is used) or [B, reduced] ->
+        [B, free_outputs] m in [0, free_range], per candidate offset how far the car can travel on
+        it before an obstacle (`perception.train.candidate_scores.free_distances`). ValueError for
+        a network without the head."""
+        if self.free_head is None:
+            raise ValueError("this network has no free-distance head (LvdNetConfig.free_outputs is 0)")
+        z = latent[:, -1] if latent.dim() == 3 else latent
+        out: Tensor = self.config.free_range * torch.sigmoid(self.free_head(z))
+        return out
 
     def _check(self, features: Tensor, states: Tensor, reference: Tensor, width: int) -> None:
         cfg = self.config

@@ -11,6 +11,8 @@ DAgger rounds drive the evaluation's closed loop (`replay.eval.closed_loop`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import shlex
 import shutil
 import sys
@@ -20,6 +22,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from bridge.cli.conventions import add_list, add_out, add_preset, add_verbosity, apply_verbosity
@@ -27,7 +30,8 @@ from bridge.cli.train import add_stage_commands, guarded, mpc_tracker, network_c
 from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.pilotnet import PilotNetConfig
-from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset, label_means, vehicle_routes
+from perception.train.dataset import META_FILE, TEACHERS, DatasetSettings, generate_dataset, label_means, vehicle_routes
+from perception.train.free_head import FreeHeadSettings, free_head_meta, train_free_head
 from perception.train.imitation import ImitationResult, ImitationSettings, net_from_checkpoint, run_imitation
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import EvalEpisode, QSettings, run_policy, save_q_checkpoint, train_q
@@ -35,6 +39,7 @@ from perception.train.relabel import relabel_dataset
 from perception.train.report import STANDARD_NOTES, DaggerRound, TrainingSummary, write_report
 from perception.weights import save_model
 from replay.eval.dagger import DaggerSettings, collect_round
+from vehicle.camera import sight_range
 from vehicle.params import preset
 from vehicle.progress import Progress
 from vehicle.sim.world import evaluation_seeds
@@ -112,6 +117,19 @@ def _add_all(sub: Any) -> None:
         "--sight-tune",
         action="store_true",
         help="also relabel the dataset and the DAgger rounds for --sight and fine-tune on them",
+    )
+    al.add_argument(
+        "--free-tune-epochs",
+        type=int,
+        default=2,
+        help="epochs of the network fine-tuned with a free-distance head learnt with it (LVD-NMPC's speed cap and "
+        "avoidance; the data relabelled with the free distances where it has none; default 2, 0: no head)",
+    )
+    al.add_argument(
+        "--free-epochs",
+        type=int,
+        default=0,
+        help="instead: epochs of a free-distance head on the finished network, the rest frozen (measured no gain)",
     )
     al.add_argument("--dagger-lr", type=float, default=2.5e-4, help="Adam's learning rate of the fine-tuning")
     al.add_argument(
@@ -251,6 +269,44 @@ def sight_stage(
     return ckpt
 
 
+def free_tune_stage(
+    args: argparse.Namespace,
+    work: Path,
+    data_dirs: list[Path],
+    before: Path,
+    config: LvdNetConfig,
+    summary: TrainingSummary,
+) -> tuple[Path, LvdNetConfig]:
+    """`--free-tune-epochs`: the network of `before` with a free-distance head (one output per
+    candidate offset, its range the candidates' sight), fine-tuned with it on every dataset
+    (`perception.train.free_head`'s labels; a dataset made before them relabelled into
+    `free-labels/`, its other labels as they were) at `--dagger-lr`, the schedule restarted at the
+    epochs `before` has trained; returns its checkpoint and config."""
+    sight = args.sight or sight_range(preset(args.preset))
+    dirs = []
+    for d in data_dirs:
+        if _has_free_labels(d):
+            dirs.append(d)
+            continue
+        meta = json.loads((d / META_FILE).read_text())
+        relabel_dataset(d, work / "free-labels" / d.name, CandidateSettings(**meta["candidates"]), free_range=sight)
+        dirs.append(work / "free-labels" / d.name)
+    epochs = int(torch.load(before, map_location="cpu", weights_only=False)["epoch"])  # the stage before's own count
+    offsets = len(CandidateSettings().offsets)
+    tuned_config = dataclasses.replace(config, free_outputs=offsets, free_range=sight)
+    ckpt = work / "free-tune.ckpt"
+    settings = tune_settings(args, epochs, args.free_tune_epochs)
+    summary.free_tuning = run_imitation(dirs, ckpt, tuned_config, settings, resume=True, init=before)
+    return ckpt, tuned_config
+
+
+def _has_free_labels(directory: Path) -> bool:
+    """Whether a dataset's shards carry the free distances (its first shard's arrays say)."""
+    shards = json.loads((directory / META_FILE).read_text())["shards"]
+    with np.load(directory / shards[0]) as z:
+        return "free" in z.files
+
+
 def fine_tune(
     args: argparse.Namespace, before: Path, ckpt: Path, data: list[Path], epochs: int, config: LvdNetConfig
 ) -> ImitationResult | None:
@@ -258,14 +314,14 @@ def fine_tune(
     once (a resumed run continues it), at `--dagger-lr` with the schedule restarted at `epochs`."""
     if not ckpt.exists():
         shutil.copyfile(before, ckpt)
-    tuned = ImitationSettings(
-        epochs=epochs + args.dagger_epochs,
-        seed=args.seed,
-        lr=args.dagger_lr,
-        schedule_start=epochs,
-        max_steps=args.max_steps,
+    return run_imitation(data, ckpt, config, tune_settings(args, epochs, args.dagger_epochs), resume=True)
+
+
+def tune_settings(args: argparse.Namespace, epochs: int, more: int) -> ImitationSettings:
+    """`more` epochs after the `epochs` trained, at `--dagger-lr`, the schedule restarted there."""
+    return ImitationSettings(
+        epochs=epochs + more, seed=args.seed, lr=args.dagger_lr, schedule_start=epochs, max_steps=args.max_steps
     )
-    return run_imitation(data, ckpt, config, tuned, resume=True)
 
 
 def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
@@ -314,7 +370,22 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         t0 = time.perf_counter()
         final_ckpt = sight_stage(args, work, [data_dir, *dagger_dirs], final_ckpt, epochs, config, summary)
         summary.wall_s["sight"] = time.perf_counter() - t0
-    net, _ = net_from_checkpoint(final_ckpt)
+    cands = CandidateSettings(sight=args.sight) if args.sight else CandidateSettings()
+    if args.free_tune_epochs > 0 and args.free_epochs > 0:
+        raise ValueError("--free-tune-epochs and --free-epochs both train the free-distance head: give one of them")
+    if args.free_tune_epochs > 0:
+        t0 = time.perf_counter()
+        final_ckpt, config = free_tune_stage(args, work, [data_dir, *dagger_dirs], final_ckpt, config, summary)
+        summary.wall_s["free-tune"] = time.perf_counter() - t0
+    if args.free_epochs > 0:
+        t0 = time.perf_counter()
+        free_settings = FreeHeadSettings(epochs=args.free_epochs, seed=args.seed)
+        net, summary.free_head = train_free_head(
+            [data_dir, *dagger_dirs], final_ckpt, work / "free-head.ckpt", cands, free_settings
+        )
+        summary.wall_s["free-head"] = max(time.perf_counter() - t0, summary.free_head.wall_s)
+    else:
+        net, _ = net_from_checkpoint(final_ckpt)
     if args.q_steps > 0:
         t0 = time.perf_counter()
         q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
@@ -340,13 +411,16 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
 
     last = summary.dagger[-1].result if summary.dagger else summary.imitation
     stage = "imitation+qlearn" if args.q_steps > 0 else "imitation+dagger" if summary.dagger else "imitation"
-    cands = CandidateSettings()
-    if args.sight:
-        cands = CandidateSettings(sight=args.sight)
     if summary.sight_tuning is not None:
         last, stage = summary.sight_tuning, f"{stage}+sight"
+    if summary.free_tuning is not None:
+        last, stage = summary.free_tuning, f"{stage}+free-tune"
+    if summary.free_head is not None:
+        stage = f"{stage}+free-head"
     meta = _weights_meta(args, command, summary, data_dir, last, stage, cands)
-    summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=config, metadata=meta, int8=True)
+    if summary.free_head is not None:
+        meta.update(free_head_meta(summary.free_head))
+    summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=net.config, metadata=meta, int8=True)
     summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)
     summary.notes.append(
         f"this call ran {time.perf_counter() - t_all:.0f} s on this machine's 2 CPU cores (a resumed stage counts "

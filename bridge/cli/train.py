@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +26,14 @@ from control.reference import Path as RefPath
 from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNetConfig
 from perception.pilotnet import PilotNetConfig
+from perception.train.candidate_scores import FREE_RANGE
 from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset, vehicle_routes
+from perception.train.free_head import FreeHeadSettings, free_head_meta, train_free_head
 from perception.train.imitation import ImitationSettings, net_from_checkpoint, run_imitation
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import QSettings, Tracker, save_q_checkpoint, train_q
 from perception.train.relabel import relabel_dataset
+from perception.weights import save_model
 from vehicle.params import PRESETS, VehicleParams, preset
 from vehicle.progress import say as say_line
 
@@ -83,8 +87,8 @@ def _dataset_config(data: str | Path) -> LvdNetConfig:
 
 
 def add_stage_commands(sub: Any) -> None:
-    """Add the single stages (dataset, imitation, qlearn, pilotnet) to `lvd train`'s subparsers (`all`, which
-    needs the evaluation's closed loop for DAgger, is added by `replay.train_cli`)."""
+    """Add the single stages (dataset, imitation, qlearn, relabel, free-head, pilotnet) to `lvd train`'s
+    subparsers (`all`, which needs the evaluation's closed loop for DAgger, is added by `replay.train_cli`)."""
     ds = sub.add_parser("dataset", help="expert episodes rendered into npz shards")
     add_out(ds, required=True, help="dataset directory (npz shards)", old_output=False)
     ds.add_argument("--episodes", type=int, default=24, help="expert episodes (default 24)")
@@ -123,6 +127,24 @@ def add_stage_commands(sub: Any) -> None:
     add_out(rl, required=True, help="the relabelled dataset's directory", old_output=False)
     rl.add_argument(
         "--sight", type=float, default=None, help="m of road the teacher's scores see (default: the camera's)"
+    )
+
+    fh = sub.add_parser(
+        "free-head", help="the free-distance head on a finished network (the rest of it frozen): LVD-NMPC's speed cap"
+    )
+    add_list(fh, "--data", required=True, help="comma-separated dataset directories the network was trained on")
+    fh.add_argument("--init", required=True, help="the network's checkpoint (imitation, DAgger, sight)")
+    add_out(fh, required=True, help="checkpoint file (its latents' cache beside it)", old_output=False)
+    fh.add_argument(
+        "--sight",
+        type=float,
+        default=FREE_RANGE,
+        help=f"m the labels see ahead: the driven candidates' sight (default {FREE_RANGE:g})",
+    )
+    fh.add_argument("--epochs", type=int, default=40, help="passes over the cached latents (default 40)")
+    fh.add_argument("--seed", type=int, default=0, help="seed of the split (imitation's) and the head's weights")
+    fh.add_argument(
+        "--weights", default=None, help="also write this weight file (the candidates of --sight in its metadata)"
     )
 
     pn = sub.add_parser(
@@ -211,8 +233,26 @@ def cmd_relabel(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_free_head(args: argparse.Namespace) -> int:
+    cands = CandidateSettings(sight=args.sight)
+    net, result = train_free_head(
+        args.data, args.init, args.out, cands, FreeHeadSettings(epochs=args.epochs, seed=args.seed)
+    )
+    if args.weights:
+        meta = {
+            "stage": "free-head",
+            "source": str(args.init),
+            "route_candidates": asdict(cands),
+            **free_head_meta(result),
+        }
+        digest = save_model(net, args.weights, config=net.config, metadata=meta, int8=True)
+        say(f"free-head: {args.weights} sha256 {digest}")
+    return 0
+
+
 STAGES = {
     "dataset": cmd_dataset,
+    "free-head": cmd_free_head,
     "imitation": cmd_imitation,
     "qlearn": cmd_qlearn,
     "pilotnet": cmd_pilotnet,

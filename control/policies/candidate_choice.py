@@ -9,6 +9,12 @@ compared by difference only (the network learns them through a softmax, which fi
 in the teacher's score units (`perception.candidates.SCORE_TEMPERATURE`): a candidate that
 hits costs at least 1 more than one that does not, so a kept one that now predicts a hit is
 dropped at once. A kept candidate whose score is not finite is dropped too.
+
+`avoid`: where the network's free-distance head says the chosen candidate's offset runs into
+something the car can no longer stop short of at its speed, the best-scored candidate of an
+offset that is free that far is driven instead, if its score is within `avoid_margin` of the
+chosen one's (the network's ranking at such frames is often a near tie between the candidate that
+hits and the one that passes); else the chosen one stays, and the speed cap brakes for it.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from numpy.typing import ArrayLike
 class ChoiceSettings:
     switch_margin: float = 0.05  # score units: a new candidate must beat the kept one by this much
     side_margin: float = 0.3  # ... and by this much if it lies on the other side of the centreline
+    avoid_margin: float = 0.5  # score units: a free candidate this much worse may replace a blocked one
 
 
 class CandidateChooser:
@@ -57,6 +64,22 @@ class CandidateChooser:
         if q[best] > q[kept] + margin:
             kept = self.kept = best
         return kept
+
+    def avoid(self, chosen: int, scores: ArrayLike, blocked: ArrayLike) -> int:
+        """The candidate to drive instead of `chosen` where it is `blocked` ([K] bool: its offset runs
+        into something within the stopping distance): the best-scored unblocked one within
+        `avoid_margin` of it, kept from now on; `chosen` where it is free or no such one exists."""
+        q = np.asarray(scores, dtype=float)
+        stuck = np.asarray(blocked, dtype=bool)
+        if q.shape != self.offsets.shape or stuck.shape != self.offsets.shape:
+            raise ValueError(f"{q.size} scores and {stuck.size} flags for {self.offsets.size} candidates")
+        if not stuck[chosen]:
+            return chosen
+        ok = ~stuck & np.isfinite(q) & (q >= q[chosen] - self.settings.avoid_margin)
+        if not ok.any():
+            return chosen
+        self.kept = int(np.argmax(np.where(ok, q, -math.inf)))
+        return self.kept
 
 
 __all__ = ["CandidateChooser", "ChoiceSettings"]

@@ -127,6 +127,9 @@ class PerceptionOutput:
     fresh: bool = True  # False: the network skipped this frame (see LvdNmpcPolicy.frame_period); values repeated
     # LVD-NMPC: [K] the learned scores of the route-relative candidates (perception.candidates); None: none
     scores: FloatArray | None = field(default=None, compare=False)
+    # LVD-NMPC: [O] m per candidate offset, how far the car can go on it before an obstacle (the
+    # free-distance head; inf: nothing seen in the way); None: weights without the head
+    free: FloatArray | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,14 @@ from control.policies.interface import (
 )
 from control.policies.tracking import MpcTracker
 from control.reference import align_heading
-from perception.candidates import CandidateSettings, allowed_speed, build_candidates, candidate_grid, manoeuvre
+from perception.candidates import (
+    CandidateSettings,
+    allowed_speed,
+    build_candidates,
+    candidate_grid,
+    free_speed_cap,
+    manoeuvre,
+)
 from perception.frames import dct_scale
 from perception.geometry import vision_dynamics_term
 from perception.route_line import polyline
@@ -128,7 +135,9 @@ class LvdNmpcPolicy:
         # 0.75: a frame a little early (camera jitter) still counts as the next one
         period = self.frame_period
         if last is not None and period is not None and 0.0 <= frame_stamp - last.frame_stamp < 0.75 * period:
-            return PerceptionOutput(last.frame_stamp, last.c, last.w, 0.0, fresh=False, scores=last.scores)
+            return PerceptionOutput(
+                last.frame_stamp, last.c, last.w, 0.0, fresh=False, scores=last.scores, free=last.free
+            )
         return None
 
     def decode_scale(self, width: int, height: int) -> int:
@@ -141,7 +150,7 @@ class LvdNmpcPolicy:
             return skipped
         out = self.perception.on_frame(image, frame_stamp, _memory_state(state), route.xy)
         self._last = PerceptionOutput(
-            frame_stamp, float(out.c), float(out.w), time.perf_counter() - t0, scores=out.scores
+            frame_stamp, float(out.c), float(out.w), time.perf_counter() - t0, scores=out.scores, free=out.free
         )
         return self._last
 
@@ -196,9 +205,18 @@ class LvdNmpcPolicy:
         offsets, levels = self._grid
         if w < STOP_WIDTH:  # that offset's stop
             k = int(np.argmin(np.abs(offsets - offsets[k]) + 10.0 * levels))
+        driven = cfg
+        if perception.free is not None:  # a stop short of what the chosen offset runs into; car following
+            caps = np.array([free_speed_cap(float(f), v0, p, cfg)[0] for f in perception.free])
+            if w >= STOP_WIDTH:  # steer clear of what the chosen offset cannot stop short of
+                k = chooser.avoid(k, perception.scores, np.repeat(caps < v0, len(cfg.levels)))
+            cap, fraction = free_speed_cap(float(perception.free[k // len(cfg.levels)]), v0, p, cfg)
+            top = min(top, cap)
+            if fraction > cfg.brake_fraction:  # too fast for the planning deceleration: brake harder
+                driven = dataclasses.replace(cfg, brake_fraction=fraction)
         self.chosen = k
         self._drive = CandidateDrive(k, state.x, state.y, state.heading, float(v0), float(top))
-        cand = build_candidates(route.xy, state.pose, v0, top, p, cfg, only=k)  # the one driven
+        cand = build_candidates(route.xy, state.pose, v0, top, p, driven, only=k)  # the one driven
         target = float(cand.offset[0])
         a = self._anchor
         # a new target, or the car's arc length ran back (a loop's wrap): the move starts at the car
@@ -277,6 +295,9 @@ class _CwOutput(Protocol):
 
     @property
     def scores(self) -> FloatArray | None: ...
+
+    @property
+    def free(self) -> FloatArray | None: ...
 
 
 def _memory_state(state: VehicleState) -> tuple[float, float, float, float, float]:

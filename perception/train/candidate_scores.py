@@ -27,7 +27,7 @@ not an average of left and right.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -40,6 +40,7 @@ from perception.candidates import (
     CandidateSettings,
     allowed_speed,
     build_candidates,
+    lateral_ramp,
     sight_of,
 )
 from vehicle.params import VehicleParams
@@ -55,6 +56,8 @@ CLEARANCE_SCALE = 0.5  # m: the clearance penalty falls by 1/e per half metre
 DEVIATION = 0.3  # lost at the widest offset: the lane centre wins, clearly at the softmax temperature
 TEMPERATURE = SCORE_TEMPERATURE  # of the softmax over scores
 DECISION_MARGIN = 0.3  # score units: where the lane centre at full speed is this much worse, a decision frame
+FREE_RANGE = 35.0  # m: the free distances' default sight (the driven candidates' `--sight`)
+FREE_STEP = 0.5  # m between the arc lengths a free distance is searched at (its resolution)
 # of the car's width: a candidate passing an obstacle closer than this counts as hitting it. The
 # controller does not follow a candidate to the centimetre (the passenger car's closed loop: ~0.2 m
 # off it in a sidestep, and yawed, so its footprint is wider than its width); with a zero margin the
@@ -127,6 +130,10 @@ class CandidateScorer:
     def width(self, s0: float, t: float, ahead: float) -> float:
         """`traversable_width` at the car's arc length s0 (m), time t, over `ahead` m, within sight."""
         return traversable_width(self.world, self._obstacles, s0, t, ahead, self.sight)
+
+    def free(self, cand: Candidates, t: float, reach: float = FREE_RANGE) -> FloatArray:
+        """`free_distances` of the candidates' offsets at time t, within `reach` m."""
+        return free_distances(self.world, self._obstacles, cand, t, reach)
 
 
 def score_candidates(
@@ -230,6 +237,37 @@ def traversable_width(
     return 0.0 if widest < 1.1 * p.width else min(1.0, widest / (2.0 * half_road))
 
 
+def free_distances(
+    world: World, obstacles: _Obstacles | None, cand: Candidates, t: float, sight: float = FREE_RANGE
+) -> FloatArray:
+    """[O] m, one per offset of `cand` (ascending, the order of `candidate_grid`'s offsets): how far
+    the car's centre can travel along the route, following that offset's lateral move (its
+    level-1 candidate's ramp, the target held after it), before its footprint (widened by
+    HIT_MARGIN of its width each side) meets an obstacle where it is at t (the other cars frozen
+    where they are, so a lead car's gap) or leaves the road. `sight` (m, finite) where nothing within `sight` of the
+    car's front is in the way. What the network's free-distance
+    head learns and LVD-NMPC's speed cap (`perception.candidates.free_speed_cap`) reads."""
+    if not np.isfinite(sight) or sight <= 0.0:
+        raise ValueError(f"free_distances needs a finite positive sight, got {sight}")
+    p = world.params
+    obs = obstacles or _Obstacles(world)
+    first = np.sort(np.unique(cand.offset, return_index=True)[1])  # each offset's first row: its top level
+    target, ramp = cand.offset[first], cand.ramp[first]
+    travel = np.arange(0.0, sight + FREE_STEP, FREE_STEP)  # m the centre travels
+    s_c = cand.s0 + travel
+    lateral = cand.d0 + (target[:, None] - cand.d0) * lateral_ramp(travel[None, :] / ramp[:, None])  # [O, M]
+    half_l, band = 0.5 * p.length, (0.5 + HIT_MARGIN) * p.width
+    # the road's edge ends it too (a narrowing): where the footprint would leave the road
+    beyond = np.abs(lateral) + 0.5 * p.width > 0.5 * world.road.width_at(s_c)[None, :]
+    out = np.where(beyond.any(axis=1), travel[np.argmax(beyond, axis=1)], float(sight))
+    for sp in obs.spans(t, cand.s0, sight + p.length, seen=half_l + sight):
+        along = (s_c + half_l >= sp.s_lo) & (s_c - half_l <= sp.s_hi)  # [M]
+        meet = along[None, :] & (sp.d_lo < lateral + band) & (sp.d_hi > lateral - band)
+        reached = meet.any(axis=1)
+        out = np.where(reached, np.minimum(out, travel[np.argmax(meet, axis=1)]), out)
+    return out
+
+
 def soft_targets(scores: FloatArray, temperature: float = TEMPERATURE) -> FloatArray:
     """[K] softmax of the scores at `temperature`: the teacher's distribution over the candidates."""
     z = (np.asarray(scores, dtype=float) - np.max(scores)) / temperature
@@ -266,6 +304,8 @@ __all__ = [
     "CandidateScorer",
     "decision_weights",
     "frame_candidates",
+    "free_distances",
+    "free_labels",
     "score_candidates",
     "soft_target_loss",
     "soft_targets",
@@ -300,12 +340,14 @@ def truth_labels(
     speeds: NDArray[np.float64],
     horizon: float,
     candidates: CandidateSettings | None = None,
+    free_range: float = FREE_RANGE,
 ) -> dict[str, NDArray[np.float32]]:
     """The labels of a drive's frames (times t [N] s, world-frame poses [N, 3], speeds [N] m/s) that
     come from the simulator's truth, not from a teacher's drive: `w` (the traversable width over the
     next `horizon` s at the frame's speed), `allowed` (the candidates' level 1, m/s) and `scores`
-    [N, K] (the teacher's score of every candidate of `candidates`, default `CandidateSettings()`):
-    `dataset.label_frames` and `relabel.relabel_dataset` both call it."""
+    [N, K] (the teacher's score of every candidate of `candidates`, default `CandidateSettings()`)
+    and `free` [N, O] (`free_labels`: within `free_range` m, of the candidates as they are driven
+    with that sight): `dataset.label_frames` and `relabel.relabel_dataset` both call it."""
     rd, params = world.road, world.params
     cand_cfg = candidates or CandidateSettings()
     route_xy = route_waypoints(rd, params)
@@ -313,6 +355,7 @@ def truth_labels(
     scores = np.empty((n_frames, cand_cfg.count), np.float32)
     widths = np.empty(n_frames, np.float32)
     allowed = np.empty(n_frames, np.float32)
+    driven = replace(cand_cfg, sight=free_range)  # the candidates the free distances are of
     # the teacher ranks on the obstacles a camera of the detector's range could have shown
     scorer = CandidateScorer(world, sight_of(cand_cfg, params))
     brake = cand_cfg.brake_fraction * params.max_decel
@@ -323,4 +366,27 @@ def truth_labels(
         cand, allowed[k] = frame_candidates(rd, route_xy, pose, v, params, cand_cfg)
         scores[k] = scorer.score(cand, tk, float(allowed[k]), cand_cfg.dt, brake)
         widths[k] = scorer.width(cand.s0, tk, max(horizon * v, 2.0 * params.length))
-    return {"w": widths, "allowed": allowed, "scores": scores}
+    free = free_labels(world, t, poses, speeds, driven)
+    return {"w": widths, "allowed": allowed, "scores": scores, "free": free}
+
+
+def free_labels(
+    world: World,
+    t: NDArray[np.float64],
+    poses: NDArray[np.float64],
+    speeds: NDArray[np.float64],
+    candidates: CandidateSettings,
+) -> NDArray[np.float32]:
+    """[N, O] `free_distances` of a drive's frames (times t [N] s, world-frame poses [N, 3], speeds
+    [N] m/s) within the candidates' sight: the labels of the free-distance head
+    (`perception.train.free_head`), from the frames' candidates as the daemon builds them."""
+    rd, params = world.road, world.params
+    route_xy = route_waypoints(rd, params)
+    sight = sight_of(candidates, params)
+    obstacles = _Obstacles(world)
+    out = np.empty((len(t), len(candidates.offsets)), np.float32)
+    for k in range(len(t)):
+        pose = (float(poses[k, 0]), float(poses[k, 1]), float(poses[k, 2]))
+        cand, _ = frame_candidates(rd, route_xy, pose, float(speeds[k]), params, candidates)
+        out[k] = free_distances(world, obstacles, cand, float(t[k]), sight)
+    return out

@@ -52,6 +52,10 @@ class ChunkSet(Dataset[dict[str, NDArray[Any]]]):
             "w": ep.w[ends],
             "c_unit": np.full(len(ends), c_unit(self.lengths[ep.vehicle]), np.float32),
             "scores": np.zeros((len(ends), 0), np.float32) if ep.scores is None else ep.scores[ends],
+            # the free distances as fractions of the head's range (its sigmoid's scale)
+            "free": np.zeros((len(ends), 0), np.float32)
+            if ep.free is None
+            else np.clip(ep.free[ends] / self.data.config.free_range, 0.0, 1.0).astype(np.float32),
         }
 
 
@@ -67,11 +71,12 @@ def collate(items: list[dict[str, NDArray[Any]]]) -> dict[str, Tensor]:
         "w": torch.from_numpy(np.concatenate([it["w"] for it in items])),
         "c_unit": torch.from_numpy(np.concatenate([it["c_unit"] for it in items])),
         "scores": torch.from_numpy(stack_scores([it["scores"] for it in items])),
+        "free": torch.from_numpy(stack_scores([it["free"] for it in items])),
     }
 
 
 def stack_scores(parts: list[NDArray[np.float32]]) -> NDArray[np.float32]:
-    """The chunks' teacher scores stacked; [B, 0] unless every chunk has them."""
+    """The chunks' teacher scores (or free distances) stacked; [B, 0] unless every chunk has them."""
     if any(p.shape[1] == 0 for p in parts):
         return np.zeros((sum(len(p) for p in parts), 0), np.float32)
     return np.concatenate(parts)

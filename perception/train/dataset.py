@@ -370,6 +370,7 @@ class Episode:
     steer: F32
     speed: F32 | None = None  # the expert's speed command / top speed; None in shards made before it
     scores: F32 | None = None  # [N, K] the teacher's candidate scores; None in shards made before them
+    free: F32 | None = None  # [N, O] m, the free distance of each candidate offset; None in shards made before it
 
     def __len__(self) -> int:
         return len(self.c)
@@ -429,6 +430,7 @@ class LvdDataset:
                 z["steer"],
                 z["speed"] if "speed" in z.files else None,
                 z["scores"] if "scores" in z.files else None,
+                z["free"] if "free" in z.files else None,
             )
         if ep.reference.shape[1] != config.ref_points:
             raise ValueError(f"{name}: {ep.reference.shape[1]} reference points, the network wants {config.ref_points}")

@@ -5,7 +5,9 @@ a passenger car's and a model car's curves weigh alike) plus binary cross-entrop
 plus (`score_weight`, where the shards carry the teacher's `scores`) the cross-entropy of the Q
 layers' scores of the route-relative candidates (`LvdNet.route_values`) against the teacher's soft
 targets (`candidate_scores.soft_targets`): the network learns which candidate the teacher ranks
-first. The split into training and validation is by episode (seeded). Adam with the learning rate
+first; and, where the network has the free-distance head and the shards its `free` labels, the
+free-distance loss (`chunk_model.imitation_loss`). The split into training and validation is by
+episode (seeded). Adam with the learning rate
 decayed per epoch, seeded. A checkpoint (model,
 optimiser, epoch, history) after every epoch; `resume=True` continues from it and, the data order
 being a function of (seed, epoch) alone, reaches the same weights as an uninterrupted run.
@@ -29,15 +31,12 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from numpy.typing import NDArray
-from torch import Tensor, nn
 from torch.utils.data import DataLoader, DistributedSampler
 
-from perception.candidates import CandidateSettings, candidate_descriptors
 from perception.lvd_net import LvdNet, LvdNetConfig
-from perception.train.candidate_scores import TEMPERATURE, decision_weights, soft_target_loss
 from perception.train.checkpoint import write_checkpoint
+from perception.train.chunk_model import ChunkModel, imitation_loss, jitter, regret
 from perception.train.chunks import ChunkSet, collate, stack_scores
 from perception.train.dataset import LvdDataset
 from perception.train.distributed import DistInfo, all_mean, barrier, init_from_env, shutdown, spawn, wrap
@@ -45,8 +44,6 @@ from vehicle.progress import Progress, is_quiet, set_quiet
 from vehicle.progress import say as say_line
 
 Report = Callable[[str], None]
-# the candidate that drives on as if nothing were there: the lane centre at full speed
-DEFAULT_CANDIDATE = CandidateSettings().offsets.index(0.0) * len(CandidateSettings().levels)
 
 
 @dataclass(frozen=True)
@@ -67,6 +64,9 @@ class ImitationSettings:
     # extra weight of the ranking on decision frames (`decision_weights`); 4 was tried: it shifts the
     # ranking towards decisions the network cannot yet see (regret above the peer's), so 0
     decision_boost: float = 0.0
+    # weight of the free-distance loss (`free_head.free_loss`), where the network has the head and
+    # every shard its `free` labels: the trunk then learns how far the obstacles are too
+    free_weight: float = 1.0
     # colour jitter of the training frames (`jitter`): per channel gain 1 +- j and offset +- j (of
     # the [-1, 1] range): lightings the dataset's worlds did not have
     colour_jitter: float = 0.15
@@ -74,58 +74,6 @@ class ImitationSettings:
     log_every: int = 20  # steps between progress lines
     threads: int = 1  # torch threads of a single process (1 measured 2x faster than 2 on the shared cores)
     nproc: int = 1  # >1: spawn that many DDP processes
-
-
-class ChunkModel(nn.Module):
-    """Encode a chunk's frames once, gather the windows, run the heads: [F, 3, h, w] -> [B, 2 + K]
-    ((c, w), then the scores of the K route-relative candidates, `perception.candidates` order)."""
-
-    def __init__(self, net: LvdNet) -> None:
-        super().__init__()
-        self.net = net
-        self.register_buffer("descriptors", torch.from_numpy(candidate_descriptors()).float(), persistent=False)
-
-    def forward(self, frames: Tensor, index: Tensor, states: Tensor, reference: Tensor) -> Tensor:
-        feats = self.net.encode_frames(frames)
-        latent = self.net.latent(feats[index], states, reference)
-        scores = self.net.route_values(latent, self.descriptors)  # type: ignore[arg-type]
-        return torch.cat((self.net.heads(latent), scores), dim=-1)
-
-
-def jitter(frames: Tensor, strength: float) -> Tensor:
-    """Frames [F, 3, h, w] in [-1, 1] with one random gain and offset per channel (torch's seeded
-    generator: the same for a seed and epoch), clamped to the range."""
-    if strength <= 0.0:
-        return frames
-    gain = 1.0 + strength * (2.0 * torch.rand(1, 3, 1, 1) - 1.0)
-    offset = strength * (2.0 * torch.rand(1, 3, 1, 1) - 1.0)
-    return (frames * gain + offset).clamp(-1.0, 1.0)
-
-
-def imitation_loss(
-    pred: Tensor, batch: dict[str, Tensor], w_weight: float, score_weight: float = 1.0, decision_boost: float = 0.0
-) -> Tensor:
-    labelled = torch.isfinite(batch["c"])  # DAgger's frames carry no curvature label (NaN)
-    c_err = torch.where(labelled, (pred[:, 0] - torch.nan_to_num(batch["c"])) / batch["c_unit"], 0.0)
-    huber = F.huber_loss(c_err, torch.zeros_like(c_err), delta=1.0, reduction="sum") / labelled.sum().clamp(min=1)
-    bce = F.binary_cross_entropy(pred[:, 1].clamp(1e-4, 1 - 1e-4), batch["w"].clamp(0.0, 1.0))
-    loss = huber + w_weight * bce
-    scores = batch["scores"]
-    if score_weight > 0.0 and scores.shape[1] > 0:
-        weights = decision_weights(scores, DEFAULT_CANDIDATE, decision_boost) if decision_boost > 0.0 else None
-        targets = torch.softmax(scores / TEMPERATURE, dim=-1)
-        loss = loss + score_weight * soft_target_loss(pred[:, 2:], targets, weights)
-    return loss
-
-
-def regret(chosen: NDArray[np.int64], scores: NDArray[np.float32]) -> tuple[float, float]:
-    """(mean regret, share of hits) of choosing candidate `chosen` [N] against the teacher's
-    scores [N, K]: the teacher's best score less that of the chosen one, and the share of samples
-    where the chosen one costs a hit's worth (>= 1) more than the best. NaN without scores."""
-    if scores.shape[1] == 0 or len(scores) == 0:
-        return math.nan, math.nan
-    gap = scores.max(axis=1) - scores[np.arange(len(scores)), chosen]
-    return float(gap.mean()), float(np.mean(gap >= 1.0))
 
 
 @dataclass
@@ -144,6 +92,9 @@ class EpochRecord:
     val_hit_share: float = math.nan
     prior_regret: float = math.nan  # ... always choosing the candidate the teacher ranks first most often
     prior_hit_share: float = math.nan
+    # the free-distance head's MAE (m, over every offset), where it learns with the rest; NaN: no head
+    val_mae_free: float = math.nan
+    mean_mae_free: float = math.nan  # ... predicting each offset's training mean
 
 
 @dataclass
@@ -170,6 +121,7 @@ class Evaluation:
     labels: NDArray[np.float32]  # [N, 2] (c, w)
     scores: NDArray[np.float32]  # [N, K] the teacher's scores ([N, 0] without them)
     routes: list[str]  # per sample
+    free: NDArray[np.float32] | None = None  # [N, O] the free-distance labels (fractions of the range)
 
 
 def evaluate(
@@ -177,21 +129,30 @@ def evaluate(
 ) -> Evaluation:
     """The model's loss, outputs and labels over the episodes."""
     chunks = ChunkSet(data, episodes, settings.chunk * settings.chunks, lengths)
-    preds, labels, scores, routes, losses = [], [], [], [], []
+    preds, labels, scores, routes, losses, free = [], [], [], [], [], []
     model.eval()
     with torch.inference_mode():
         for i in range(len(chunks)):
             batch = collate([chunks[i]])
             pred = model(batch["frames"], batch["index"], batch["states"], batch["reference"])
-            loss = imitation_loss(pred, batch, settings.w_weight, settings.score_weight, settings.decision_boost)
+            loss = imitation_loss(
+                pred,
+                batch,
+                settings.w_weight,
+                settings.score_weight,
+                settings.decision_boost,
+                settings.free_weight,
+                model.n_free,
+            )
             losses.append(float(loss) * len(pred))
             preds.append(pred.numpy())
             labels.append(torch.stack((batch["c"], batch["w"]), dim=-1).numpy())
             scores.append(batch["scores"].numpy())
+            free.append(batch["free"].numpy())
             routes += [data.episodes[chunks.items[i][0]].route] * len(pred)
     model.train()
     p, y = np.concatenate(preds), np.concatenate(labels)
-    return Evaluation(sum(losses) / max(len(p), 1), p, y, stack_scores(scores), routes)
+    return Evaluation(sum(losses) / max(len(p), 1), p, y, stack_scores(scores), routes, stack_scores(free))
 
 
 def vehicle_lengths() -> dict[str, float]:
@@ -223,8 +184,11 @@ def train_imitation(
     report: Report | None = None,
     dist_info: DistInfo | None = None,
     rank_dump: str | Path | None = None,
+    init: str | Path | None = None,
 ) -> ImitationResult:
-    """Train (or resume) and write the checkpoint `out` after every epoch (rank 0)."""
+    """Train (or resume) and write the checkpoint `out` after every epoch (rank 0). `init`: where `out`
+    does not exist yet, start from that checkpoint's weights and epoch (a network that adds a head
+    to it: the head's weights start fresh), with a fresh optimizer."""
     info = dist_info or DistInfo()
     if not info.is_main:
         report = _silent  # one process reports
@@ -237,12 +201,15 @@ def train_imitation(
     train_eps, val_eps = data.split(settings.val_fraction, settings.seed)
     _seed_all(settings.seed)
     net = LvdNet(config)
-    model = ChunkModel(net)
+    # the free-distance head learns with the rest where every shard has its labels; else it is left
+    # to its own stage on the finished network (free_head.py)
+    free = net.free_head is not None and settings.free_weight > 0.0 and all(e.free is not None for e in data.episodes)
+    model = ChunkModel(net, free)
     # the Q layers learn the teacher's ranking where every shard has scores; else they are left to
     # Q-learning (and DDP wants every trained parameter used)
     rank = settings.score_weight > 0.0 and all(data.episodes[e].scores is not None for e in train_eps)
     for name, p in net.named_parameters():
-        p.requires_grad_(rank or not name.startswith("q_"))
+        p.requires_grad_((rank or not name.startswith("q_")) and (free or not name.startswith("free_head")))
     trained = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(trained, lr=settings.lr, weight_decay=settings.weight_decay)
     result = ImitationResult(train_episodes=train_eps, val_episodes=val_eps)
@@ -250,7 +217,7 @@ def train_imitation(
     out_path = Path(out)
     if resume and out_path.exists():
         ckpt = load_checkpoint(out_path)
-        if ckpt.get("config") != config.to_dict():
+        if LvdNetConfig.from_dict(ckpt["config"]) != config:
             raise ValueError(f"{out_path}: the checkpoint's network config differs from this run's")
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -258,6 +225,9 @@ def train_imitation(
         result.history = [EpochRecord(**r) for r in ckpt["history"]]
         result.step_losses = list(ckpt["step_losses"])
         say(f"imitation: resumed {out_path} at epoch {start_epoch}")
+    elif init is not None:
+        start_epoch = _start_from(net, Path(init), result)
+        say(f"imitation: starting from the weights of {init} (epoch {start_epoch}), a fresh optimizer")
     ddp_model = wrap(model, info)
     chunks = ChunkSet(data, train_eps, settings.chunk, lengths)
     sampler: DistributedSampler[dict[str, NDArray[Any]]] = DistributedSampler(
@@ -267,6 +237,7 @@ def train_imitation(
     train_labels = np.concatenate([np.stack((data.episodes[e].c, data.episodes[e].w), -1) for e in train_eps])
     mean_label = np.nanmean(train_labels, axis=0)
     prior = _most_common_first(data, train_eps)
+    free_mean = np.mean(np.concatenate([data.episodes[e].free for e in train_eps]), axis=0) if free else None
     steps_per_epoch = len(loader) if settings.max_steps is None else min(len(loader), settings.max_steps)
     total_steps = steps_per_epoch * (settings.epochs - start_epoch)
     say(
@@ -289,7 +260,13 @@ def train_imitation(
                 frames = jitter(batch["frames"], settings.colour_jitter)
                 pred = ddp_model(frames, batch["index"], batch["states"], batch["reference"])
                 loss = imitation_loss(
-                    pred, batch, settings.w_weight, settings.score_weight if rank else 0.0, settings.decision_boost
+                    pred,
+                    batch,
+                    settings.w_weight,
+                    settings.score_weight if rank else 0.0,
+                    settings.decision_boost,
+                    settings.free_weight,
+                    model.n_free,
                 )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()  # type: ignore[no-untyped-call]
@@ -315,7 +292,8 @@ def train_imitation(
                     warnings.simplefilter("ignore", RuntimeWarning)
                     mae = np.nanmean(np.abs(ev.pred[:, :2] - y), axis=0)
                     mean_mae = np.nanmean(np.abs(mean_label[None, :] - y), axis=0)
-                chosen = np.argmax(ev.pred[:, 2:], axis=1) if ev.scores.shape[1] else np.zeros(len(y), np.int64)
+                n_k = ev.scores.shape[1]
+                chosen = np.argmax(ev.pred[:, 2 : 2 + n_k], axis=1) if n_k else np.zeros(len(y), np.int64)
                 net_regret = regret(chosen, ev.scores)
                 prior_regret = regret(np.full(len(y), prior or 0), ev.scores)
                 record = EpochRecord(
@@ -329,6 +307,7 @@ def train_imitation(
                     time.perf_counter() - t_ep,
                     *net_regret,
                     *prior_regret,
+                    *_free_maes(model, ev, free_mean),
                 )
                 result.history.append(record)
                 result.val_c_true, result.val_c_pred = y[:, 0].tolist(), ev.pred[:, 0].tolist()
@@ -338,6 +317,11 @@ def train_imitation(
                     f"val MAE c {mae[0]:.5f} 1/m (mean {mean_mae[0]:.5f}), w {mae[1]:.4f} (mean {mean_mae[1]:.4f}); "
                     f"candidate regret {record.val_regret:.3f}, hits {record.val_hit_share:.3f} "
                     f"(always the commonest: {record.prior_regret:.3f}, {record.prior_hit_share:.3f})"
+                    + (
+                        f"; free MAE {record.val_mae_free:.2f} m (mean {record.mean_mae_free:.2f})"
+                        if math.isfinite(record.val_mae_free)
+                        else ""
+                    )
                 )
                 save_checkpoint(out_path, net, opt, epoch + 1, config, settings, result)
             barrier(info)
@@ -347,6 +331,27 @@ def train_imitation(
         torch.save(net.state_dict(), Path(rank_dump) / f"rank{info.rank}.pt")
     result.wall_s = time.perf_counter() - wall0
     return result
+
+
+def _free_maes(model: ChunkModel, ev: Evaluation, mean: NDArray[Any] | None) -> tuple[float, float]:
+    """(the free-distance head's validation MAE, the mean predictor's), m; NaN without the head."""
+    if not model.n_free or mean is None or ev.free is None or ev.free.shape[1] == 0:
+        return math.nan, math.nan
+    scale = model.net.config.free_range
+    label = ev.free * scale
+    return float(np.abs(ev.pred[:, -model.n_free :] * scale - label).mean()), float(np.abs(mean - label).mean())
+
+
+def _start_from(net: LvdNet, path: Path, result: ImitationResult) -> int:
+    """Load checkpoint `path`'s weights into `net` (only the free-distance head may be missing from
+    it) and its history into `result`; returns its epoch."""
+    ckpt = load_checkpoint(path)
+    missing, unexpected = net.load_state_dict(ckpt["model"], strict=False)
+    if unexpected or any(not k.startswith("free_head.") for k in missing):
+        raise ValueError(f"{path}: its weights do not fit this network: missing {missing}, unexpected {unexpected}")
+    result.history = [EpochRecord(**r) for r in ckpt.get("history", [])]
+    result.step_losses = list(ckpt.get("step_losses", []))
+    return int(ckpt.get("epoch", 0))
 
 
 def _silent(_line: str) -> None:
@@ -397,6 +402,7 @@ def _worker(
     resume: bool,
     rank_dump: str | None,
     quiet: bool = False,
+    init: str | None = None,
 ) -> None:
     set_quiet(quiet)  # the parent's -q (a spawned interpreter starts without it)
     info = init_from_env()
@@ -409,6 +415,7 @@ def _worker(
             resume=resume,
             dist_info=info,
             rank_dump=rank_dump,
+            init=init,
         )
     finally:
         shutdown(info)
@@ -423,6 +430,7 @@ def run_imitation(
     resume: bool = False,
     report: Report | None = None,
     rank_dump: str | Path | None = None,
+    init: str | Path | None = None,
 ) -> ImitationResult | None:
     """Train in this process, under torchrun (environment), or spawn `settings.nproc` DDP processes.
 
@@ -438,12 +446,21 @@ def run_imitation(
             resume,
             None if rank_dump is None else str(rank_dump),
             is_quiet(),
+            None if init is None else str(init),
         )
         return None
     info = init_from_env()
     try:
         return train_imitation(
-            data_dir, out, config, settings, resume=resume, report=report, dist_info=info, rank_dump=rank_dump
+            data_dir,
+            out,
+            config,
+            settings,
+            resume=resume,
+            report=report,
+            dist_info=info,
+            rank_dump=rank_dump,
+            init=init,
         )
     finally:
         shutdown(info)

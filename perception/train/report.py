@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from perception.train import report_plots
+from perception.train.free_head import FreeHeadResult
 from perception.train.imitation import EpochRecord, ImitationResult
 from perception.train.pilotnet import PilotNetResult
 from perception.train.q_learning import EvalEpisode, QResult
@@ -44,6 +45,8 @@ class TrainingSummary:
     sight: float | None = None  # m: `--sight`, the candidates' trusted camera range the last stage relabelled for
     sight_tuning: ImitationResult | None = None  # that stage's fine-tuning
     qlearn: QResult | None = None
+    free_tuning: ImitationResult | None = None  # the fine-tuning with the free-distance head (`--free-tune-epochs`)
+    free_head: FreeHeadResult | None = None  # the free-distance head's frozen stage (`--free-epochs`)
     pilotnet: PilotNetResult | None = None
     ablation: list[EvalEpisode] = field(default_factory=list)
     weights: dict[str, str] = field(default_factory=dict)  # file -> sha256
@@ -134,6 +137,30 @@ def dagger_section(rounds: Sequence[DaggerRound]) -> list[str]:
     return lines
 
 
+def free_head_section(result: FreeHeadResult | None) -> list[str]:
+    """The free-distance head's stage: its data, and its validation MAE against the mean predictor's."""
+    if result is None or not result.history:
+        return []
+    lines = [
+        "## Free-distance head (`--free-epochs`; the rest of the network frozen)",
+        "",
+        f"{result.samples} samples ({100 * result.near_share:.0f} % of the training labels with an obstacle "
+        f"within sight); latents and labels cached in {result.cache_s:.0f} s, the head trained in "
+        f"{result.wall_s - result.cache_s:.0f} s. Validation MAE per candidate offset (m), over all samples and "
+        "over those with an obstacle within sight, against the mean predictor's:",
+        "",
+        "| epoch | train loss | val MAE | mean-predictor MAE | val MAE, obstacle in sight | mean-predictor MAE there |",
+        "|---|---|---|---|---|---|",
+    ]
+    shown = [r for r in result.history if r.epoch % 10 == 0 or r.epoch == len(result.history)]
+    lines += [
+        f"| {r.epoch} | {r.train_loss:.4f} | {r.val_mae:.2f} | {r.mean_mae:.2f} | {r.val_mae_near:.2f} | "
+        f"{r.mean_mae_near:.2f} |"
+        for r in shown
+    ]
+    return [*lines, ""]
+
+
 def write_report(summary: TrainingSummary, path: Path) -> Path:
     """Write the markdown report (and the plots beside it)."""
     plots = write_plots(summary, path.parent)
@@ -188,6 +215,24 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
         tuned = summary.sight_tuning
         if tuned is not None and tuned.history:
             lines += [*epoch_table(tuned.history[-2:]), ""]
+    tuned = summary.free_tuning
+    if tuned is not None and tuned.history:
+        lines += [
+            "## Fine-tuned with the free-distance head (`--free-tune-epochs`)",
+            "",
+            "The network of the stage before with a free-distance head (per candidate offset, how far the car "
+            "can go on it before an obstacle or the road's edge, within the candidates' sight; "
+            "`candidate_scores.free_distances`), every part trained on all the labels; LVD-NMPC caps its speed "
+            "and steers clear with it. Validation free MAE (m) against the mean predictor's:",
+            "",
+            *epoch_table(tuned.history[-2:]),
+            "",
+            "| epoch | val MAE free (m) | mean-predictor MAE free |",
+            "|---|---|---|",
+            *[f"| {r.epoch} | {r.val_mae_free:.2f} | {r.mean_mae_free:.2f} |" for r in tuned.history[-2:]],
+            "",
+        ]
+    lines += free_head_section(summary.free_head)
     q = summary.qlearn
     if q is not None:
         count = Counter(q.episode_outcomes)

@@ -10,7 +10,7 @@ import torch
 from control.mpc.settings import MpcSettings
 from control.policies.interface import PerceptionOutput, RouteView, VehicleState
 from control.policies.lvd_nmpc import STOP_WIDTH, LvdNmpcPolicy
-from perception.candidates import CandidateSettings, allowed_speed, build_candidates, candidate_grid
+from perception.candidates import CandidateSettings, allowed_speed, build_candidates, candidate_grid, free_speed_cap
 from perception.inference import LvdPerception
 from perception.lvd_net import LvdNet, LvdNetConfig
 from vehicle.params import PASSENGER_CAR
@@ -135,3 +135,63 @@ def test_a_pose_jump_back_along_the_route_is_projected_afresh_at_once() -> None:
     assert policy.last_drive is not None
     assert policy.last_drive.allowed == allowed_speed(XY, start.pose, start.speed, 25.0, P, CFG)
     assert not out.stop_requested
+
+
+def _free(distance: float) -> np.ndarray:
+    return np.full(len(CFG.offsets), distance)
+
+
+def test_a_short_free_distance_on_the_chosen_offset_caps_the_speed_and_brakes_harder() -> None:
+    offsets, levels = candidate_grid(CFG)
+    k = int(np.flatnonzero((offsets == 0.0) & (levels == 1.0))[0])
+    clear = _policy().control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=_scores(k), free=_free(np.inf)))
+    policy = _policy()
+    out = policy.control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=_scores(k), free=_free(20.0)))
+    assert policy.chosen == k and policy.last_drive is not None
+    cap, fraction = free_speed_cap(20.0, STATE.speed, P, CFG)
+    assert cap < STATE.speed and fraction > CFG.brake_fraction  # 12 m/s is too fast to stop in 20 m
+    assert policy.last_drive.allowed == cap
+    step = np.hypot(*np.diff(out.desired[:, :2], axis=0).T) / CFG.dt  # m/s along the desired path
+    step_clear = np.hypot(*np.diff(clear.desired[:, :2], axis=0).T) / CFG.dt
+    assert step[-1] < step_clear[-1] - 3.0  # slowing where the clear road keeps its speed
+    # braking at more than the planning deceleration (the profile's first second)
+    assert (step[0] - step[9]) / 0.9 > CFG.brake_fraction * P.max_decel + 0.2
+    # only the chosen offset's free distance counts: another offset blocked changes nothing
+    free = _free(np.inf)
+    free[0] = 5.0
+    other = _policy().control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=_scores(k), free=free))
+    np.testing.assert_allclose(other.desired, clear.desired, atol=1e-9)
+
+
+def test_the_free_speed_cap_stops_short_of_the_obstacle_at_the_sight_deceleration() -> None:
+    assert free_speed_cap(np.inf, 10.0, P, CFG) == (np.inf, CFG.brake_fraction)
+    cap, fraction = free_speed_cap(30.0, 0.0, P, CFG)
+    gap = 30.0 - CFG.standoff * P.length
+    assert cap == np.sqrt(2.0 * CFG.sight_decel * P.max_decel * gap) and fraction == CFG.brake_fraction
+    # closer than the standoff: no speed at all; too fast for the gap: the whole deceleration
+    assert free_speed_cap(0.5 * P.length, 0.0, P, CFG)[0] == 0.0
+    assert free_speed_cap(8.0, 15.0, P, CFG)[1] == 1.0
+
+
+def test_a_blocked_offset_is_swapped_for_a_free_one_scored_nearly_as_high() -> None:
+    offsets, levels = candidate_grid(CFG)
+    centre = int(np.flatnonzero((offsets == 0.0) & (levels == 1.0))[0])
+    left = int(np.flatnonzero((offsets == 1.75) & (levels == 1.0))[0])
+    free = _free(np.inf)
+    free[CFG.offsets.index(0.0)] = 15.0  # 12 m/s cannot stop short of it
+    scores = _scores(centre)
+    scores[left] = 0.8  # a near tie: 0.2 below the blocked centre
+    policy = _policy()
+    policy.control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=free))
+    assert policy.chosen == left
+    # far behind the blocked one (more than the avoid margin): the ranking stands, and the cap brakes
+    scores[left] = 0.2
+    policy = _policy()
+    policy.control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=free))
+    assert policy.chosen == centre and policy.last_drive is not None and policy.last_drive.allowed < STATE.speed
+    # far enough to stop short of: nothing to avoid
+    free[CFG.offsets.index(0.0)] = 60.0
+    scores[left] = 0.8
+    policy = _policy()
+    policy.control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=free))
+    assert policy.chosen == centre

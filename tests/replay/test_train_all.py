@@ -1,11 +1,13 @@
-"""`lvd train all` end to end on tiny data: every stage, one DAgger round, the report and the
-weights; run again, every stage resumes from what it wrote instead of redoing it."""
+"""`lvd train all` end to end on tiny data: every stage, one DAgger round, the fine-tuning with the
+free-distance head, the report and the weights; run again, every stage resumes from what it wrote
+instead of redoing it."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -15,7 +17,7 @@ from perception.weights import load_lvd
 SMOKE = [
     "train", "all", "--seed", "0", "--episodes", "2", "--epochs", "1", "--pilot-epochs", "1",
     "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
-    "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune",
+    "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune", "--free-tune-epochs", "1",
 ]  # fmt: skip
 
 
@@ -39,8 +41,13 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     assert torch.load(work / "sight-20.ckpt", weights_only=False)["epoch"] == 3
     for part in ("dataset", "dagger-1"):  # relabelled for the sight
         assert json.loads((work / "sight-20" / part / "meta.json").read_text())["candidates"]["sight"] == 20.0
-    _, meta = load_lvd(out / "lvd.pt")
-    assert meta["stage"] == "imitation+dagger+sight" and meta["route_candidates"]["sight"] == 20.0
+    net, meta = load_lvd(out / "lvd.pt")
+    assert meta["stage"] == "imitation+dagger+sight+free-tune" and meta["route_candidates"]["sight"] == 20.0
+    # the free-distance head learnt with the rest for one more epoch, its range the candidates' sight
+    assert net.free_head is not None and net.config.free_range == 20.0
+    tuned = torch.load(work / "free-tune.ckpt", weights_only=False)
+    assert tuned["epoch"] == 4 and np.isfinite(tuned["history"][-1]["val_mae_free"])
+    assert "## Fine-tuned with the free-distance head" in report and "| free-tune |" in report
     assert "## DAgger" in report and "Round 1: the teacher's share beta 0.50" in report
     assert "## Relabelled for a sight of 20 m" in report
     assert "| dagger |" in report and "| sight |" in report  # their wall times in the stage table
@@ -65,3 +72,4 @@ def test_a_second_run_resumes_every_stage(trained: tuple[Path, Path, str], capfd
     err = capfd.readouterr().err
     assert "[dagger round 1" not in err  # the shard was kept, nothing driven again
     assert "resumed" in err and shard.stat().st_mtime_ns == stamp
+    assert "resumed free-tune.ckpt" in err.replace(str(work) + "/", "")

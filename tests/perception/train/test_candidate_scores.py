@@ -10,9 +10,11 @@ import torch
 from perception.candidates import Candidates, CandidateSettings, build_candidates, candidate_descriptors
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.train.candidate_scores import (
+    FREE_STEP,
     HIT_MARGIN,
     CandidateScorer,
     decision_weights,
+    free_distances,
     score_candidates,
     soft_target_loss,
     soft_targets,
@@ -181,3 +183,41 @@ def test_decision_weights_single_out_the_frames_where_the_lane_centre_is_wrong()
     weighted = soft_target_loss(logits, targets, per)
     plain = -(targets * torch.log_softmax(logits, dim=-1)).sum(dim=-1)
     assert float(weighted) == pytest.approx(float((per * plain).sum() / per.sum()))
+
+
+def _free(world: World, s: float, speed: float, t: float = 0.0, d: float = 0.0) -> np.ndarray:
+    route_xy = world.road.pose_at(np.linspace(0.0, world.road.length, 301))[:, :2]
+    cand = build_candidates(route_xy, world.road.pose_at(s, d), speed, ALLOWED, P, CFG)
+    return free_distances(world, None, cand, t, 35.0)
+
+
+def test_the_free_distance_is_the_travel_to_an_obstacle_on_the_offset_and_the_sight_elsewhere() -> None:
+    w = _world()
+    np.testing.assert_array_equal(_free(w, 20.0, 12.0), np.full(len(CFG.offsets), 35.0))  # an empty road
+    w.static.append(StaticObstacle(Box(50.0, 0.0, 0.0, 1.0, 1.0, 1.0), 50.0, 0.0, False))  # 1 m box, lane centre
+    free = _free(w, 20.0, 12.0)
+    centre = CFG.offsets.index(0.0)
+    # the front (half a length ahead of the centre) meets the box's near face at 49.5 m
+    assert abs(free[centre] - (49.5 - 0.5 * P.length - 20.0)) <= FREE_STEP
+    # the widest offsets are clear of it (their ramp has moved them off the lane by then)
+    assert free[0] == 35.0 and free[-1] == 35.0
+    # a box beyond the sight is not seen
+    assert _free(w, 0.0, 12.0)[centre] == 35.0
+
+
+def test_a_lead_car_is_a_free_distance_where_it_is_now() -> None:
+    w = _world()
+    w.dynamic.append(DynamicObstacle(40.0, 0.0, 5.0, P.length, P.width, 1.4))
+    free = _free(w, 20.0, 12.0, t=2.0)  # the lead car's centre is at 50 m then
+    centre = CFG.offsets.index(0.0)
+    assert abs(free[centre] - (50.0 - P.length - 20.0)) <= FREE_STEP
+    later = _free(w, 20.0, 12.0, t=3.0)[centre]  # 5 m further on a second later
+    assert abs(later - free[centre] - 5.0) <= FREE_STEP
+
+
+def test_the_free_distance_ends_where_the_offset_leaves_the_road() -> None:
+    w = World(road("narrowing"), P, EVAL_SEED_START)  # 8 m wide, narrowing to 3.6 m from 80 m on
+    free = _free(w, 100.0, 10.0)  # the +-2.5 m moves (a 40 m ramp at level 1) run off it within 25 m
+    assert free[0] < 25.0 and free[-1] < 25.0 and free[0] == free[-1]
+    assert free[CFG.offsets.index(0.0)] == 35.0  # the centre stays on it
+    assert np.all(_free(w, 20.0, 10.0) == 35.0)  # the wide part: every offset on the road
