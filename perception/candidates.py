@@ -183,9 +183,16 @@ def allowed_speed(
     past_end = None if line.closed else ahead > float(line.cum[-1])
     seen = cam.visible_distance(pts[:, :2], ahead, (float(p[0]), float(p[1]), float(p[2])), sight, past_end)
     if past_end is None or not (bool(past_end[-1]) and seen >= float(ahead[-1] - ahead[0])):
-        gap = seen - cfg.standoff * params.length - max(0.0, speed) * params.speed_time_constant
-        cap = min(cap, math.sqrt(2.0 * cfg.sight_decel * params.max_decel * max(0.0, gap)))
+        cap = min(cap, _stop_within(seen, speed, params, cfg)[0])
     return max(0.0, cap)
+
+
+def _stop_within(distance: float, speed: float, params: VehicleParams, cfg: CandidateSettings) -> tuple[float, float]:
+    """(the highest speed m/s from which the car stops at `sight_decel` of max_decel, after the speed
+    loop's lag, `standoff` lengths short of `distance` m ahead; the gap m left for braking from
+    `speed` m/s)."""
+    gap = distance - cfg.standoff * params.length - max(0.0, speed) * params.speed_time_constant
+    return math.sqrt(2.0 * cfg.sight_decel * params.max_decel * max(0.0, gap)), gap
 
 
 def free_speed_cap(
@@ -202,8 +209,7 @@ def free_speed_cap(
     if not math.isfinite(free):
         return math.inf, cfg.brake_fraction
     v = max(0.0, speed)
-    gap = free - cfg.standoff * params.length - v * params.speed_time_constant
-    cap = math.sqrt(2.0 * cfg.sight_decel * params.max_decel * max(0.0, gap))
+    cap, gap = _stop_within(free, v, params, cfg)
     if v <= cap:
         return cap, cfg.brake_fraction
     need = v * v / (2.0 * max(gap, 1e-3)) / params.max_decel

@@ -30,6 +30,7 @@ from bridge.cli.train import add_stage_commands, guarded, mpc_tracker, network_c
 from perception.candidates import CandidateSettings
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.pilotnet import PilotNetConfig
+from perception.train.candidate_scores import FREE_RANGE
 from perception.train.dataset import META_FILE, TEACHERS, DatasetSettings, generate_dataset, label_means, vehicle_routes
 from perception.train.free_head import FreeHeadSettings, free_head_meta, train_free_head
 from perception.train.imitation import ImitationResult, ImitationSettings, net_from_checkpoint, run_imitation
@@ -49,7 +50,7 @@ from vehicle.sim.world import evaluation_seeds
 # ranks far obstacles late, and with level 1 from 60 m it drove 18 m/s into boxes it ranked only
 # 15 m ahead. docs/training/report.md has the ablation (relabelling and fine-tuning for the sight,
 # `--sight-tune`, did worse than the sight alone)
-SIGHT = 35.0
+SIGHT = FREE_RANGE  # 35 m; the free-distance labels' default range is this sight
 DAGGER_SEED = 600_000  # first training world of DAgger round 1 (apart from the dataset's 0 .. episodes)
 
 
@@ -291,7 +292,8 @@ def free_tune_stage(
         meta = json.loads((d / META_FILE).read_text())
         relabel_dataset(d, work / "free-labels" / d.name, CandidateSettings(**meta["candidates"]), free_range=sight)
         dirs.append(work / "free-labels" / d.name)
-    epochs = int(torch.load(before, map_location="cpu", weights_only=False)["epoch"])  # the stage before's own count
+    # the stage before's own epoch count (mmap: its tensors are not read; `init` loads them)
+    epochs = int(torch.load(before, map_location="cpu", weights_only=False, mmap=True)["epoch"])
     offsets = len(CandidateSettings().offsets)
     tuned_config = dataclasses.replace(config, free_outputs=offsets, free_range=sight)
     ckpt = work / "free-tune.ckpt"
@@ -325,6 +327,8 @@ def tune_settings(args: argparse.Namespace, epochs: int, more: int) -> Imitation
 
 
 def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+    if args.free_tune_epochs > 0 and args.free_epochs > 0:  # before any stage runs
+        raise ValueError("--free-tune-epochs and --free-epochs both train the free-distance head: give one of them")
     t_all = time.perf_counter()
     out = Path(args.out)
     work = Path(args.work) if args.work else out.parent / "build" / "train"
@@ -371,8 +375,6 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         final_ckpt = sight_stage(args, work, [data_dir, *dagger_dirs], final_ckpt, epochs, config, summary)
         summary.wall_s["sight"] = time.perf_counter() - t0
     cands = CandidateSettings(sight=args.sight) if args.sight else CandidateSettings()
-    if args.free_tune_epochs > 0 and args.free_epochs > 0:
-        raise ValueError("--free-tune-epochs and --free-epochs both train the free-distance head: give one of them")
     if args.free_tune_epochs > 0:
         t0 = time.perf_counter()
         final_ckpt, config = free_tune_stage(args, work, [data_dir, *dagger_dirs], final_ckpt, config, summary)

@@ -207,10 +207,11 @@ class LvdNmpcPolicy:
             k = int(np.argmin(np.abs(offsets - offsets[k]) + 10.0 * levels))
         driven = cfg
         if perception.free is not None:  # a stop short of what the chosen offset runs into; car following
-            caps = np.array([free_speed_cap(float(f), v0, p, cfg)[0] for f in perception.free])
+            limits = [free_speed_cap(float(f), v0, p, cfg) for f in perception.free]  # per offset
             if w >= STOP_WIDTH:  # steer clear of what the chosen offset cannot stop short of
-                k = chooser.avoid(k, perception.scores, np.repeat(caps < v0, len(cfg.levels)))
-            cap, fraction = free_speed_cap(float(perception.free[k // len(cfg.levels)]), v0, p, cfg)
+                blocked = np.repeat([c < v0 for c, _ in limits], len(cfg.levels))
+                k = chooser.avoid(k, perception.scores, blocked)
+            cap, fraction = limits[k // len(cfg.levels)]
             top = min(top, cap)
             if fraction > cfg.brake_fraction:  # too fast for the planning deceleration: brake harder
                 driven = dataclasses.replace(cfg, brake_fraction=fraction)

@@ -244,9 +244,9 @@ def free_distances(
     the car's centre can travel along the route, following that offset's lateral move (its
     level-1 candidate's ramp, the target held after it), before its footprint (widened by
     HIT_MARGIN of its width each side) meets an obstacle where it is at t (the other cars frozen
-    where they are, so a lead car's gap) or leaves the road. `sight` (m, finite) where nothing within `sight` of the
-    car's front is in the way. What the network's free-distance
-    head learns and LVD-NMPC's speed cap (`perception.candidates.free_speed_cap`) reads."""
+    where they are, so a lead car's gap) or leaves the road; `sight` (m, finite) where nothing
+    within `sight` of the car's front is in the way. What the network's free-distance head learns
+    and LVD-NMPC's speed cap (`perception.candidates.free_speed_cap`) reads."""
     if not np.isfinite(sight) or sight <= 0.0:
         raise ValueError(f"free_distances needs a finite positive sight, got {sight}")
     p = world.params

@@ -84,10 +84,16 @@ def with_free_head(net: LvdNet, candidates: CandidateSettings, params: VehiclePa
     range, the vehicle's camera range where the settings give none), every other weight kept."""
     config = replace(net.config, free_outputs=len(candidates.offsets), free_range=sight_of(candidates, params))
     out = LvdNet(config)
-    missing, unexpected = out.load_state_dict(net.state_dict(), strict=False)
-    if unexpected or any(not k.startswith("free_head.") for k in missing):
-        raise ValueError(f"the network does not fit a free-distance head: missing {missing}, unexpected {unexpected}")
+    load_without_head(out, net.state_dict(), "the network")
     return out
+
+
+def load_without_head(net: LvdNet, state: dict[str, torch.Tensor], source: str) -> None:
+    """Load `state` into `net`, which may have a free-distance head that `state` lacks (it starts
+    fresh); ValueError (naming `source`) for any other key missing or left over."""
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    if unexpected or any(not k.startswith("free_head.") for k in missing):
+        raise ValueError(f"{source}: its weights do not fit this network: missing {missing}, unexpected {unexpected}")
 
 
 def _shard_paths(directories: Sequence[Path]) -> list[Path]:
@@ -270,6 +276,7 @@ __all__ = [
     "FreeHeadSettings",
     "free_head_meta",
     "free_loss",
+    "load_without_head",
     "train_free_head",
     "with_free_head",
 ]

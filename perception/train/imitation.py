@@ -40,6 +40,7 @@ from perception.train.chunk_model import ChunkModel, imitation_loss, jitter, reg
 from perception.train.chunks import ChunkSet, collate, stack_scores
 from perception.train.dataset import LvdDataset
 from perception.train.distributed import DistInfo, all_mean, barrier, init_from_env, shutdown, spawn, wrap
+from perception.train.free_head import load_without_head
 from vehicle.progress import Progress, is_quiet, set_quiet
 from vehicle.progress import say as say_line
 
@@ -346,9 +347,7 @@ def _start_from(net: LvdNet, path: Path, result: ImitationResult) -> int:
     """Load checkpoint `path`'s weights into `net` (only the free-distance head may be missing from
     it) and its history into `result`; returns its epoch."""
     ckpt = load_checkpoint(path)
-    missing, unexpected = net.load_state_dict(ckpt["model"], strict=False)
-    if unexpected or any(not k.startswith("free_head.") for k in missing):
-        raise ValueError(f"{path}: its weights do not fit this network: missing {missing}, unexpected {unexpected}")
+    load_without_head(net, ckpt["model"], str(path))
     result.history = [EpochRecord(**r) for r in ckpt.get("history", [])]
     result.step_losses = list(ckpt.get("step_losses", []))
     return int(ckpt.get("epoch", 0))

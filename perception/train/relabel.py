@@ -3,11 +3,11 @@
 The candidate scores, the candidates' level 1 (`allowed`), the traversable width `w` and the free
 distances (`free`) of a shard come from the simulator's truth at each frame's pose and speed
 (`dataset.truth_labels`); the frames, the teacher's curvature, steering and speed labels do not
-depend on the candidates. So a
-change of `CandidateSettings` (e.g. the sight the teacher's scores may use, which sets how fast
-level 1 drives) needs only those labels again: the world is rebuilt from the shard's route and
-seed, the drive from its states, and the new shard written beside the old ones' directory (seconds
-an episode instead of the minutes rendering takes). Shards already written are kept (resumable).
+depend on the candidates. So a change of `CandidateSettings` (e.g. the sight the teacher's scores
+may use, which sets how fast level 1 drives) needs only those labels again: the world is rebuilt
+from the shard's route and seed, the drive from its states, and the new shard written beside the
+old ones' directory (seconds an episode instead of the minutes rendering takes). Shards already
+written are kept (resumable).
 """
 
 from __future__ import annotations
