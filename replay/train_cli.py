@@ -3,44 +3,46 @@
 `lvd train all` runs, each stage resumable from its checkpoint: the teacher's dataset, imitation,
 `--dagger-rounds` DAgger rounds (`replay.eval.dagger`: the learner drives training worlds mixed with
 the camera-limited expert, the drive is labelled, and the network is fine-tuned on the dataset and
-every round so far, the learning-rate schedule restarted), the (c, w) Q-learning and its ablation
-(`--q-steps` > 0), PilotNet, the report and the weights. It lives here, above bridge, because the
-DAgger rounds drive the evaluation's closed loop (`replay.eval.closed_loop`).
+every round so far, the learning-rate schedule restarted), the fine-tuning with the free-distance
+head and `--free-dagger-rounds` DAgger rounds driven with it (`replay.train_stages`), the (c, w)
+Q-learning and its ablation (`--q-steps` > 0), PilotNet, the report and the weights. It lives here,
+above bridge, because the DAgger rounds drive the evaluation's closed loop (`replay.eval.closed_loop`).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import shlex
-import shutil
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from bridge.cli.conventions import add_list, add_out, add_preset, add_verbosity, apply_verbosity
 from bridge.cli.train import add_stage_commands, guarded, mpc_tracker, network_config, run_stage_command, say
 from perception.candidates import CandidateSettings
-from perception.lvd_net import LvdNet, LvdNetConfig
+from perception.lvd_net import LvdNet
 from perception.pilotnet import PilotNetConfig
 from perception.train.candidate_scores import FREE_RANGE
-from perception.train.dataset import META_FILE, TEACHERS, DatasetSettings, generate_dataset, label_means, vehicle_routes
+from perception.train.dataset import TEACHERS, DatasetSettings, generate_dataset, vehicle_routes
 from perception.train.free_head import FreeHeadSettings, free_head_meta, train_free_head
-from perception.train.imitation import ImitationResult, ImitationSettings, net_from_checkpoint, run_imitation
+from perception.train.imitation import ImitationSettings, net_from_checkpoint, run_imitation
 from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import EvalEpisode, QSettings, run_policy, save_q_checkpoint, train_q
-from perception.train.relabel import relabel_dataset
-from perception.train.report import STANDARD_NOTES, DaggerRound, TrainingSummary, write_report
+from perception.train.report import STANDARD_NOTES, TrainingSummary, write_report
 from perception.weights import save_model
-from replay.eval.dagger import DaggerSettings, collect_round
-from vehicle.camera import sight_range
+from replay.train_stages import (
+    FREE_DAGGER_SEED,
+    FREE_DAGGER_WEIGHT,
+    dagger_stage,
+    free_dagger_stage,
+    free_tune_stage,
+    sight_stage,
+    weights_meta,
+)
 from vehicle.params import preset
 from vehicle.progress import Progress
 from vehicle.sim.world import evaluation_seeds
@@ -132,6 +134,34 @@ def _add_all(sub: Any) -> None:
         default=0,
         help="instead: epochs of a free-distance head on the finished network, the rest frozen (measured no gain)",
     )
+    al.add_argument(
+        "--free-dagger-rounds",
+        type=int,
+        default=1,
+        help="DAgger rounds after the free-distance fine-tuning, the learner driving with its head (default 1)",
+    )
+    al.add_argument(
+        "--free-dagger-episodes", type=int, default=96, help="episodes per free-distance DAgger round (default 96)"
+    )
+    al.add_argument(
+        "--free-dagger-beta",
+        type=float,
+        default=0.25,
+        help="the teacher's share of the first free-distance DAgger round, halved each round (default 0.25)",
+    )
+    al.add_argument(
+        "--free-dagger-seed",
+        type=int,
+        default=FREE_DAGGER_SEED,
+        help=f"first training world of the first free-distance DAgger round (default {FREE_DAGGER_SEED})",
+    )
+    al.add_argument(
+        "--free-dagger-weight",
+        type=float,
+        default=FREE_DAGGER_WEIGHT,
+        help="weight of the free-distance loss in those rounds' fine-tuning (default "
+        f"{FREE_DAGGER_WEIGHT:g}; the free-distance fine-tuning's is 1)",
+    )
     al.add_argument("--dagger-lr", type=float, default=2.5e-4, help="Adam's learning rate of the fine-tuning")
     al.add_argument(
         "--dagger-seed", type=int, default=DAGGER_SEED, help=f"first training world of round 1 (default {DAGGER_SEED})"
@@ -166,169 +196,11 @@ def ablation(
     return out
 
 
-def _weights_meta(
-    args: argparse.Namespace,
-    command: str,
-    summary: TrainingSummary,
-    data_dir: Path,
-    last: ImitationResult | None,
-    stage: str,
-    candidates: CandidateSettings | None = None,
-) -> dict[str, Any]:
-    """The metadata of a weight file: how it was made, its validation figures (`last`'s final epoch)
-    and, unless the (c, w) Q-learning retrained the Q layers (the policy then drives the curvature
-    path), the route-relative candidates its scores are for."""
-    meta: dict[str, Any] = {
-        "command": command,
-        "seed": args.seed,
-        "vehicle": args.preset,
-        "camera_hz": summary.dataset.get("settings", {}).get("camera_hz"),  # type: ignore[attr-defined]
-        "dataset_samples": summary.dataset.get("samples"),
-        "routes": vehicle_routes(args.preset),
-        "stage": stage,
-    }
-    meta["label_mean_c"], meta["label_mean_w"] = label_means(data_dir)
-    if last is not None and last.history:
-        end = last.history[-1]
-        meta.update(val_mae_c=end.val_mae_c, val_mae_w=end.val_mae_w, mean_mae_c=end.mean_mae_c)
-    if stage != "imitation+qlearn":
-        meta["route_candidates"] = asdict(candidates or CandidateSettings())
-    return meta
-
-
-def dagger_stage(
-    args: argparse.Namespace,
-    work: Path,
-    data_dir: Path,
-    im_ckpt: Path,
-    config: LvdNetConfig,
-    summary: TrainingSummary,
-) -> tuple[Path, list[Path], int]:
-    """`--dagger-rounds` rounds after imitation (module docstring); returns the last round's checkpoint,
-    the rounds' shard directories and the epochs trained so far.
-
-    Each round drives with the network of the checkpoint before it (written as `dagger-<r>/learner.pt`,
-    the int8 file the daemon loads), collects into `dagger-<r>/` and fine-tunes a copy of that
-    checkpoint as `dagger-<r>.ckpt` on the dataset and every round so far; a round whose shards or
-    epochs exist is resumed, not redone."""
-    settings = DaggerSettings(
-        episodes=args.dagger_episodes, beta0=args.dagger_beta0, seed=args.dagger_seed, max_time=args.max_time
-    )
-    routes = vehicle_routes(args.preset)
-    before, epochs, dirs = im_ckpt, args.epochs, []
-    for r in range(1, args.dagger_rounds + 1):
-        rdir = work / f"dagger-{r}"
-        rdir.mkdir(parents=True, exist_ok=True)
-        learner = rdir / "learner.pt"
-        if not learner.exists():  # the shards already driven were driven by this file: keep it
-            net, _ = net_from_checkpoint(before)
-            save_model(
-                net,
-                learner,
-                config=config,
-                metadata=_weights_meta(
-                    args,
-                    summary.command,
-                    summary,
-                    data_dir,
-                    None,
-                    "imitation" if r == 1 else "imitation+dagger",
-                    CandidateSettings(sight=args.sight or None),  # it drives as the shipped weights will
-                ),
-                int8=True,
-            )
-        collected = collect_round(learner, rdir, r, routes, settings, DatasetSettings(), config)
-        dirs.append(rdir)
-        ckpt = work / f"dagger-{r}.ckpt"
-        result = fine_tune(args, before, ckpt, [data_dir, *dirs], epochs, config)
-        summary.dagger.append(DaggerRound(r, settings.beta(r), collected, result))
-        before, epochs = ckpt, epochs + args.dagger_epochs
-    return before, dirs, epochs
-
-
-def sight_stage(
-    args: argparse.Namespace,
-    work: Path,
-    data_dirs: list[Path],
-    before: Path,
-    epochs: int,
-    config: LvdNetConfig,
-    summary: TrainingSummary,
-) -> Path:
-    """`--sight-tune`: the dataset and every DAgger round relabelled for candidates that trust the camera
-    `args.sight` m (`perception.train.relabel`; level 1 then drives slower where the road beyond is
-    unseen), and a copy of the last checkpoint fine-tuned `--dagger-epochs` on them; returns it."""
-    cands = CandidateSettings(sight=args.sight)
-    root = work / f"sight-{args.sight:g}"
-    relabelled = []
-    for d in data_dirs:
-        relabel_dataset(d, root / d.name, cands)
-        relabelled.append(root / d.name)
-    ckpt = work / f"sight-{args.sight:g}.ckpt"
-    summary.sight = args.sight
-    summary.sight_tuning = fine_tune(args, before, ckpt, relabelled, epochs, config)
-    return ckpt
-
-
-def free_tune_stage(
-    args: argparse.Namespace,
-    work: Path,
-    data_dirs: list[Path],
-    before: Path,
-    config: LvdNetConfig,
-    summary: TrainingSummary,
-) -> tuple[Path, LvdNetConfig]:
-    """`--free-tune-epochs`: the network of `before` with a free-distance head (one output per
-    candidate offset, its range the candidates' sight), fine-tuned with it on every dataset
-    (`perception.train.free_head`'s labels; a dataset made before them relabelled into
-    `free-labels/`, its other labels as they were) at `--dagger-lr`, the schedule restarted at the
-    epochs `before` has trained; returns its checkpoint and config."""
-    sight = args.sight or sight_range(preset(args.preset))
-    dirs = []
-    for d in data_dirs:
-        if _has_free_labels(d):
-            dirs.append(d)
-            continue
-        meta = json.loads((d / META_FILE).read_text())
-        relabel_dataset(d, work / "free-labels" / d.name, CandidateSettings(**meta["candidates"]), free_range=sight)
-        dirs.append(work / "free-labels" / d.name)
-    # the stage before's own epoch count (mmap: its tensors are not read; `init` loads them)
-    epochs = int(torch.load(before, map_location="cpu", weights_only=False, mmap=True)["epoch"])
-    offsets = len(CandidateSettings().offsets)
-    tuned_config = dataclasses.replace(config, free_outputs=offsets, free_range=sight)
-    ckpt = work / "free-tune.ckpt"
-    settings = tune_settings(args, epochs, args.free_tune_epochs)
-    summary.free_tuning = run_imitation(dirs, ckpt, tuned_config, settings, resume=True, init=before)
-    return ckpt, tuned_config
-
-
-def _has_free_labels(directory: Path) -> bool:
-    """Whether a dataset's shards carry the free distances (its first shard's arrays say)."""
-    shards = json.loads((directory / META_FILE).read_text())["shards"]
-    with np.load(directory / shards[0]) as z:
-        return "free" in z.files
-
-
-def fine_tune(
-    args: argparse.Namespace, before: Path, ckpt: Path, data: list[Path], epochs: int, config: LvdNetConfig
-) -> ImitationResult | None:
-    """`--dagger-epochs` more epochs on `data` into `ckpt`, a copy of the checkpoint `before` made
-    once (a resumed run continues it), at `--dagger-lr` with the schedule restarted at `epochs`."""
-    if not ckpt.exists():
-        shutil.copyfile(before, ckpt)
-    return run_imitation(data, ckpt, config, tune_settings(args, epochs, args.dagger_epochs), resume=True)
-
-
-def tune_settings(args: argparse.Namespace, epochs: int, more: int) -> ImitationSettings:
-    """`more` epochs after the `epochs` trained, at `--dagger-lr`, the schedule restarted there."""
-    return ImitationSettings(
-        epochs=epochs + more, seed=args.seed, lr=args.dagger_lr, schedule_start=epochs, max_steps=args.max_steps
-    )
-
-
 def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if args.free_tune_epochs > 0 and args.free_epochs > 0:  # before any stage runs
         raise ValueError("--free-tune-epochs and --free-epochs both train the free-distance head: give one of them")
+    if args.free_dagger_rounds > 0 and args.free_tune_epochs <= 0:  # the rounds drive with the head
+        say("train all: --free-tune-epochs 0 (no free-distance head): the free-distance DAgger rounds are skipped")
     t_all = time.perf_counter()
     out = Path(args.out)
     work = Path(args.work) if args.work else out.parent / "build" / "train"
@@ -377,8 +249,14 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     cands = CandidateSettings(sight=args.sight) if args.sight else CandidateSettings()
     if args.free_tune_epochs > 0:
         t0 = time.perf_counter()
-        final_ckpt, config = free_tune_stage(args, work, [data_dir, *dagger_dirs], final_ckpt, config, summary)
+        final_ckpt, config, tuned_dirs = free_tune_stage(
+            args, work, [data_dir, *dagger_dirs], final_ckpt, config, summary
+        )
         summary.wall_s["free-tune"] = time.perf_counter() - t0
+        if args.free_dagger_rounds > 0:
+            t0 = time.perf_counter()
+            final_ckpt = free_dagger_stage(args, work, summary, tuned_dirs, final_ckpt, config)
+            summary.wall_s["free-dagger"] = time.perf_counter() - t0
     if args.free_epochs > 0:
         t0 = time.perf_counter()
         free_settings = FreeHeadSettings(epochs=args.free_epochs, seed=args.seed)
@@ -417,9 +295,11 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         last, stage = summary.sight_tuning, f"{stage}+sight"
     if summary.free_tuning is not None:
         last, stage = summary.free_tuning, f"{stage}+free-tune"
+    if summary.free_dagger:
+        last, stage = summary.free_dagger[-1].result, f"{stage}+free-dagger"
     if summary.free_head is not None:
         stage = f"{stage}+free-head"
-    meta = _weights_meta(args, command, summary, data_dir, last, stage, cands)
+    meta = weights_meta(args, command, summary, data_dir, last, stage, cands)
     if summary.free_head is not None:
         meta.update(free_head_meta(summary.free_head))
     summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=net.config, metadata=meta, int8=True)

@@ -9,6 +9,7 @@ Q-learning ran) and the weight hashes.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -47,6 +48,9 @@ class TrainingSummary:
     qlearn: QResult | None = None
     free_tuning: ImitationResult | None = None  # the fine-tuning with the free-distance head (`--free-tune-epochs`)
     free_head: FreeHeadResult | None = None  # the free-distance head's frozen stage (`--free-epochs`)
+    free_dagger: list[DaggerRound] = field(
+        default_factory=list
+    )  # the rounds driven with the head (`--free-dagger-rounds`)
     pilotnet: PilotNetResult | None = None
     ablation: list[EvalEpisode] = field(default_factory=list)
     weights: dict[str, str] = field(default_factory=dict)  # file -> sha256
@@ -117,12 +121,19 @@ def epoch_table(history: Sequence[EpochRecord]) -> list[str]:
     return lines
 
 
-def dagger_section(rounds: Sequence[DaggerRound]) -> list[str]:
+DAGGER_TITLE = "## DAgger (the learner drives, mixed with the teacher; the teacher labels; fine-tuned on all so far)"
+FREE_DAGGER_TITLE = (
+    "## DAgger with the free-distance head (`--free-dagger-rounds`: the learner drives with its speed cap and "
+    "avoidance; fine-tuned with the head on all so far)"
+)
+
+
+def dagger_section(rounds: Sequence[DaggerRound], title: str = DAGGER_TITLE) -> list[str]:
     """The DAgger rounds: what each drove and what its fine-tuning reached (validated on the dataset's
     and the rounds' episodes together, so its rows do not compare one for one with imitation's)."""
     if not rounds:
         return []
-    lines = ["## DAgger (the learner drives, mixed with the teacher; the teacher labels; fine-tuned on all so far)", ""]
+    lines = [title, ""]
     for rnd in rounds:
         c = rnd.collection
         share = c.get("teacher_share")
@@ -133,8 +144,20 @@ def dagger_section(rounds: Sequence[DaggerRound]) -> list[str]:
             "",
         ]
         if rnd.result is not None and rnd.result.history:
-            lines += [*epoch_table(rnd.result.history[-2:]), ""]
+            shown = rnd.result.history[-2:]
+            lines += [*epoch_table(shown), ""]
+            if any(math.isfinite(r.val_mae_free) for r in shown):  # fine-tuned with the head
+                lines += [*free_mae_table(shown), ""]
     return lines
+
+
+def free_mae_table(records: Sequence[EpochRecord]) -> list[str]:
+    """The free-distance head's validation MAE per epoch against the mean predictor's."""
+    return [
+        "| epoch | val MAE free (m) | mean-predictor MAE free |",
+        "|---|---|---|",
+        *[f"| {r.epoch} | {r.val_mae_free:.2f} | {r.mean_mae_free:.2f} |" for r in records],
+    ]
 
 
 def free_head_section(result: FreeHeadResult | None) -> list[str]:
@@ -227,11 +250,10 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
             "",
             *epoch_table(tuned.history[-2:]),
             "",
-            "| epoch | val MAE free (m) | mean-predictor MAE free |",
-            "|---|---|---|",
-            *[f"| {r.epoch} | {r.val_mae_free:.2f} | {r.mean_mae_free:.2f} |" for r in tuned.history[-2:]],
+            *free_mae_table(tuned.history[-2:]),
             "",
         ]
+    lines += dagger_section(summary.free_dagger, FREE_DAGGER_TITLE)
     lines += free_head_section(summary.free_head)
     q = summary.qlearn
     if q is not None:

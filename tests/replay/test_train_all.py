@@ -1,6 +1,6 @@
 """`lvd train all` end to end on tiny data: every stage, one DAgger round, the fine-tuning with the
-free-distance head, the report and the weights; run again, every stage resumes from what it wrote
-instead of redoing it."""
+free-distance head, one DAgger round driven with that head, the report and the weights; run again,
+every stage resumes from what it wrote instead of redoing it."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ SMOKE = [
     "train", "all", "--seed", "0", "--episodes", "2", "--epochs", "1", "--pilot-epochs", "1",
     "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
     "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune", "--free-tune-epochs", "1",
+    "--free-dagger-rounds", "1", "--free-dagger-episodes", "1", "--free-dagger-seed", "510000",
 ]  # fmt: skip
 
 
@@ -42,12 +43,24 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     for part in ("dataset", "dagger-1"):  # relabelled for the sight
         assert json.loads((work / "sight-20" / part / "meta.json").read_text())["candidates"]["sight"] == 20.0
     net, meta = load_lvd(out / "lvd.pt")
-    assert meta["stage"] == "imitation+dagger+sight+free-tune" and meta["route_candidates"]["sight"] == 20.0
+    assert meta["stage"] == "imitation+dagger+sight+free-tune+free-dagger"
+    assert meta["route_candidates"]["sight"] == 20.0
     # the free-distance head learnt with the rest for one more epoch, its range the candidates' sight
     assert net.free_head is not None and net.config.free_range == 20.0
     tuned = torch.load(work / "free-tune.ckpt", weights_only=False)
     assert tuned["epoch"] == 4 and np.isfinite(tuned["history"][-1]["val_mae_free"])
     assert "## Fine-tuned with the free-distance head" in report and "| free-tune |" in report
+    # the round after it drove with the head: its learner file has one, its shards the free labels
+    free_round = json.loads((work / "free-dagger-1" / "meta.json").read_text())
+    assert free_round["episodes"] == 1 and free_round["beta"] == 0.25 and free_round["samples"] > 0
+    learner, learner_meta = load_lvd(work / "free-dagger-1" / "learner.pt")
+    assert learner.free_head is not None and learner_meta["stage"] == "free-tune"
+    with np.load(next((work / "free-dagger-1").glob("dagger-1-*-510000.npz"))) as z:
+        assert z["free"].shape[1] == net.config.free_outputs
+    again = torch.load(work / "free-dagger-1.ckpt", weights_only=False)
+    assert again["epoch"] == 5 and np.isfinite(again["history"][-1]["val_mae_free"])
+    assert again["settings"]["free_weight"] == 4.0 and tuned["settings"]["free_weight"] == 1.0
+    assert "## DAgger with the free-distance head" in report and "| free-dagger |" in report
     assert "## DAgger" in report and "Round 1: the teacher's share beta 0.50" in report
     assert "## Relabelled for a sight of 20 m" in report
     assert "| dagger |" in report and "| sight |" in report  # their wall times in the stage table
@@ -56,7 +69,7 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
 def test_shipped_weights_are_the_last_stages(trained: tuple[Path, Path, str]) -> None:
     out, work, _ = trained
     net, _ = load_lvd(out / "lvd.pt")
-    tuned = torch.load(work / "sight-20.ckpt", weights_only=False)["model"]
+    tuned = torch.load(work / "free-dagger-1.ckpt", weights_only=False)["model"]
     imitation = torch.load(work / "imitation.ckpt", weights_only=False)["model"]
     name = "q_latent.weight"  # trained in imitation (the candidates' ranking) and in the fine-tuning
     assert not torch.equal(tuned[name], imitation[name])  # the fine-tuning moved the network
@@ -73,3 +86,4 @@ def test_a_second_run_resumes_every_stage(trained: tuple[Path, Path, str], capfd
     assert "[dagger round 1" not in err  # the shard was kept, nothing driven again
     assert "resumed" in err and shard.stat().st_mtime_ns == stamp
     assert "resumed free-tune.ckpt" in err.replace(str(work) + "/", "")
+    assert "resumed free-dagger-1.ckpt" in err.replace(str(work) + "/", "")
