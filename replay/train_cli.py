@@ -137,8 +137,8 @@ def _add_all(sub: Any) -> None:
     al.add_argument(
         "--free-dagger-rounds",
         type=int,
-        default=1,
-        help="DAgger rounds after the free-distance fine-tuning, the learner driving with its head (default 1)",
+        default=2,
+        help="DAgger rounds after the free-distance fine-tuning, the learner driving with its head (default 2)",
     )
     al.add_argument(
         "--free-dagger-episodes", type=int, default=96, help="episodes per free-distance DAgger round (default 96)"
