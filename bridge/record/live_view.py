@@ -46,6 +46,7 @@ BACKLOG_BYTES: Final = 2 << 20  # bytes the view may lag beyond the socket's buf
 AUTO_FLUSH_BYTES: Final = 256 << 10  # a batch this large is sent without waiting for `flush`
 START_TIMEOUT_S: Final = 30.0  # s for the view's process to listen (an interpreter start and the SDK import)
 SOCKET_BUFFER: Final = 512 << 10  # bytes asked of the kernel for the local socket (Linux doubles it)
+FAIL_RC_WAIT: Final = 0.2  # s the writer waits, once, for an ended view process's exit status (the log line names it)
 
 
 def is_loopback(host: str) -> bool:
@@ -250,7 +251,10 @@ class LiveView:
 
     def _fail(self, exc: BaseException) -> None:
         self._failed = True
-        rc = self._process.poll()
+        try:  # its socket can close before the kernel has finished its exit: wait a moment for the rc
+            rc: int | None = self._process.wait(FAIL_RC_WAIT)
+        except subprocess.TimeoutExpired:
+            rc = None
         log.error("live view stopped (%s; its process %s); the log goes on without it", exc,
                   "still running" if rc is None else f"ended with rc {rc}")  # fmt: skip
         self.dropped += sum(records for _, records in self._out_batches)  # never reached the view

@@ -128,10 +128,17 @@ def test_the_log_goes_on_when_the_view_process_dies(tmp_path: Path, caplog: pyte
             process = psutil.Process(view.pid)
             while process.status() != psutil.STATUS_ZOMBIE:  # dead, not reaped: the view reaps its own
                 time.sleep(0.01)
-            for i in range(20, 60):
-                writer.write(samples.odometry(i))
-                if i % 10 == 0:
+            # a zombie's other threads may still hold its end of the socket for a moment, so the
+            # first sends can still be taken: the drop is counted once the socket says so
+            n, deadline = 20, time.monotonic() + 5.0
+            while n < 60 or (view.dropped == 0 and time.monotonic() < deadline):
+                writer.write(samples.odometry(n))
+                n += 1
+                if n % 10 == 0:
                     assert writer.flush()
+                    if n >= 60:
+                        time.sleep(0.01)
+            assert writer.flush()
         assert view.dropped > 0
     assert any("live view stopped" in r.message and "rc -9" in r.message for r in caplog.records)
-    assert len(list(read_log(writer.run_dir, topics=["/lvd/odometry"]))) == 60  # nothing lost in the log
+    assert len(list(read_log(writer.run_dir, topics=["/lvd/odometry"]))) == n  # nothing lost in the log
