@@ -91,7 +91,9 @@ def dagger_stage(
         episodes=args.dagger_episodes, beta0=args.dagger_beta0, seed=args.dagger_seed, max_time=args.max_time
     )
     rounds = Rounds("dagger", args.dagger_rounds, settings, ("imitation", "imitation+dagger"))
-    return run_rounds(rounds, args, work, summary, [data_dir], im_ckpt, args.epochs, config)
+    run = run_rounds(rounds, args, work, summary, [data_dir], im_ckpt, args.epochs, config)
+    summary.dagger.extend(run.rounds)
+    return run.last, run.dirs, run.epochs
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,17 @@ class Rounds:
     free_weight: float | None = None  # the fine-tuning's free-distance loss weight (None: the default)
 
 
+@dataclass(frozen=True)
+class RoundsRun:
+    """What `run_rounds` did: the last checkpoint, the rounds' shard directories, the epochs
+    trained so far and each round's summary (for the stage to file in the report)."""
+
+    last: Path
+    dirs: list[Path]
+    epochs: int
+    rounds: list[DaggerRound]
+
+
 def run_rounds(
     rounds: Rounds,
     args: argparse.Namespace,
@@ -115,15 +128,15 @@ def run_rounds(
     before: Path,
     epochs: int,
     config: LvdNetConfig,
-) -> tuple[Path, list[Path], int]:
+) -> RoundsRun:
     """Each round drives with the network of the checkpoint before it (written as
     `<name>-<r>/learner.pt`, the int8 file the daemon loads), collects into `<name>-<r>/` and
     fine-tunes a copy of that checkpoint as `<name>-<r>.ckpt` on `data_dirs` and every round so far;
     a round whose shards or epochs exist is resumed, not redone. Returns the last checkpoint, the
-    rounds' directories and the epochs trained; each round is appended to the summary's list."""
+    rounds' directories, the epochs trained and the rounds' summaries (`RoundsRun`)."""
     routes = vehicle_routes(args.preset)
     dirs: list[Path] = []
-    done = summary.dagger if rounds.name == "dagger" else summary.free_dagger
+    done: list[DaggerRound] = []
     for r in range(1, rounds.count + 1):
         rdir = work / f"{rounds.name}-{r}"
         rdir.mkdir(parents=True, exist_ok=True)
@@ -140,7 +153,7 @@ def run_rounds(
         result = fine_tune(args, before, ckpt, [*data_dirs, *dirs], epochs, config, rounds.free_weight)
         done.append(DaggerRound(r, rounds.settings.beta(r), collected, result))
         before, epochs = ckpt, epochs + args.dagger_epochs
-    return before, dirs, epochs
+    return RoundsRun(before, dirs, epochs, done)
 
 
 def sight_stage(
@@ -254,14 +267,16 @@ def free_dagger_stage(
     )
     stages = ("free-tune", "free-tune+free-dagger")
     rounds = Rounds("free-dagger", args.free_dagger_rounds, settings, stages, args.free_dagger_weight)
-    last, _, _ = run_rounds(rounds, args, work, summary, data_dirs, before, checkpoint_epoch(before), config)
-    return last
+    run = run_rounds(rounds, args, work, summary, data_dirs, before, checkpoint_epoch(before), config)
+    summary.free_dagger.extend(run.rounds)
+    return run.last
 
 
 __all__ = [
     "FREE_DAGGER_SEED",
     "FREE_DAGGER_WEIGHT",
     "Rounds",
+    "RoundsRun",
     "checkpoint_epoch",
     "dagger_stage",
     "fine_tune",
