@@ -137,8 +137,14 @@ def _add_all(sub: Any) -> None:
     al.add_argument(
         "--free-dagger-rounds",
         type=int,
-        default=2,
-        help="DAgger rounds after the free-distance fine-tuning, the learner driving with its head (default 2)",
+        default=3,
+        help="DAgger rounds after the free-distance fine-tuning, the learner driving with its head (default 3)",
+    )
+    al.add_argument(
+        "--final-epochs",
+        type=int,
+        default=3,
+        help="fine-tuning epochs of the last free-distance DAgger round, the network shipped (default 3)",
     )
     al.add_argument(
         "--free-dagger-episodes", type=int, default=96, help="episodes per free-distance DAgger round (default 96)"

@@ -106,6 +106,8 @@ class Rounds:
     settings: DaggerSettings
     stages: tuple[str, str]
     free_weight: float | None = None  # the fine-tuning's free-distance loss weight (None: the default)
+    # epochs of the last round's fine-tuning (the network the rounds end with); None: `--dagger-epochs`
+    last_epochs: int | None = None
 
 
 @dataclass(frozen=True)
@@ -150,9 +152,10 @@ def run_rounds(
         collected = collect_round(learner, rdir, r, routes, rounds.settings, DatasetSettings(), config)
         dirs.append(rdir)
         ckpt = work / f"{rounds.name}-{r}.ckpt"
-        result = fine_tune(args, before, ckpt, [*data_dirs, *dirs], epochs, config, rounds.free_weight)
+        more = rounds.last_epochs if r == rounds.count and rounds.last_epochs is not None else args.dagger_epochs
+        result = fine_tune(args, before, ckpt, [*data_dirs, *dirs], epochs, config, rounds.free_weight, more)
         done.append(DaggerRound(r, rounds.settings.beta(r), collected, result))
-        before, epochs = ckpt, epochs + args.dagger_epochs
+        before, epochs = ckpt, epochs + more
     return RoundsRun(before, dirs, epochs, done)
 
 
@@ -226,13 +229,14 @@ def fine_tune(
     epochs: int,
     config: LvdNetConfig,
     free_weight: float | None = None,
+    more: int | None = None,
 ) -> ImitationResult | None:
-    """`--dagger-epochs` more epochs on `data` into `ckpt`, a copy of the checkpoint `before` made
-    once (a resumed run continues it), at `--dagger-lr` with the schedule restarted at `epochs`;
-    `free_weight`: the free-distance loss's weight (default ImitationSettings')."""
+    """`more` (default `--dagger-epochs`) more epochs on `data` into `ckpt`, a copy of the checkpoint
+    `before` made once (a resumed run continues it), at `--dagger-lr` with the schedule restarted at
+    `epochs`; `free_weight`: the free-distance loss's weight (default ImitationSettings')."""
     if not ckpt.exists():
         shutil.copyfile(before, ckpt)
-    settings = tune_settings(args, epochs, args.dagger_epochs)
+    settings = tune_settings(args, epochs, args.dagger_epochs if more is None else more)
     if free_weight is not None:
         settings = dataclasses.replace(settings, free_weight=free_weight)
     return run_imitation(data, ckpt, config, settings, resume=True)
@@ -257,8 +261,9 @@ def free_dagger_stage(
     `run_rounds`: `free-dagger-<r>/`): the learner drives with its head live, on
     `--free-dagger-episodes` training worlds from `--free-dagger-seed` with the teacher's share
     `--free-dagger-beta` (halved each round); each fine-tuning `--dagger-epochs` with the head on
-    `data_dirs` and every round so far, the free-distance loss weighted `--free-dagger-weight`.
-    Returns the last checkpoint."""
+    `data_dirs` and every round so far, the free-distance loss weighted `--free-dagger-weight`, the
+    last round's `--final-epochs` (the network shipped: its schedule's low-rate end measured fewer
+    crashes). Returns the last checkpoint."""
     settings = DaggerSettings(
         episodes=args.free_dagger_episodes,
         beta0=args.free_dagger_beta,
@@ -266,7 +271,9 @@ def free_dagger_stage(
         max_time=args.max_time,
     )
     stages = ("free-tune", "free-tune+free-dagger")
-    rounds = Rounds("free-dagger", args.free_dagger_rounds, settings, stages, args.free_dagger_weight)
+    rounds = Rounds(
+        "free-dagger", args.free_dagger_rounds, settings, stages, args.free_dagger_weight, args.final_epochs
+    )
     run = run_rounds(rounds, args, work, summary, data_dirs, before, checkpoint_epoch(before), config)
     summary.free_dagger.extend(run.rounds)
     return run.last

@@ -80,7 +80,7 @@ def add_run_commands(subparsers: Any, add_can_arguments: Any) -> None:
         "--policy",
         choices=POLICY_NAMES,
         default=DEFAULT_POLICY,
-        help=f"default {DEFAULT_POLICY}: the shipped LVD network still hits most obstacles",
+        help=f"driving policy (default {DEFAULT_POLICY})",
     )
     demo.add_argument("--seed", type=int, default=DEFAULT_SEED, help="obstacle seed (default: an evaluation seed)")
     demo.add_argument("--duration", type=float, default=None, help="simulated s; default: until goal or crash")

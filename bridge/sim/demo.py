@@ -36,9 +36,9 @@ from vehicle.sim.world import Outcome
 
 DEFAULT_ROUTE = "straight"
 DEFAULT_SEED = 1_000_002  # an evaluation seed (obstacles the networks never saw): two to go round
-# The demo's default policy. DWA-NMPC, not LVD-NMPC: the shipped LVD network follows the road but
-# does not steer round obstacles yet (docs/eval/report.md); `--policy lvd-nmpc` runs it.
-DEFAULT_POLICY = "dwa-nmpc"
+# The demo's default policy: the paper's method with the shipped weights (on the ten demo worlds,
+# seeds 1,000,000-009, it ends at the goal or stopped before a wall in each; docs/evaluation.md)
+DEFAULT_POLICY = "lvd-nmpc"
 REPORT_PERIOD = 1.0  # s between status lines
 SAMPLE_PERIOD = 0.05  # s between trajectory samples for the summary
 TRUTH_EVERY = 4  # samples between the simulator's obstacles in the log (5 Hz: they move slowly)

@@ -5,9 +5,12 @@ Two ways to set the path, chosen by the weight file (`route_candidates` in its m
   possible candidates"): the route-relative candidates of `perception.candidates` built from the
   car's pose and speed, the network's scores of them (its Q(s, z_d)) choosing one with hysteresis
   (`candidate_choice`); where w (the traversable width) falls below `STOP_WIDTH` the way is closed
-  and the chosen offset's stop is driven. A lateral move keeps its start while its target holds
-  (`perception.candidates.manoeuvre`): rebuilt from the car every tick, its ramp would start flat
-  again and again and the car would drift towards the target far slower than the move planned;
+  and the chosen offset's stop is driven. A stop the scores chose with the way open is driven until
+  the car stands; then, while the free-distance head sees room beyond the standoff (`CREEP_CAP`),
+  the car creeps on at that offset's lowest moving level, capped by the head. A lateral move keeps
+  its start while its target holds (`perception.candidates.manoeuvre`): rebuilt from the car every
+  tick, its ramp would start flat again and again and the car would drift towards the target far
+  slower than the move planned;
 - curvature: z_d = z_ref + z_c from the network's c (the weights trained before the candidates).
 Both track with Q = diag(w), R = diag(1 - w)."""
 
@@ -52,6 +55,11 @@ from vehicle.camera import CameraGeometry
 from vehicle.params import VehicleParams
 
 STOP_WIDTH = 0.1  # w below this: no corridor admits the car (its label is 0 there), drive the stop
+# m/s: standing on a stop the scores ranked first (the way open by w) where the head's cap on that
+# offset still allows this much, the car creeps on at the lowest moving level until the cap falls
+# below it (a network that ranks the stop first 25 m before a wall would stand there for good)
+CREEP_CAP = 1.0
+STANDING = 0.3  # m/s: below this the car stands (a creep may start)
 JUMP_DISTANCE = 20.0  # m from the route: further, the pose jumped (a road is < 10 m wide) and is searched afresh
 
 
@@ -109,6 +117,7 @@ class LvdNmpcPolicy:
         self._route: RouteView | None = None  # the route the hint and the anchor are on
         self._allowed: tuple[float, float] | None = None  # (frame stamp, the candidates' level 1 there, m/s)
         self._drive: CandidateDrive | None = None  # this step's choice, for the log (ControlOutput.candidate)
+        self._creeping = False  # on from a standstill on a stop with room ahead (CREEP_CAP), until the room ends
 
     @property
     def last_drive(self) -> CandidateDrive | None:
@@ -127,6 +136,7 @@ class LvdNmpcPolicy:
         self._drive = None
         self.chosen = None
         self._anchor = None
+        self._creeping = False
         if self.chooser is not None:
             self.chooser.reset()
 
@@ -209,8 +219,11 @@ class LvdNmpcPolicy:
         if perception.free is not None:  # a stop short of what the chosen offset runs into; car following
             limits = [free_speed_cap(float(f), v0, p, cfg) for f in perception.free]  # per offset
             if w >= STOP_WIDTH:  # steer clear of what the chosen offset cannot stop short of
+                k = self._creep(k, state.speed, limits[k // len(cfg.levels)][0])
                 blocked = np.repeat([c < v0 for c, _ in limits], len(cfg.levels))
                 k = chooser.avoid(k, perception.scores, blocked)
+            else:
+                self._creeping = False
             cap, fraction = limits[k // len(cfg.levels)]
             top = min(top, cap)
             if fraction > cfg.brake_fraction:  # too fast for the planning deceleration: brake harder
@@ -227,6 +240,20 @@ class LvdNmpcPolicy:
         out: FloatArray = path
         out[:, 2] = align_heading(out[:, 2], state.heading)
         return out
+
+    def _creep(self, k: int, speed: float, cap: float) -> int:
+        """The candidate to drive for the chosen `k`: its offset's lowest moving level where `k` is a
+        stop and the car creeps (it stood, and the free-distance cap `cap` m/s on that offset allows
+        CREEP_CAP: the head sees room beyond the standoff), else `k`."""
+        offsets, levels = self._grid
+        if levels[k] > 0.0 or cap < CREEP_CAP:
+            self._creeping = False
+            return k
+        self._creeping = self._creeping or speed < STANDING
+        if not self._creeping:
+            return k  # still braking for the stop
+        moving = np.nonzero((offsets == offsets[k]) & (levels > 0.0))[0]
+        return int(moving[np.argmin(levels[moving])])
 
     def _project(self, state: VehicleState, route: RouteView) -> float:
         """Arc length (m) of the vehicle's projection on the route, searched near the last one, or

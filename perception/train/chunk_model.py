@@ -58,17 +58,6 @@ def jitter(frames: Tensor, strength: float) -> Tensor:
     return (frames * gain + offset).clamp(-1.0, 1.0)
 
 
-def fade(frames: Tensor, strength: float) -> Tensor:
-    """Frames [F, 3, h, w] in [-1, 1] with their contrast lowered: each frame's pixels pulled
-    towards that frame's mean by one random share in [0, `strength`) (torch's seeded generator):
-    a box as faint against the asphalt as the darkest lightings make it, on any world."""
-    if strength <= 0.0:
-        return frames
-    keep = 1.0 - strength * torch.rand(1)
-    mean = frames.mean(dim=(1, 2, 3), keepdim=True)
-    return mean + keep * (frames - mean)
-
-
 def imitation_loss(
     pred: Tensor,
     batch: dict[str, Tensor],
@@ -106,4 +95,4 @@ def regret(chosen: NDArray[np.int64], scores: NDArray[np.float32]) -> tuple[floa
     return float(gap.mean()), float(np.mean(gap >= 1.0))
 
 
-__all__ = ["DEFAULT_CANDIDATE", "ChunkModel", "fade", "imitation_loss", "jitter", "regret"]
+__all__ = ["DEFAULT_CANDIDATE", "ChunkModel", "imitation_loss", "jitter", "regret"]

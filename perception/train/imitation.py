@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.train.checkpoint import write_checkpoint
-from perception.train.chunk_model import ChunkModel, fade, imitation_loss, jitter, regret
+from perception.train.chunk_model import ChunkModel, imitation_loss, jitter, regret
 from perception.train.chunks import ChunkSet, collate, stack_scores
 from perception.train.dataset import LvdDataset
 from perception.train.distributed import DistInfo, all_mean, barrier, init_from_env, shutdown, spawn, wrap
@@ -71,9 +71,6 @@ class ImitationSettings:
     # colour jitter of the training frames (`jitter`): per channel gain 1 +- j and offset +- j (of
     # the [-1, 1] range): lightings the dataset's worlds did not have
     colour_jitter: float = 0.15
-    # contrast fading of the training frames (`fade`): each batch's frames keep a random share
-    # in (1 - f, 1] of their contrast; 0: none (the weights shipped before it)
-    contrast_fade: float = 0.0
     max_steps: int | None = None  # per epoch (tests, smoke runs); None: the whole epoch
     log_every: int = 20  # steps between progress lines
     threads: int = 1  # torch threads of a single process (1 measured 2x faster than 2 on the shared cores)
@@ -261,7 +258,7 @@ def train_imitation(
             for step, batch in enumerate(loader):
                 if step >= steps_per_epoch:
                     break
-                frames = jitter(fade(batch["frames"], settings.contrast_fade), settings.colour_jitter)
+                frames = jitter(batch["frames"], settings.colour_jitter)
                 pred = ddp_model(frames, batch["index"], batch["states"], batch["reference"])
                 loss = imitation_loss(
                     pred,

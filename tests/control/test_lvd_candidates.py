@@ -9,7 +9,7 @@ import torch
 
 from control.mpc.settings import MpcSettings
 from control.policies.interface import PerceptionOutput, RouteView, VehicleState
-from control.policies.lvd_nmpc import STOP_WIDTH, LvdNmpcPolicy
+from control.policies.lvd_nmpc import CREEP_CAP, STOP_WIDTH, LvdNmpcPolicy
 from perception.candidates import CandidateSettings, allowed_speed, build_candidates, candidate_grid, free_speed_cap
 from perception.inference import LvdPerception
 from perception.lvd_net import LvdNet, LvdNetConfig
@@ -195,3 +195,36 @@ def test_a_blocked_offset_is_swapped_for_a_free_one_scored_nearly_as_high() -> N
     policy = _policy()
     policy.control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=free))
     assert policy.chosen == centre
+
+
+def test_standing_on_a_stop_with_room_ahead_creeps_until_the_room_ends() -> None:
+    offsets, levels = candidate_grid(CFG)
+    stop = int(np.flatnonzero((offsets == 0.0) & (levels == 0.0))[0])
+    creep = int(np.flatnonzero((offsets == 0.0) & (levels == min(lv for lv in CFG.levels if lv > 0.0)))[0])
+    policy = _policy()
+    standing = VehicleState(stamp=1.0, x=50.0, y=0.0, heading=0.0, speed=0.0)
+    # the scores rank the stop first, w says the way is open and the head sees 15 m free: creep on
+    out = policy.control(standing, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=_scores(stop), free=_free(15.0)))
+    assert policy.chosen == creep and out.speed > 0.0
+    assert free_speed_cap(15.0, 0.0, P, CFG)[0] >= CREEP_CAP
+    # moving now, still on: the creep holds until the head's room ends
+    rolling = VehicleState(stamp=1.1, x=50.1, y=0.0, heading=0.0, speed=1.0)
+    policy.control(rolling, ROUTE, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=_scores(stop), free=_free(15.0)))
+    assert policy.chosen == creep
+    short = CFG.standoff * P.length + 0.05  # just beyond the standoff: the cap allows less than CREEP_CAP
+    assert free_speed_cap(short, 0.0, P, CFG)[0] < CREEP_CAP
+    policy.control(rolling, ROUTE, PerceptionOutput(1.1, 0.0, 0.8, 0.0, scores=_scores(stop), free=_free(short)))
+    assert policy.chosen == stop
+
+
+def test_a_stop_ranked_first_at_speed_or_a_closed_way_is_driven_as_a_stop() -> None:
+    offsets, levels = candidate_grid(CFG)
+    stop = int(np.flatnonzero((offsets == 0.0) & (levels == 0.0))[0])
+    policy = _policy()  # at 12 m/s the stop brakes: nothing to creep from yet
+    policy.control(STATE, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=_scores(stop), free=_free(np.inf)))
+    assert policy.chosen == stop
+    policy = _policy()  # standing where w says no corridor admits the car: no creep, whatever the head says
+    standing = VehicleState(stamp=1.0, x=50.0, y=0.0, heading=0.0, speed=0.0)
+    low = 0.5 * STOP_WIDTH
+    policy.control(standing, ROUTE, PerceptionOutput(0.9, 0.0, low, 0.0, scores=_scores(stop), free=_free(30.0)))
+    assert policy.chosen == stop

@@ -19,6 +19,7 @@ SMOKE = [
     "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
     "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune", "--free-tune-epochs", "1",
     "--free-dagger-rounds", "1", "--free-dagger-episodes", "1", "--free-dagger-seed", "510000",
+    "--final-epochs", "2",
 ]  # fmt: skip
 
 
@@ -58,7 +59,8 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     with np.load(next((work / "free-dagger-1").glob("dagger-1-*-510000.npz"))) as z:
         assert z["free"].shape[1] == net.config.free_outputs
     again = torch.load(work / "free-dagger-1.ckpt", weights_only=False)
-    assert again["epoch"] == 5 and np.isfinite(again["history"][-1]["val_mae_free"])
+    # the last round (here the only one) fine-tuned --final-epochs 2, not --dagger-epochs 1: 4 + 2
+    assert again["epoch"] == 6 and np.isfinite(again["history"][-1]["val_mae_free"])
     assert again["settings"]["free_weight"] == 4.0 and tuned["settings"]["free_weight"] == 1.0
     assert "## DAgger with the free-distance head" in report and "| free-dagger |" in report
     assert "## DAgger" in report and "Round 1: the teacher's share beta 0.50" in report

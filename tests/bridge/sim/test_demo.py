@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.record.log_format import RAW_IMAGE_TOPIC, SCENE_CANDIDATES_TOPIC, static_channels
+from bridge.record.log_format import RAW_IMAGE_TOPIC, SCENE_CANDIDATES_TOPIC, SCENE_DETECTED_TOPIC, static_channels
 from bridge.sim.demo import DEFAULT_POLICY, DEFAULT_ROUTE, DEFAULT_SEED, MAX_REENGAGEMENTS, run_demo
 from replay.log.reader import read_log
 from vehicle.sim.routes import params_for, road
@@ -34,8 +34,8 @@ async def test_demo_reaches_the_goal_around_obstacles(tmp_path: Path) -> None:
     # timeout); the demo's operator engages again, and the drive still reaches the goal
     assert len(result.stops) <= MAX_REENGAGEMENTS, result.stops
     assert all(any(k in r for k in ("stale", "rate", "TIMEOUT")) for r in result.stops), result.stops
-    # at a useful pace: DWA-NMPC holds its speed to what it can stop within its detector's sight
-    # (control.dwa, about 16 m/s) and slows round the obstacles; 8.5-10 m/s on a quiet machine
+    # at a useful pace: LVD-NMPC holds its speed to what it can stop within the 35 m its candidates
+    # trust the camera and slows round the obstacles
     assert result.avg_speed > 0.2 * params_for(DEMO_ROUTE).max_speed, result.avg_speed
     assert result.log_dir is not None
 
@@ -46,11 +46,11 @@ async def test_demo_reaches_the_goal_around_obstacles(tmp_path: Path) -> None:
         prev = last_seq.get(record.topic)
         assert prev is None or record.sequence > prev, (record.topic, prev, record.sequence)
         last_seq[record.topic] = record.sequence
-    # raw images only for rgb8 cameras; candidate trajectories only from LVD-NMPC
+    # raw images only for rgb8 cameras; candidate trajectories only from LVD-NMPC, detected
+    # obstacles only from a policy with a detector (DWA-NMPC)
+    lvd = DEFAULT_POLICY == "lvd-nmpc"
     expected = (
-        set(static_channels())
-        - {RAW_IMAGE_TOPIC}
-        - ({SCENE_CANDIDATES_TOPIC} if DEFAULT_POLICY != "lvd-nmpc" else set())
+        set(static_channels()) - {RAW_IMAGE_TOPIC} - ({SCENE_DETECTED_TOPIC} if lvd else {SCENE_CANDIDATES_TOPIC})
     )
     expected |= {"/perception", "/mpc/solver", "/latency"}
     missing = {t for t in expected if counts[t] == 0}
@@ -60,7 +60,7 @@ async def test_demo_reaches_the_goal_around_obstacles(tmp_path: Path) -> None:
 
 async def test_demo_drives_with_the_shipped_lvd_network(tmp_path: Path) -> None:
     """LVD-NMPC with the shipped weights: the daemon loads them (hash checked), engages and follows
-    the road up to the first obstacle (the network does not go round obstacles yet)."""
+    the road up to the first obstacle."""
     result = await run_demo(route=DEMO_ROUTE, policy="lvd-nmpc", seed=DEMO_SEED, out=tmp_path, duration=8.0)
     assert result.counters.get("engaged", 0) == 1
     assert result.counters.get("gc.collections.gen0", 0) > 0  # the collector's pauses are reported
