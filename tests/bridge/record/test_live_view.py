@@ -162,7 +162,7 @@ def test_a_taken_port_is_a_clear_error() -> None:
 @pytest.mark.timeout(240)
 async def test_a_demo_drive_is_watched_live(tmp_path: Path) -> None:
     """`lvd demo --foxglove`: a client connected while the demo drives gets the camera, the pose and
-    the scene (the plan with its trajectories, the detected and the true obstacles)."""
+    the scene (the plan with its trajectories, the true obstacles)."""
     port = free_loopback_port()
     watched = [IMAGE_TOPIC, POSE_TOPIC, SCENE_PLAN_TOPIC, "/scene/obstacles/true"]
     stop = asyncio.Event()
@@ -199,11 +199,12 @@ async def test_a_demo_drive_is_watched_live(tmp_path: Path) -> None:
 
 
 def _check_demo_log(run_dir: Path) -> None:
-    """The demo's log (mcap library): every channel has a schema; the scene, calibration, both
-    transforms and the Log panel's channel hold valid messages; the JSON records fit their models."""
+    """The demo's log (mcap library): every channel has a schema; the scene (LVD-NMPC's candidates
+    among it), calibration, both transforms and the Log panel's channel hold valid messages; the JSON
+    records fit their models."""
     expected = {
         SCENE_MAP_TOPIC: SceneUpdate, SCENE_PLAN_TOPIC: SceneUpdate, "/scene/obstacles/true": SceneUpdate,
-        "/scene/obstacles/detected": SceneUpdate, CALIBRATION_TOPIC: CameraCalibration, "/tf": FrameTransform,
+        "/scene/candidates": SceneUpdate, CALIBRATION_TOPIC: CameraCalibration, "/tf": FrameTransform,
         "/tf_static": FrameTransform, LOG_TOPIC: Log,
     }  # fmt: skip
     counts: dict[str, int] = dict.fromkeys(expected, 0)
@@ -224,9 +225,9 @@ def _check_demo_log(run_dir: Path) -> None:
                 if model is not None:
                     model.model_validate_json(message.data)
     assert all(counts.values()), counts
-    # the shipped layout opens on it: every channel it names has messages (but LVD-NMPC's candidates:
-    # the demo drives DWA-NMPC; tests/examples/test_example_log.py checks them in an LVD-NMPC log)
-    layout_needs = set(layout_topics(load_layout())) - {"/scene/candidates"}
+    # the shipped layout opens on it: every channel it names has messages (but the detector's
+    # obstacles: the demo drives LVD-NMPC, which has no detector; DWA-NMPC's drives log them)
+    layout_needs = set(layout_topics(load_layout())) - {"/scene/obstacles/detected"}
     present = {c.topic for c in log_info(run_dir).channels if c.messages}
     assert layout_needs <= present, sorted(layout_needs - present)
     static = [r.value for r in read_log(run_dir, topics=["/tf_static"])]
