@@ -22,6 +22,7 @@ import time
 from typing import ClassVar, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from control.mpc.settings import MpcSettings
 from control.policies.candidate_choice import CandidateChooser, ChoiceSettings
@@ -103,6 +104,7 @@ class LvdNmpcPolicy:
         if candidates is not None:
             self._grid = candidate_grid(candidates)  # [K] offsets (m), [K] speed levels
             self.chooser = CandidateChooser(self._grid[0], choice)
+            self._creep_to = _lowest_moving(*self._grid)  # [K]: each candidate's offset at its creep level
         self.chosen: int | None = None  # the candidate driven at the last step
         # (start s m, start offset m, target offset m, length m) of the lateral move being driven
         self._anchor: tuple[float, float, float, float] | None = None
@@ -245,15 +247,11 @@ class LvdNmpcPolicy:
         """The candidate to drive for the chosen `k`: its offset's lowest moving level where `k` is a
         stop and the car creeps (it stood, and the free-distance cap `cap` m/s on that offset allows
         CREEP_CAP: the head sees room beyond the standoff), else `k`."""
-        offsets, levels = self._grid
-        if levels[k] > 0.0 or cap < CREEP_CAP:
+        if self._grid[1][k] > 0.0 or cap < CREEP_CAP:
             self._creeping = False
             return k
         self._creeping = self._creeping or speed < STANDING
-        if not self._creeping:
-            return k  # still braking for the stop
-        moving = np.nonzero((offsets == offsets[k]) & (levels > 0.0))[0]
-        return int(moving[np.argmin(levels[moving])])
+        return int(self._creep_to[k]) if self._creeping else k  # not yet: still braking for the stop
 
     def _project(self, state: VehicleState, route: RouteView) -> float:
         """Arc length (m) of the vehicle's projection on the route, searched near the last one, or
@@ -286,6 +284,14 @@ class LvdNmpcPolicy:
         out[:, 1] += sh * dev[:, 0] + ch * dev[:, 1]
         out[:, 2] += dev[:, 2]
         return out
+
+
+def _lowest_moving(offsets: FloatArray, levels: FloatArray) -> NDArray[np.intp]:
+    """[K] candidate indices: for each candidate, the one of its offset at the lowest speed level above 0."""
+    moving_level = np.where(levels > 0.0, levels, np.inf)
+    same = offsets[:, None] == offsets[None, :]  # [K, K]
+    out: NDArray[np.intp] = np.argmin(np.where(same, moving_level[None, :], np.inf), axis=1)
+    return out
 
 
 def arc_trajectory(c: float, speeds: FloatArray, dt: float) -> FloatArray:

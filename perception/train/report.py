@@ -48,9 +48,8 @@ class TrainingSummary:
     qlearn: QResult | None = None
     free_tuning: ImitationResult | None = None  # the fine-tuning with the free-distance head (`--free-tune-epochs`)
     free_head: FreeHeadResult | None = None  # the free-distance head's frozen stage (`--free-epochs`)
-    free_dagger: list[DaggerRound] = field(
-        default_factory=list
-    )  # the rounds driven with the head (`--free-dagger-rounds`)
+    # the rounds driven with the head (`--free-dagger-rounds`)
+    free_dagger: list[DaggerRound] = field(default_factory=list)
     pilotnet: PilotNetResult | None = None
     ablation: list[EvalEpisode] = field(default_factory=list)
     weights: dict[str, str] = field(default_factory=dict)  # file -> sha256
