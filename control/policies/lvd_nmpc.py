@@ -7,7 +7,9 @@ Two ways to set the path, chosen by the weight file (`route_candidates` in its m
   (`candidate_choice`); where w (the traversable width) falls below `STOP_WIDTH` the way is closed
   and the chosen offset's stop is driven. A stop the scores chose with the way open is driven until
   the car stands; then, while the free-distance head sees room beyond the standoff (`CREEP_CAP`),
-  the car creeps on at that offset's lowest moving level, capped by the head. A lateral move keeps
+  the car creeps on at that offset's lowest moving level, capped by the head. The speed cap reads
+  the head through `FreeMemory`: a box it loses for a few frames still counts where it was seen
+  (less the distance driven since); the swap to a free offset reads the head now. A lateral move keeps
   its start while its target holds (`perception.candidates.manoeuvre`): rebuilt from the car every
   tick, its ramp would start flat again and again and the car would drift towards the target far
   slower than the move planned;
@@ -26,6 +28,7 @@ from numpy.typing import NDArray
 
 from control.mpc.settings import MpcSettings
 from control.policies.candidate_choice import CandidateChooser, ChoiceSettings
+from control.policies.free_memory import FreeMemory
 from control.policies.interface import (
     CandidateDrive,
     ControlOutput,
@@ -120,6 +123,7 @@ class LvdNmpcPolicy:
         self._allowed: tuple[float, float] | None = None  # (frame stamp, the candidates' level 1 there, m/s)
         self._drive: CandidateDrive | None = None  # this step's choice, for the log (ControlOutput.candidate)
         self._creeping = False  # on from a standstill on a stop with room ahead (CREEP_CAP), until the room ends
+        self.free_memory = FreeMemory()  # the speed cap's free distances: the head's misses filled from its last second
 
     @property
     def last_drive(self) -> CandidateDrive | None:
@@ -139,6 +143,7 @@ class LvdNmpcPolicy:
         self.chosen = None
         self._anchor = None
         self._creeping = False
+        self.free_memory.reset()
         if self.chooser is not None:
             self.chooser.reset()
 
@@ -219,10 +224,15 @@ class LvdNmpcPolicy:
             k = int(np.argmin(np.abs(offsets - offsets[k]) + 10.0 * levels))
         driven = cfg
         if perception.free is not None:  # a stop short of what the chosen offset runs into; car following
-            limits = [free_speed_cap(float(f), v0, p, cfg) for f in perception.free]  # per offset
+            # the cap brakes for what the head saw and has lost since (FreeMemory)
+            free = self.free_memory.update(perception.frame_stamp, s0, perception.free, _lateral(route, s0, state))
+            limits = [free_speed_cap(float(f), v0, p, cfg) for f in free]  # per offset
             if w >= STOP_WIDTH:  # steer clear of what the chosen offset cannot stop short of
                 k = self._creep(k, state.speed, limits[k // len(cfg.levels)][0])
-                blocked = np.repeat([c < v0 for c, _ in limits], len(cfg.levels))
+                # the swap reads the head now: a remembered reading may be a flicker at the edge of the
+                # head's range, and steering for it can leave the road where braking costs only speed
+                seen = [free_speed_cap(float(f), v0, p, cfg)[0] for f in perception.free]
+                blocked = np.repeat([c < v0 for c in seen], len(cfg.levels))
                 k = chooser.avoid(k, perception.scores, blocked)
             else:
                 self._creeping = False
@@ -284,6 +294,12 @@ class LvdNmpcPolicy:
         out[:, 1] += sh * dev[:, 0] + ch * dev[:, 1]
         out[:, 2] += dev[:, 2]
         return out
+
+
+def _lateral(route: RouteView, s: float, state: VehicleState) -> float:
+    """m: the car's offset to the left of the route's point at arc length `s` (its projection)."""
+    x, y, heading = route.path.sample(s)
+    return float(math.cos(heading) * (state.y - y) - math.sin(heading) * (state.x - x))
 
 
 def _lowest_moving(offsets: FloatArray, levels: FloatArray) -> NDArray[np.intp]:
