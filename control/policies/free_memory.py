@@ -44,7 +44,7 @@ class FreeMemory:
         self._seen: FloatArray | None = None  # [J] frame stamp s of that reading (-inf: none)
         self._last: tuple[float, FloatArray] | None = None  # (frame stamp, the answer for it)
         self._s0 = -np.inf  # m: the car's arc length at the last frame
-        self.filled = 0  # frames where a remembered reading replaced a clear one, for the log and tests
+        self.filled = 0  # frames where a remembered reading replaced a clear one (how often the head misses)
 
     def reset(self) -> None:
         self._start = self._seen = self._d = None

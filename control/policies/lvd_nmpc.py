@@ -229,10 +229,11 @@ class LvdNmpcPolicy:
             limits = [free_speed_cap(float(f), v0, p, cfg) for f in free]  # per offset
             if w >= STOP_WIDTH:  # steer clear of what the chosen offset cannot stop short of
                 k = self._creep(k, state.speed, limits[k // len(cfg.levels)][0])
-                # the swap reads the head now: a remembered reading may be a flicker at the edge of the
-                # head's range, and steering for it can leave the road where braking costs only speed
-                seen = [free_speed_cap(float(f), v0, p, cfg)[0] for f in perception.free]
-                blocked = np.repeat([c < v0 for c in seen], len(cfg.levels))
+                # the swap reads the head now (an offset it reads as clear is not blocked, whatever
+                # the memory filled in): a remembered reading may be a flicker at the edge of the head's
+                # range, and steering for it can leave the road where braking costs only speed
+                caps = np.array([c for c, _ in limits])
+                blocked = np.repeat((caps < v0) & np.isfinite(perception.free), len(cfg.levels))
                 k = chooser.avoid(k, perception.scores, blocked)
             else:
                 self._creeping = False

@@ -18,6 +18,17 @@ from perception.lvd_net import LvdNet, LvdNetConfig
 from vehicle.params import PASSENGER_CAR
 
 INF = np.inf
+CFG = CandidateSettings()
+XY = np.stack((np.linspace(0.0, 400.0, 201), np.zeros(201)), axis=1)
+ROUTE = RouteView.from_points("straight", XY, width=np.full(201, 7.0), speed_limit=np.full(201, 25.0))
+FIRST = VehicleState(stamp=1.0, x=50.0, y=0.0, heading=0.0, speed=12.0)
+LATER = VehicleState(stamp=1.1, x=51.2, y=0.0, heading=0.0, speed=12.0)  # one frame, 1.2 m on
+
+
+def _policy() -> LvdNmpcPolicy:
+    torch.manual_seed(0)
+    perception = LvdPerception(LvdNet(LvdNetConfig()).eval(), None, PASSENGER_CAR, num_threads=1)
+    return LvdNmpcPolicy(PASSENGER_CAR, perception, MpcSettings(), candidates=CFG)
 
 
 def test_a_lost_reading_is_recalled_less_the_distance_driven() -> None:
@@ -67,35 +78,24 @@ def test_a_frame_given_again_gets_its_answer_and_an_earlier_stamp_clears_the_mem
 def test_the_policy_brakes_for_a_box_the_head_lost() -> None:
     """LVD-NMPC's speed cap holds for a box seen 20 m ahead on the chosen offset and read as clear
     at the next frame; a policy that never saw it drives on at the road's speed."""
-    cfg = CandidateSettings()
-    xy = np.stack((np.linspace(0.0, 400.0, 201), np.zeros(201)), axis=1)
-    route = RouteView.from_points("straight", xy, width=np.full(201, 7.0), speed_limit=np.full(201, 25.0))
-    offsets, levels = candidate_grid(cfg)
+    offsets, levels = candidate_grid(CFG)
     k = int(np.flatnonzero((offsets == 0.0) & (levels == 1.0))[0])
-    scores = np.zeros(cfg.count)
+    scores = np.zeros(CFG.count)
     scores[k] = 1.0
-    free = np.full(len(cfg.offsets), INF)
+    free = np.full(len(CFG.offsets), INF)
     seen = free.copy()
-    seen[cfg.offsets.index(0.0)] = 20.0
+    seen[CFG.offsets.index(0.0)] = 20.0
 
-    def policy() -> LvdNmpcPolicy:
-        torch.manual_seed(0)
-        net = LvdNet(LvdNetConfig()).eval()
-        perception = LvdPerception(net, None, PASSENGER_CAR, num_threads=1)
-        return LvdNmpcPolicy(PASSENGER_CAR, perception, MpcSettings(), candidates=cfg)
-
-    first = VehicleState(stamp=1.0, x=50.0, y=0.0, heading=0.0, speed=12.0)
-    later = VehicleState(stamp=1.1, x=51.2, y=0.0, heading=0.0, speed=12.0)
-    remembering = policy()
-    remembering.control(first, route, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=seen))
-    remembering.control(later, route, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=scores, free=free))
-    fresh = policy()
-    fresh.control(later, route, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=scores, free=free))
+    remembering = _policy()
+    remembering.control(FIRST, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=seen))
+    remembering.control(LATER, ROUTE, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=scores, free=free))
+    fresh = _policy()
+    fresh.control(LATER, ROUTE, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=scores, free=free))
     assert remembering.last_drive is not None and fresh.last_drive is not None
     travelled = remembering.last_drive.allowed
     assert travelled < fresh.last_drive.allowed - 3.0  # braking where the blind policy keeps its speed
     # the cap of a box about 20 m less the 1.2 m driven: the smoothed pose moves a little less
-    near, far = (free_speed_cap(d, 12.0, PASSENGER_CAR, cfg)[0] for d in (18.8, 20.0))
+    near, far = (free_speed_cap(d, 12.0, PASSENGER_CAR, CFG)[0] for d in (18.8, 20.0))
     assert near <= travelled <= far
 
 
@@ -121,35 +121,25 @@ def test_a_remembered_box_brakes_but_does_not_swap_the_candidate() -> None:
     """The swap to a free offset goes by what the head reads now; a box it lost only caps the speed.
     (A remembered reading may be a flicker at the edge of the head's range: steering for it can
     leave the road.)"""
-    cfg = CandidateSettings()
-    xy = np.stack((np.linspace(0.0, 400.0, 201), np.zeros(201)), axis=1)
-    route = RouteView.from_points("straight", xy, width=np.full(201, 7.0), speed_limit=np.full(201, 25.0))
-    offsets, levels = candidate_grid(cfg)
+    offsets, levels = candidate_grid(CFG)
     centre = int(np.flatnonzero((offsets == 0.0) & (levels == 1.0))[0])
     left = int(np.flatnonzero((offsets == 1.75) & (levels == 1.0))[0])
-    scores = np.zeros(cfg.count)
+    scores = np.zeros(CFG.count)
     scores[centre], scores[left] = 1.0, 0.2  # left far behind: no swap at the first frame
     near_tie = scores.copy()
     near_tie[left] = 0.8
-    box = np.full(len(cfg.offsets), INF)
-    box[cfg.offsets.index(0.0)] = 20.0  # 12 m/s cannot stop short of it: the centre is blocked
-    first = VehicleState(stamp=1.0, x=50.0, y=0.0, heading=0.0, speed=12.0)
-    later = VehicleState(stamp=1.1, x=51.2, y=0.0, heading=0.0, speed=12.0)
+    box = np.full(len(CFG.offsets), INF)
+    box[CFG.offsets.index(0.0)] = 20.0  # 12 m/s cannot stop short of it: the centre is blocked
 
-    def policy() -> LvdNmpcPolicy:
-        torch.manual_seed(0)
-        perception = LvdPerception(LvdNet(LvdNetConfig()).eval(), None, PASSENGER_CAR, num_threads=1)
-        return LvdNmpcPolicy(PASSENGER_CAR, perception, MpcSettings(), candidates=cfg)
-
-    lost = policy()
-    lost.control(first, route, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=box))
+    lost = _policy()
+    lost.control(FIRST, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=box))
     assert lost.chosen == centre
     lost.control(
-        later, route, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=near_tie, free=np.full(len(cfg.offsets), INF))
+        LATER, ROUTE, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=near_tie, free=np.full(len(CFG.offsets), INF))
     )
     assert lost.chosen == centre and lost.last_drive is not None and lost.last_drive.allowed < 12.0
-    seen = policy()  # the same box read now: swapped for the free left offset
-    seen.control(first, route, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=box))
-    box[cfg.offsets.index(0.0)] = 18.8
-    seen.control(later, route, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=near_tie, free=box))
+    seen = _policy()  # the same box read now: swapped for the free left offset
+    seen.control(FIRST, ROUTE, PerceptionOutput(0.9, 0.0, 0.8, 0.0, scores=scores, free=box))
+    box[CFG.offsets.index(0.0)] = 18.8
+    seen.control(LATER, ROUTE, PerceptionOutput(1.0, 0.0, 0.8, 0.0, scores=near_tie, free=box))
     assert seen.chosen == left
