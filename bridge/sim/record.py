@@ -39,7 +39,7 @@ from vehicle.progress import Progress
 from vehicle.sim.expert import Expert, ExpertConfig, default_max_time, path_labels
 from vehicle.sim.routes import ROUTES, params_for, road, route_names
 from vehicle.sim.step import CommandedEcus, SimDrive
-from vehicle.sim.world import EVAL_SEED_START, Outcome, SeedSet, make_world, seed_split
+from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START, Outcome, SeedSet, make_world, seed_split
 
 LABELS_TOPIC = "/labels"
 EPISODE_TOPIC = "/episode"
@@ -189,14 +189,15 @@ def record_episode(
     return EpisodeResult(route, seed, outcome, duration, time.perf_counter() - wall0, len(frame_rows), writer.run_dir)
 
 
-def evaluation_seed_warning(seeds: Sequence[int]) -> str | None:
-    """The warning for seeds of the evaluation set (recorded data is for training), or None."""
-    evaluation = [s for s in seeds if seed_split(s) is SeedSet.EVALUATION]
-    if not evaluation:
+def held_out_seed_warning(seeds: Sequence[int]) -> str | None:
+    """The warning for seeds of the validation or evaluation set (recorded data is for training), or None."""
+    held = [s for s in seeds if seed_split(s) is not SeedSet.TRAINING]
+    if not held:
         return None
     return (
-        f"WARNING: {len(evaluation)} of the seeds ({evaluation[0]}..{evaluation[-1]}) are evaluation seeds "
-        f"(>= {EVAL_SEED_START}); recorded data is for training and must not use them"
+        f"WARNING: {len(held)} of the seeds ({held[0]}..{held[-1]}) are held out: validation (>= "
+        f"{VALIDATION_SEED_START}) or evaluation (>= {EVAL_SEED_START}) seeds; recorded data is for "
+        "training and must not use them"
     )
 
 
@@ -220,7 +221,7 @@ def record(
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
     seeds = list(range(seed, seed + episodes))
-    warning = evaluation_seed_warning(seeds)
+    warning = held_out_seed_warning(seeds)
     total = len(names) * len(seeds)
     progress = Progress("episodes", total, report=report)
     if warning is not None:

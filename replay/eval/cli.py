@@ -3,6 +3,7 @@
 
     lvd eval --policies lvd-nmpc,dwa-nmpc,pilotnet --routes all --trials 20 --seed 1000000 \\
              --out DIR [--fast] [--workers N]
+    lvd eval --validation ...   (the validation worlds, seeds from 900000: to choose variants on)
     lvd eval offline LOGS... [--policies ...] [--out DIR]
     lvd eval audit [--routes all] [--trials 20] [--seed 1000000] [--out DIR]
 
@@ -25,7 +26,7 @@ from control.policies.factory import DEFAULT_LVD_WEIGHTS, DEFAULT_PILOTNET_WEIGH
 from control.policies.interface import POLICY_NAMES
 from replay.eval.methods import default_methods, is_world_method, method_names
 from vehicle.progress import say as say_line
-from vehicle.sim.world import EVAL_SEED_START
+from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START, SeedSet, seed_split
 
 DEFAULT_POLICIES = ",".join(POLICY_NAMES)  # the daemon's; `methods.method_names()` lists every one
 
@@ -63,9 +64,11 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
                     help="run every trial again (default: reuse the finished trials kept in OUT/trials)")  # fmt: skip
     ev.add_argument("--routes", default="all", help="comma-separated route names, or all (the 10-route set)")
     ev.add_argument("--trials", type=int, default=20, help="trials (worlds) per route (20 x 10 routes: 200)")
-    ev.add_argument(
-        "--seed", type=int, default=EVAL_SEED_START, help=f"first evaluation seed (>= {EVAL_SEED_START}); trial i: +i"
-    )
+    ev.add_argument("--seed", type=int, default=None,
+                    help=f"first seed; trial i: +i (default {EVAL_SEED_START}: the Table I worlds)")  # fmt: skip
+    ev.add_argument("--validation", action="store_true",
+                    help=f"the validation worlds (seeds {VALIDATION_SEED_START} .. {EVAL_SEED_START - 1}, in no "
+                    "training set) instead: for choosing among variants and checkpoints")  # fmt: skip
     ev.add_argument("-o", "--out", type=Path, default=Path("eval"), help="report folder")
     ev.add_argument("--fast", action="store_true", help="simulated time, no transport (default: real time)")
     ev.add_argument("--workers", type=int, default=None,
@@ -123,6 +126,19 @@ def run_eval_command(args: argparse.Namespace) -> int:
     return _closed_loop(args)
 
 
+def _first_seed(seed: int | None, validation: bool) -> int:
+    """The run's first seed: `seed`, else the first of its set; with `validation` it must be a validation seed."""
+    from replay.eval.trial_setup import EvaluationError
+
+    if seed is None:
+        return VALIDATION_SEED_START if validation else EVAL_SEED_START
+    if validation and (seed < 0 or seed_split(seed) is not SeedSet.VALIDATION):
+        raise EvaluationError(
+            f"--validation with seed {seed}: validation seeds are {VALIDATION_SEED_START:,} .. {EVAL_SEED_START - 1:,}"
+        )
+    return seed
+
+
 def _closed_loop(args: argparse.Namespace) -> int:
     from replay.eval.audit import audit
     from replay.eval.checkpoints import TrialStore
@@ -136,6 +152,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
     if args.policies is None:
         args.policies = list(default_methods(args.fast))
     try:
+        args.seed = _first_seed(args.seed, args.validation)
         routes = resolve_routes(args.routes)
         if args.workers is None:
             args.workers = len(os.sched_getaffinity(0)) if args.fast else 1

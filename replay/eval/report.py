@@ -50,6 +50,14 @@ from replay.eval.tables import (
 from replay.eval.trial_setup import EVAL_ROUTES, make_policy
 from vehicle.params import VehicleParams
 from vehicle.sim.trial_record import TrialRecord
+from vehicle.sim.world import SeedSet, seed_split
+
+VALIDATION_NOTE = [
+    "Validation worlds: training seeds that no training set draws from (`vehicle.sim.world`, "
+    "VALIDATION_SEED_START), for choosing among variants and checkpoints without looking at the "
+    "evaluation worlds; Table I is measured on those (`lvd eval` without `--validation`).",
+    "",
+]
 
 PolicyMaker = Callable[[str, VehicleParams], Any]
 
@@ -184,6 +192,7 @@ def report_data(
         "wall_s": run.wall_s,
         "mode": "fast" if run.fast else "transport",
         "seed": run.seed,
+        "seed_set": seed_split(run.seed).value,
         "trials_per_route": run.trials,
         "workers": run.workers,
         "policies": run.policies,
@@ -221,12 +230,17 @@ def render_markdown(
     summaries = method_summaries(records)
     mode = "fast (the pipeline code in simulated time, no transport)" if run.fast else "transport (real time)"
     per_method = {name: len(recs) for name, recs in by_method(records).items()}
+    validation = seed_split(run.seed) is SeedSet.VALIDATION
     lines = [
-        "# lvd eval: Table I, experiment I, in our simulator",
+        "# lvd eval: validation worlds (not Table I)"
+        if validation
+        else "# lvd eval: Table I, experiment I, in our simulator",
         "",
         f"Command: `{run.command}`",
         "",
-        f"Wall time {run.wall_s:.1f} s; mode {mode}; {run.trials} trial(s) per route from evaluation seed "
+        *(VALIDATION_NOTE if validation else []),
+        f"Wall time {run.wall_s:.1f} s; mode {mode}; {run.trials} trial(s) per route from "
+        f"{'validation' if validation else 'evaluation'} seed "
         f"{run.seed:,} (trial i: seed {run.seed:,} + i, the same worlds for every method); "
         f"{run.workers} worker(s); routes: {', '.join(run.routes)}; trials per method: "
         + ", ".join(f"{m} {n}" for m, n in per_method.items())

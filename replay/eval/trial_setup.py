@@ -23,7 +23,7 @@ from vehicle.sim.expert import default_max_time, run_episode
 from vehicle.sim.metrics import CRASH_OUTCOMES
 from vehicle.sim.routes import ROUTES, Road
 from vehicle.sim.trial_record import Trajectory, TrialRecord
-from vehicle.sim.world import EVAL_SEED_START, Outcome, SeedSet, World, seed_split
+from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START, Outcome, SeedSet, World, seed_split
 
 FloatArray = NDArray[np.float64]
 
@@ -68,14 +68,21 @@ def info(record: TrialRecord, key: str, default: float = 0.0) -> float:
 
 
 def trial_seeds(seed: int, trials: int) -> list[int]:
-    """The evaluation seeds of trials 0 .. trials - 1 from the base seed (the same for every route
-    and policy). A training seed is refused: the networks were trained on those worlds."""
+    """The seeds of trials 0 .. trials - 1 from the base seed (the same for every route and policy):
+    all evaluation seeds (Table I) or all validation seeds (for choosing among variants). A training
+    seed is refused (the networks were trained on those worlds), and so is a run that would cross
+    from the validation seeds into the evaluation seeds."""
     if trials < 1:
         raise EvaluationError("trials must be at least 1")
-    if seed < EVAL_SEED_START:
+    if seed < VALIDATION_SEED_START:
         raise EvaluationError(
-            f"seed {seed} is a training seed: evaluation seeds start at {EVAL_SEED_START:,} "
-            f"(the networks were trained on the worlds below it)"
+            f"seed {seed} is a training seed: evaluation seeds start at {EVAL_SEED_START:,}, validation "
+            f"seeds at {VALIDATION_SEED_START:,} (the networks were trained on the worlds below it)"
+        )
+    if seed < EVAL_SEED_START < seed + trials:
+        raise EvaluationError(
+            f"seeds {seed:,} .. {seed + trials - 1:,} run from the validation into the evaluation seeds "
+            f"({EVAL_SEED_START:,} ..): one set a run"
         )
     return list(range(seed, seed + trials))
 
@@ -142,7 +149,9 @@ def implied_desired(out: ControlOutput, state: VehicleState, params: VehiclePara
 def warn_seed(seed: int) -> None:
     """A warning (at the caller of the caller: `run_trial`'s) for a training seed."""
     if seed_split(seed) is SeedSet.TRAINING:
-        warnings.warn(f"seed {seed} is a training seed (< {EVAL_SEED_START:,}): not an evaluation world", stacklevel=3)
+        warnings.warn(
+            f"seed {seed} is a training seed (< {VALIDATION_SEED_START:,}): not a held-out world", stacklevel=3
+        )
 
 
 def expert_reference(world: World) -> Trajectory:

@@ -1,8 +1,10 @@
 """The world around the road: static and dynamic obstacles, seeded placement, collision, off-road
 and goal checks.
 
-Seed split: seeds 0 .. EVAL_SEED_START - 1 are training seeds; seeds >= EVAL_SEED_START
-(1_000_000) are evaluation-only and must never be used to record training data.
+Seed split: seeds 0 .. VALIDATION_SEED_START - 1 are training seeds; seeds VALIDATION_SEED_START
+(900_000) .. EVAL_SEED_START - 1 are validation worlds, for choosing among variants and checkpoints
+without looking at the evaluation worlds; seeds >= EVAL_SEED_START (1_000_000) are evaluation-only
+(Table I). Neither held-out set may be used to record training data.
 `seed_split(seed)` says which set a seed belongs to; `training_seeds(n)` / `evaluation_seeds(n)`
 hand out the first n of each set.
 
@@ -32,10 +34,14 @@ from vehicle.sim.routes import Road
 FloatArray = NDArray[np.float64]
 
 EVAL_SEED_START = 1_000_000
+# the validation worlds: no training set draws from here (the dataset from 0, the DAgger rounds from
+# 500_000 and 600_000, 10_000 a round), so a variant chosen on them has not seen them in training
+VALIDATION_SEED_START = 900_000
 
 
 class SeedSet(enum.Enum):
     TRAINING = "training"
+    VALIDATION = "validation"
     EVALUATION = "evaluation"
 
 
@@ -43,13 +49,21 @@ def seed_split(seed: int) -> SeedSet:
     """Which set a seed belongs to (negative seeds are invalid)."""
     if seed < 0:
         raise ValueError("seeds are non-negative")
-    return SeedSet.EVALUATION if seed >= EVAL_SEED_START else SeedSet.TRAINING
+    if seed >= EVAL_SEED_START:
+        return SeedSet.EVALUATION
+    return SeedSet.VALIDATION if seed >= VALIDATION_SEED_START else SeedSet.TRAINING
 
 
 def training_seeds(n: int, start: int = 0) -> list[int]:
-    if start + n > EVAL_SEED_START:
-        raise ValueError("that many training seeds would reach into the evaluation seeds")
+    if start + n > VALIDATION_SEED_START:
+        raise ValueError("that many training seeds would reach into the validation seeds")
     return list(range(start, start + n))
+
+
+def validation_seeds(n: int, start: int = 0) -> list[int]:
+    if start < 0 or VALIDATION_SEED_START + start + n > EVAL_SEED_START:
+        raise ValueError("that many validation seeds would reach into the evaluation seeds")
+    return list(range(VALIDATION_SEED_START + start, VALIDATION_SEED_START + start + n))
 
 
 def evaluation_seeds(n: int, start: int = 0) -> list[int]:

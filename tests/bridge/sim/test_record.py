@@ -17,13 +17,13 @@ import pytest
 
 from bridge.cli.main import main
 from bridge.record.log_format import CAN_TX_TOPIC
-from bridge.sim.record import EPISODE_TOPIC, LABELS_TOPIC, evaluation_seed_warning
+from bridge.sim.record import EPISODE_TOPIC, LABELS_TOPIC, held_out_seed_warning
 from bridge.wire.messages import CameraFrame, Odometry, Route
 from replay.log.reader import read_log
 from vehicle.can_db import LONGITUDINAL_COMMAND, STEERING_COMMAND, FrameDecoder, database, frame_spec
 from vehicle.params import preset
 from vehicle.sim.routes import ROUTES, road
-from vehicle.sim.world import EVAL_SEED_START
+from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START
 
 ROUTES_RECORDED = ("model-s-bend", "arc-left-r30")  # short; seed 2 reaches the goal on both
 SEED = 2
@@ -127,7 +127,10 @@ def test_recorded_episode_reads_back(recorded: tuple[Path, int, str], route: str
     assert max(abs(lab["c"]) for lab in labels) == pytest.approx(1 / radius, rel=0.5)
 
 
-def test_evaluation_seeds_warn() -> None:
-    assert evaluation_seed_warning(range(10)) is None
-    warning = evaluation_seed_warning(range(EVAL_SEED_START - 1, EVAL_SEED_START + 2))
-    assert warning is not None and "2 of the seeds" in warning and "evaluation" in warning
+def test_held_out_seeds_warn() -> None:
+    assert held_out_seed_warning(range(10)) is None
+    assert held_out_seed_warning(range(VALIDATION_SEED_START - 3, VALIDATION_SEED_START)) is None
+    warning = held_out_seed_warning(range(VALIDATION_SEED_START - 1, VALIDATION_SEED_START + 2))
+    assert warning is not None and "2 of the seeds" in warning and "validation" in warning
+    warning = held_out_seed_warning(range(EVAL_SEED_START - 1, EVAL_SEED_START + 2))
+    assert warning is not None and "3 of the seeds" in warning and "evaluation" in warning

@@ -105,11 +105,14 @@ def test_split_is_by_episode_and_seeded(tiny: Path) -> None:
     assert data.split(0.3, seed=0) == (train, val)
 
 
-def test_evaluation_seeds_are_refused() -> None:
+def test_evaluation_and_validation_seeds_are_refused() -> None:
     with pytest.raises(ValueError, match="not a training seed"):
         episode_plan(["straight"], 1, 1_000_000)
+    with pytest.raises(ValueError, match=r"not a training seed.*validation"):
+        episode_plan(["straight"], 1, 950_000)
     with pytest.raises(ValueError, match="not a training seed"):
-        episode_plan(["straight", "circle"], 4, 999_999)  # the second episode reaches 1_000_000
+        episode_plan(["straight", "circle"], 4, 899_999)  # the second episode reaches 900_000
+    assert len(episode_plan(["straight", "circle"], 2, 899_998)) == 2  # the last two training seeds
     with pytest.raises(KeyError, match="unknown route"):
         episode_plan(["no-such-road"], 1, 0)
 

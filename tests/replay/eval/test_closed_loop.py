@@ -16,15 +16,21 @@ from vehicle.params import MODEL_CAR
 from vehicle.sim.metrics import summarize
 from vehicle.sim.routes import ROUTES, params_for
 from vehicle.sim.trial_record import TrialRecord
-from vehicle.sim.world import EVAL_SEED_START, Outcome
+from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START, Outcome
 
 SEED = EVAL_SEED_START
 
 
-def test_seeds_are_evaluation_seeds_and_training_seeds_are_refused() -> None:
+def test_seeds_are_held_out_seeds_and_training_seeds_are_refused() -> None:
     assert trial_seeds(SEED + 7, 3) == [SEED + 7, SEED + 8, SEED + 9]
+    assert trial_seeds(VALIDATION_SEED_START, 2) == [VALIDATION_SEED_START, VALIDATION_SEED_START + 1]
+    assert trial_seeds(SEED - 2, 2) == [SEED - 2, SEED - 1]  # the last validation seeds
     with pytest.raises(EvaluationError, match="training seed"):
         trial_seeds(5, 3)
+    with pytest.raises(EvaluationError, match="training seed"):
+        trial_seeds(VALIDATION_SEED_START - 1, 3)
+    with pytest.raises(EvaluationError, match="one set a run"):
+        trial_seeds(SEED - 2, 3)  # the third trial's world would be an evaluation world
     with pytest.raises(EvaluationError, match="at least 1"):
         trial_seeds(SEED, 0)
 

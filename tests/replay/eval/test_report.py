@@ -26,7 +26,7 @@ from tests.bridge.daemon.harness import random_lvd_policy
 from vehicle.params import VehicleParams
 from vehicle.sim.expert import run_episode
 from vehicle.sim.trial_record import Trajectory, TrialRecord
-from vehicle.sim.world import EVAL_SEED_START, Cause, Collision, Outcome
+from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START, Cause, Collision, Outcome
 
 SEED = EVAL_SEED_START
 
@@ -179,6 +179,19 @@ def test_cli_refuses_training_seeds_and_unknown_routes(capsys: pytest.CaptureFix
     assert "unknown route" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "--policies", "dwa-nmpc,nope"])
+
+
+def test_cli_validation_runs_on_the_validation_worlds(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    args = ["eval", "--validation", "--policies", "dwa-nmpc", "--routes", "model-s-bend", "--trials", "1", "--fast"]
+    args += ["--max-time", "0.5", "--detector-frames", "0", "--no-plots", "--no-audit", "--out", str(tmp_path)]
+    assert main(args) == 0
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert (data["seed"], data["seed_set"]) == (VALIDATION_SEED_START, "validation")
+    assert [t["seed"] for t in data["trials"]] == [VALIDATION_SEED_START]
+    md = (tmp_path / "report.md").read_text()
+    assert md.startswith("# lvd eval: validation worlds (not Table I)") and "from validation seed 900,000" in md
+    assert main([*args[:1], "--validation", "--seed", str(EVAL_SEED_START), *args[2:]]) == 2
+    assert "validation seeds are 900,000 .. 999,999" in capsys.readouterr().err
 
 
 def test_cli_small_run_writes_the_report(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ from vehicle.params import MODEL_CAR, PASSENGER_CAR, preset
 from vehicle.sim.routes import road, route_names
 from vehicle.sim.world import (
     EVAL_SEED_START,
+    VALIDATION_SEED_START,
     Box,
     DynamicObstacle,
     SeedSet,
@@ -19,19 +20,26 @@ from vehicle.sim.world import (
     make_world,
     seed_split,
     training_seeds,
+    validation_seeds,
 )
 
 
 def test_seed_split() -> None:
-    assert EVAL_SEED_START == 1_000_000
+    assert (VALIDATION_SEED_START, EVAL_SEED_START) == (900_000, 1_000_000)
     assert seed_split(0) is SeedSet.TRAINING
-    assert seed_split(999_999) is SeedSet.TRAINING
+    assert seed_split(899_999) is SeedSet.TRAINING
+    assert seed_split(900_000) is SeedSet.VALIDATION
+    assert seed_split(999_999) is SeedSet.VALIDATION
     assert seed_split(1_000_000) is SeedSet.EVALUATION
     assert all(seed_split(s) is SeedSet.TRAINING for s in training_seeds(100))
+    assert all(seed_split(s) is SeedSet.VALIDATION for s in validation_seeds(100))
     assert all(seed_split(s) is SeedSet.EVALUATION for s in evaluation_seeds(100))
+    assert validation_seeds(2, start=99_998) == [999_998, 999_999]
     assert not set(training_seeds(1000)) & set(evaluation_seeds(1000))
     with pytest.raises(ValueError):
-        training_seeds(10, start=EVAL_SEED_START - 5)
+        training_seeds(10, start=VALIDATION_SEED_START - 5)
+    with pytest.raises(ValueError):
+        validation_seeds(3, start=99_998)  # the third would be an evaluation seed
     with pytest.raises(ValueError):
         seed_split(-1)
 
