@@ -137,8 +137,8 @@ def _add_all(sub: Any) -> None:
     al.add_argument(
         "--free-dagger-rounds",
         type=int,
-        default=3,
-        help="DAgger rounds after the free-distance fine-tuning, the learner driving with its head (default 3)",
+        default=4,
+        help="DAgger rounds after the free-distance fine-tuning, the learner driving with its head (default 4)",
     )
     al.add_argument(
         "--final-epochs",
