@@ -3,8 +3,10 @@ tests are rerun where a shared machine starves them."""
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
+from collections.abc import Iterator
 
 import pytest
 
@@ -83,3 +85,18 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 def operator_key(tmp_path_factory: pytest.TempPathFactory) -> OperatorKey:
     """A fresh operator key pair (files in a temporary folder), to sign engage-key commands."""
     return OperatorKey.create(tmp_path_factory.mktemp("operator-key"))
+
+
+@pytest.fixture(autouse=True)
+def _drop_stream_handlers_of_the_test() -> Iterator[None]:
+    """A CLI run in-process (`main([...])`) points the root logger at the stderr of the moment
+    (`bridge.runtime.log_lines.configure_logging`, `logging.basicConfig`): under pytest, that test's
+    capture, closed after it; a thread of a later test that logs there writes to a closed file. The
+    plain stream handlers a test added are removed after it (pytest's own are subclasses)."""
+    root = logging.getLogger()
+    before, level = set(root.handlers), root.level
+    yield
+    for handler in root.handlers[:]:
+        if type(handler) is logging.StreamHandler and handler not in before:
+            root.removeHandler(handler)
+    root.setLevel(level)
