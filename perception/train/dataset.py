@@ -55,7 +55,7 @@ from vehicle.sim.expert import Expert, ExpertConfig, run_episode
 from vehicle.sim.limited_expert import LimitedExpert
 from vehicle.sim.render import make_camera
 from vehicle.sim.routes import ROUTES, params_for, road, route_names
-from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START, World, make_world
+from vehicle.sim.world import EVAL_SEED_START, VALIDATION_SEED_START, SeedSet, World, make_world, seed_split
 
 FloatArray = NDArray[np.float64]
 U8 = NDArray[np.uint8]
@@ -159,7 +159,7 @@ def noisy_episode(
 
 
 def check_training_seed(seed: int) -> None:
-    if seed < 0 or seed >= VALIDATION_SEED_START:
+    if seed < 0 or seed_split(seed) is not SeedSet.TRAINING:
         raise ValueError(
             f"seed {seed} is not a training seed (0 .. {VALIDATION_SEED_START - 1}); the validation "
             f"({VALIDATION_SEED_START} ..) and evaluation ({EVAL_SEED_START} ..) seeds are held out"

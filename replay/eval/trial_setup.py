@@ -74,12 +74,12 @@ def trial_seeds(seed: int, trials: int) -> list[int]:
     from the validation seeds into the evaluation seeds."""
     if trials < 1:
         raise EvaluationError("trials must be at least 1")
-    if seed < VALIDATION_SEED_START:
+    if seed < 0 or seed_split(seed) is SeedSet.TRAINING:
         raise EvaluationError(
             f"seed {seed} is a training seed: evaluation seeds start at {EVAL_SEED_START:,}, validation "
             f"seeds at {VALIDATION_SEED_START:,} (the networks were trained on the worlds below it)"
         )
-    if seed < EVAL_SEED_START < seed + trials:
+    if seed_split(seed + trials - 1) is not seed_split(seed):
         raise EvaluationError(
             f"seeds {seed:,} .. {seed + trials - 1:,} run from the validation into the evaluation seeds "
             f"({EVAL_SEED_START:,} ..): one set a run"
