@@ -121,6 +121,7 @@ class LvdPerception:
         self._frames: deque[torch.Tensor] = deque(maxlen=self.config.tau_i)
         self._last_inputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self._last: VisionOutput | None = None
+        self._latent: torch.Tensor | None = None  # [reduced] the last frame's latent (what the Q layers read)
         self.errors: Counter[str] = Counter()
         self.frames = 0
         # what the Q layers are told of each candidate (the settings the daemon builds them with);
@@ -135,6 +136,13 @@ class LvdPerception:
         self._frames.clear()
         self._last_inputs = None
         self._last = None
+        self._latent = None
+
+    @property
+    def last_latent(self) -> NDArray[np.float32] | None:
+        """[reduced] the last frame's latent, the Q layers' input (the closed-loop Q-learning records
+        it: `replay.eval.route_q`); None before a frame."""
+        return None if self._latent is None else self._latent.cpu().numpy().astype(np.float32)
 
     def _fail(self, kind: str, message: str, cls: type[PerceptionError] = PerceptionError) -> PerceptionError:
         self.errors[kind] += 1
@@ -193,6 +201,7 @@ class LvdPerception:
                 "non_finite", f"non-finite network output c={c}, w={w} at stamp {stamp}", NonFiniteOutputError
             )
         self._last_inputs = (feats, states, ref)
+        self._latent = latent[0, -1] if latent.dim() == 3 else latent[0]
         result = VisionOutput(
             c, w, float(stamp), time.perf_counter() - t0, not self.reencode, self.memory.ready, scores, free
         )

@@ -34,6 +34,8 @@ from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import EvalEpisode, QSettings, run_policy, save_q_checkpoint, train_q
 from perception.train.report import STANDARD_NOTES, TrainingSummary, write_report
 from perception.weights import save_model
+from replay.route_q_stage import add_route_q_arguments, add_route_q_command, cmd_route_q, route_q, route_q_meta
+from replay.route_q_stage import settings_from as route_q_settings
 from replay.train_stages import (
     FREE_DAGGER_SEED,
     FREE_DAGGER_WEIGHT,
@@ -61,6 +63,7 @@ def add_train_commands(subparsers: Any) -> None:
     train = subparsers.add_parser("train", help="train the LVD network and PilotNet (dataset, imitation, qlearn...)")
     sub = train.add_subparsers(dest="train_command", required=True)
     add_stage_commands(sub)
+    add_route_q_command(sub)
     _add_all(sub)
 
 
@@ -68,6 +71,8 @@ def run_train_command(args: argparse.Namespace, argv: Sequence[str] | None = Non
     """Run the parsed `lvd train <command>`; returns the exit status."""
     if args.train_command == "all":
         return guarded("all", lambda: cmd_all(args, argv))
+    if args.train_command == "route-q":
+        return guarded("route-q", lambda: cmd_route_q(args))
     return run_stage_command(args)
 
 
@@ -172,6 +177,13 @@ def _add_all(sub: Any) -> None:
     al.add_argument(
         "--dagger-seed", type=int, default=DAGGER_SEED, help=f"first training world of round 1 (default {DAGGER_SEED})"
     )
+    al.add_argument(
+        "--route-q-episodes",
+        type=int,
+        default=0,
+        help="training worlds of the route candidates' closed-loop Q-learning on the last network (0: skipped)",
+    )
+    add_route_q_arguments(al, "route-q-")
 
 
 def default_eval_routes(vehicle: str) -> list[str]:
@@ -272,6 +284,20 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         summary.wall_s["free-head"] = max(time.perf_counter() - t0, summary.free_head.wall_s)
     else:
         net, _ = net_from_checkpoint(final_ckpt)
+    route_q_extra: dict[str, Any] = {}
+    if args.route_q_episodes > 0:
+        t0 = time.perf_counter()
+        rq_work = work / "route-q"
+        driver = rq_work / "driver.pt"  # the network as it would ship, for the daemon's factory to load
+        if not driver.exists():
+            rq_work.mkdir(parents=True, exist_ok=True)
+            driver_meta = weights_meta(args, command, summary, data_dir, None, "route-q-driver", cands)
+            save_model(net, driver, config=net.config, metadata=driver_meta, int8=True)
+        collect, q = route_q_settings(args, args.route_q_episodes, "route-q-")
+        routes = vehicle_routes(args.preset)
+        summary.route_q = route_q(net, driver, rq_work, routes, collect, q, cands, say)
+        route_q_extra = route_q_meta(summary.route_q, collect)
+        summary.wall_s["route-q"] = time.perf_counter() - t0
     if args.q_steps > 0:
         t0 = time.perf_counter()
         q_settings = QSettings(steps=args.q_steps, seed=args.seed, episode_time=args.q_episode_time)
@@ -305,9 +331,12 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         last, stage = summary.free_dagger[-1].result, f"{stage}+free-dagger"
     if summary.free_head is not None:
         stage = f"{stage}+free-head"
+    if summary.route_q is not None:
+        stage = f"{stage}+route-q"
     meta = weights_meta(args, command, summary, data_dir, last, stage, cands)
     if summary.free_head is not None:
         meta.update(free_head_meta(summary.free_head))
+    meta.update(route_q_extra)
     summary.weights["models/lvd.pt"] = save_model(net, out / "lvd.pt", config=net.config, metadata=meta, int8=True)
     summary.weights["models/pilotnet.pt"] = save_model(pilot, out / "pilotnet.pt", config=pilot_cfg, metadata=meta)
     summary.notes.append(
@@ -325,6 +354,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m replay.train_cli", description="LVD-NMPC training")
     sub = parser.add_subparsers(dest="train_command", required=True)
     add_stage_commands(sub)
+    add_route_q_command(sub)
     _add_all(sub)
     add_verbosity(parser)
     args = parser.parse_args(argv)

@@ -22,6 +22,7 @@ from perception.train.free_head import FreeHeadResult
 from perception.train.imitation import EpochRecord, ImitationResult
 from perception.train.pilotnet import PilotNetResult
 from perception.train.q_learning import EvalEpisode, QResult
+from perception.train.route_q import RouteQResult
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,7 @@ class TrainingSummary:
     sight: float | None = None  # m: `--sight`, the candidates' trusted camera range the last stage relabelled for
     sight_tuning: ImitationResult | None = None  # that stage's fine-tuning
     qlearn: QResult | None = None
+    route_q: RouteQResult | None = None  # the route candidates' closed-loop Q-learning (`--route-q-episodes`)
     free_tuning: ImitationResult | None = None  # the fine-tuning with the free-distance head (`--free-tune-epochs`)
     free_head: FreeHeadResult | None = None  # the free-distance head's frozen stage (`--free-epochs`)
     # the rounds driven with the head (`--free-dagger-rounds`)
@@ -183,6 +185,32 @@ def free_head_section(result: FreeHeadResult | None) -> list[str]:
     return [*lines, ""]
 
 
+def route_q_section(result: RouteQResult | None) -> list[str]:
+    """The route candidates' Q-learning: its experience and, per target sync, the losses."""
+    if result is None:
+        return []
+    s = result.settings
+    outcomes = ", ".join(f"{n} {o}" for o, n in sorted(result.outcomes.items()))
+    return [
+        "## Q-learning of the route candidates (closed loop, `--route-q-episodes`)",
+        "",
+        f"The network drove {result.episodes} training worlds exploring ({outcomes}): {result.transitions} "
+        f"transitions. Its Q layers trained on them ({s.n_step}-step returns, gamma {s.gamma:g}, "
+        f"{s.iterations} x {s.steps} steps, anchor weight {s.anchor_weight:g}), the rest frozen; TD loss in score "
+        "units, the best candidate changed: the share of the recorded states where it is no longer "
+        "imitation's.",
+        "",
+        "| iteration | TD loss | held-out TD loss | anchor (score units²) | best candidate changed | wall s |",
+        "|---|---|---|---|---|---|",
+        *[
+            f"| {r.iteration} | {r.td_loss:.4f} | {r.val_td_loss:.4f} | {r.anchor:.4f} | {r.changed:.1%} | "
+            f"{r.wall_s:.0f} |"
+            for r in result.history
+        ],
+        "",
+    ]
+
+
 def write_report(summary: TrainingSummary, path: Path) -> Path:
     """Write the markdown report (and the plots beside it)."""
     plots = write_plots(summary, path.parent)
@@ -254,6 +282,7 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
         ]
     lines += dagger_section(summary.free_dagger, FREE_DAGGER_TITLE)
     lines += free_head_section(summary.free_head)
+    lines += route_q_section(summary.route_q)
     q = summary.qlearn
     if q is not None:
         count = Counter(q.episode_outcomes)

@@ -1,6 +1,6 @@
 """`lvd train all` end to end on tiny data: every stage, one DAgger round, the fine-tuning with the
-free-distance head, one DAgger round driven with that head, the report and the weights; run again,
-every stage resumes from what it wrote instead of redoing it."""
+free-distance head, one DAgger round driven with that head, the route candidates' Q-learning, the
+report and the weights; run again, every stage resumes from what it wrote instead of redoing it."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ SMOKE = [
     "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
     "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune", "--free-tune-epochs", "1",
     "--free-dagger-rounds", "1", "--free-dagger-episodes", "1", "--free-dagger-seed", "510000",
-    "--final-epochs", "2",
+    "--final-epochs", "2", "--route-q-episodes", "1", "--route-q-iterations", "1", "--route-q-steps", "5",
 ]  # fmt: skip
 
 
@@ -44,7 +44,9 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     for part in ("dataset", "dagger-1"):  # relabelled for the sight
         assert json.loads((work / "sight-20" / part / "meta.json").read_text())["candidates"]["sight"] == 20.0
     net, meta = load_lvd(out / "lvd.pt")
-    assert meta["stage"] == "imitation+dagger+sight+free-tune+free-dagger"
+    assert meta["stage"] == "imitation+dagger+sight+free-tune+free-dagger+route-q"
+    assert meta["route_q"]["episodes"] == 1 and len(list((work / "route-q" / "experience").glob("*.npz"))) == 1
+    assert "## Q-learning of the route candidates" in report and "| route-q |" in report
     assert meta["route_candidates"]["sight"] == 20.0
     # the free-distance head learnt with the rest for one more epoch, its range the candidates' sight
     assert net.free_head is not None and net.config.free_range == 20.0
@@ -73,10 +75,13 @@ def test_shipped_weights_are_the_last_stages(trained: tuple[Path, Path, str]) ->
     net, _ = load_lvd(out / "lvd.pt")
     tuned = torch.load(work / "free-dagger-1.ckpt", weights_only=False)["model"]
     imitation = torch.load(work / "imitation.ckpt", weights_only=False)["model"]
-    name = "q_latent.weight"  # trained in imitation (the candidates' ranking) and in the fine-tuning
+    name = "reduce.weight"  # trained in imitation and in the fine-tuning; the Q-learning leaves it
     assert not torch.equal(tuned[name], imitation[name])  # the fine-tuning moved the network
     shipped = net.state_dict()[name].float()
     assert torch.allclose(shipped, tuned[name].float(), atol=0.05 * float(tuned[name].abs().max()) + 1e-6)
+    driver, _ = load_lvd(work / "route-q" / "driver.pt")  # the network before the Q-learning, as it drove
+    q = "q_out.3.weight"
+    assert not torch.equal(net.state_dict()[q], driver.state_dict()[q])  # the Q-learning moved its layers
 
 
 def test_a_second_run_resumes_every_stage(trained: tuple[Path, Path, str], capfd: pytest.CaptureFixture[str]) -> None:
@@ -85,7 +90,7 @@ def test_a_second_run_resumes_every_stage(trained: tuple[Path, Path, str], capfd
     stamp = shard.stat().st_mtime_ns
     assert main([*SMOKE, "-o", str(out), "--work", str(work), "--report", str(out / "again.md")]) == 0
     err = capfd.readouterr().err
-    assert "[dagger round 1" not in err  # the shard was kept, nothing driven again
+    assert "[dagger round 1" not in err and "[route-q 1/1]" not in err  # the shards were kept, nothing driven again
     assert "resumed" in err and shard.stat().st_mtime_ns == stamp
     assert "resumed free-tune.ckpt" in err.replace(str(work) + "/", "")
     assert "resumed free-dagger-1.ckpt" in err.replace(str(work) + "/", "")
