@@ -4,6 +4,7 @@ with its latent and the candidate driven; `lvd train route-q` trains only the Q 
 
 from __future__ import annotations
 
+import random
 from dataclasses import asdict
 from pathlib import Path
 
@@ -12,11 +13,13 @@ import pytest
 import torch
 
 from bridge.cli.main import main
+from control.policies.factory import build_policy
+from control.policies.lvd_nmpc import LvdNmpcPolicy
 from perception.candidates import CandidateSettings, candidate_grid, candidate_settings
 from perception.lvd_net import LvdNet
 from perception.train.route_q import load_experience
 from perception.weights import load_lvd, save_model
-from replay.eval.route_q import CollectSettings, clearance, collect_experience
+from replay.eval.route_q import CollectSettings, ExploringPolicy, clearance, collect_experience
 from tests.perception.train.tiny import tiny_config
 from vehicle.params import PASSENGER_CAR
 from vehicle.sim.routes import road
@@ -98,3 +101,12 @@ def test_train_route_q_refuses_curvature_weights(tmp_path: Path, capsys: pytest.
     argv = ["train", "route-q", "--weights", str(path), "-o", str(tmp_path / "q.pt"), "--work", str(tmp_path / "w")]
     assert main(argv) == 2
     assert "route-candidate weights" in capsys.readouterr().err and not (tmp_path / "q.pt").exists()
+
+
+def test_exploring_needs_weights_that_drive_the_route_candidates(tmp_path: Path) -> None:
+    path = tmp_path / "curvature.pt"
+    save_model(LvdNet(tiny_config()), path, config=tiny_config(), metadata={"camera_hz": 10.0})
+    learner = build_policy("lvd-nmpc", PASSENGER_CAR, lvd_weights=path).policy
+    assert isinstance(learner, LvdNmpcPolicy) and learner.candidates is None
+    with pytest.raises(ValueError, match="route candidates"):
+        ExploringPolicy(learner, CollectSettings(), random.Random(0))
