@@ -27,7 +27,8 @@ candidates, of how far their values relative to their mean at that state moved f
 network's. Only the candidate driven gets a TD signal; the anchor keeps the rest ranked as the
 teacher taught, while one candidate moving alone costs little (a mean over the K). A KL divergence
 from imitation's softmax was the first choice: at the softmax temperature (0.1) it resisted any
-change of ranking so hard that a candidate seen to crash 20 times in a toy stayed first.
+change of ranking so hard that, on the tests' toy and at the same learning rate, a candidate seen to
+crash 20 times stayed level with the one that drove on.
 """
 
 from __future__ import annotations
