@@ -201,7 +201,7 @@ class LvdPerception:
                 "non_finite", f"non-finite network output c={c}, w={w} at stamp {stamp}", NonFiniteOutputError
             )
         self._last_inputs = (feats, states, ref)
-        self._latent = latent[0, -1] if latent.dim() == 3 else latent[0]
+        self._latent = latent[0, -1]  # a view: nothing is copied on the per-frame path
         result = VisionOutput(
             c, w, float(stamp), time.perf_counter() - t0, not self.reencode, self.memory.ready, scores, free
         )

@@ -27,7 +27,6 @@ from perception.weights import load_lvd, save_model
 from replay.eval.route_q import CollectSettings, collect_experience
 
 Report = Callable[[str], None]
-ROUTE_Q_SEED = CollectSettings.seed  # first training world of the collection (apart from the DAgger rounds')
 
 
 def add_route_q_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
@@ -85,7 +84,7 @@ def route_q(
 
 def route_q_meta(result: RouteQResult, collect: CollectSettings) -> dict[str, Any]:
     """What a weight file says of its Q-learning."""
-    last = result.history[-1] if result.history else None
+    last = result.history[-1]  # iteration 0 (imitation's own values) is always there
     return {
         "route_q": {
             "episodes": result.episodes,
@@ -93,8 +92,8 @@ def route_q_meta(result: RouteQResult, collect: CollectSettings) -> dict[str, An
             "outcomes": result.outcomes,
             "collect": asdict(collect),
             "settings": asdict(result.settings),
-            "td_loss": None if last is None else last.td_loss,
-            "changed": None if last is None else last.changed,
+            "td_loss": last.td_loss,
+            "changed": last.changed,
         }
     }
 
@@ -126,7 +125,6 @@ def cmd_route_q(args: argparse.Namespace) -> int:
 
 
 __all__ = [
-    "ROUTE_Q_SEED",
     "add_route_q_arguments",
     "add_route_q_command",
     "cmd_route_q",

@@ -34,8 +34,14 @@ from perception.train.pilotnet import PilotNetSettings, train_pilotnet
 from perception.train.q_learning import EvalEpisode, QSettings, run_policy, save_q_checkpoint, train_q
 from perception.train.report import STANDARD_NOTES, TrainingSummary, write_report
 from perception.weights import save_model
-from replay.route_q_stage import add_route_q_arguments, add_route_q_command, cmd_route_q, route_q, route_q_meta
-from replay.route_q_stage import settings_from as route_q_settings
+from replay.route_q_stage import (
+    add_route_q_arguments,
+    add_route_q_command,
+    cmd_route_q,
+    route_q,
+    route_q_meta,
+    settings_from,
+)
 from replay.train_stages import (
     FREE_DAGGER_SEED,
     FREE_DAGGER_WEIGHT,
@@ -293,7 +299,7 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
             rq_work.mkdir(parents=True, exist_ok=True)
             driver_meta = weights_meta(args, command, summary, data_dir, None, "route-q-driver", cands)
             save_model(net, driver, config=net.config, metadata=driver_meta, int8=True)
-        collect, q = route_q_settings(args, args.route_q_episodes, "route-q-")
+        collect, q = settings_from(args, args.route_q_episodes, "route-q-")
         routes = vehicle_routes(args.preset)
         summary.route_q = route_q(net, driver, rq_work, routes, collect, q, cands, say)
         route_q_extra = route_q_meta(summary.route_q, collect)

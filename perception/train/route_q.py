@@ -36,6 +36,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -195,17 +196,22 @@ def _centred(values: Tensor) -> Tensor:
     return values - values.mean(dim=1, keepdim=True)
 
 
-def _targets(target: LvdNet, episodes: Sequence[Experience], descriptors: Tensor, s: RouteQSettings) -> FloatArray:
-    """The n-step targets of every transition, episode after episode (one array)."""
+def _driven(values: Tensor, action: Tensor) -> Tensor:
+    """[B] the values of the candidates driven, of [B, K] values."""
+    return values.gather(1, action[:, None]).squeeze(1)
+
+
+def _targets(target: LvdNet, episodes: Sequence[Experience], descriptors: Tensor, s: RouteQSettings) -> Tensor:
+    """The n-step targets of every transition, episode after episode (one [N] tensor)."""
     parts = []
     with torch.no_grad():
         for ep in episodes:
             q = _values(target, torch.from_numpy(ep.latent), descriptors)
-            v = q.gather(1, torch.from_numpy(ep.action)[:, None]).squeeze(1).double().numpy()  # the driven one's
+            v = _driven(q, torch.from_numpy(ep.action)).double().numpy()
             nxt = np.append(v[1:], v[-1])  # Q(s_{t+1}, a_{t+1}); the last (cut off) bootstraps from its own
             reward, done = ep.rewards(s.gamma)
             parts.append(n_step_targets(reward, done, nxt, s.gamma, s.n_step))
-    return np.concatenate(parts)
+    return torch.from_numpy(np.concatenate(parts)).float() if parts else torch.zeros(0)
 
 
 def _split(episodes: Sequence[Experience], s: RouteQSettings) -> tuple[list[Experience], list[Experience]]:
@@ -217,9 +223,20 @@ def _split(episodes: Sequence[Experience], s: RouteQSettings) -> tuple[list[Expe
     return train, val
 
 
-def _td(net: LvdNet, latent: Tensor, action: Tensor, target: Tensor, descriptors: Tensor) -> Tensor:
-    q = _values(net, latent, descriptors).gather(1, action[:, None]).squeeze(1)
-    return F.smooth_l1_loss(q, target)
+@dataclass(frozen=True)
+class _Part:
+    """Episodes with their transitions stacked once: latent [N, reduced], action [N]."""
+
+    episodes: list[Experience]
+    latent: Tensor
+    action: Tensor
+
+    @classmethod
+    def of(cls, episodes: list[Experience]) -> _Part:
+        if not episodes:
+            return cls(episodes, torch.zeros(0), torch.zeros(0, dtype=torch.int64))
+        latent = torch.from_numpy(np.concatenate([e.latent for e in episodes]))
+        return cls(episodes, latent, torch.from_numpy(np.concatenate([e.action for e in episodes])))
 
 
 def train_route_q(
@@ -235,11 +252,11 @@ def train_route_q(
     torch.manual_seed(s.seed)
     gen = torch.Generator().manual_seed(s.seed)
     desc = torch.from_numpy(np.asarray(descriptors, dtype=np.float32))
-    train, val = _split(episodes, s)
-    if not train:
+    train_eps, val_eps = _split(episodes, s)
+    if not train_eps:
         raise ValueError("no training episodes for the Q-learning")
-    lat = torch.from_numpy(np.concatenate([e.latent for e in train]))
-    act = torch.from_numpy(np.concatenate([e.action for e in train]))
+    train, val = _Part.of(train_eps), _Part.of(val_eps)
+    lat, act = train.latent, train.action
     k = desc.shape[0]
     if int(act.min()) < 0 or int(act.max()) >= k:
         raise ValueError(f"experience actions outside the {k} candidates")
@@ -250,24 +267,26 @@ def train_route_q(
     layers = [net.q_latent, net.q_candidate, net.q_out]
     params = [p for layer in layers for p in layer.parameters()]
     opt = torch.optim.Adam(params, lr=s.lr)
-    outcomes: dict[str, int] = {}
-    for e in episodes:
-        outcomes[e.outcome] = outcomes.get(e.outcome, 0) + 1
+    outcomes = dict(Counter(e.outcome for e in episodes))
     result = RouteQResult(len(episodes), int(sum(e.action.size for e in episodes)), outcomes, s)
-    with torch.no_grad():  # iteration 0: imitation's own values against their n-step targets
-        g0 = torch.from_numpy(_targets(net, train, desc, s)).float()
-        td0 = float(_td(net, lat, act, g0, desc))
-    result.history.append(_round(net, 0, train, val, net, desc, s, (prior, top0), [td0], [0.0], time.perf_counter()))
+    # iteration 0: imitation's own values against the targets its copy gives, which iteration 1 trains on
+    targets = (_targets(net, train.episodes, desc, s), _targets(net, val.episodes, desc, s))
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        td0 = float(F.smooth_l1_loss(_driven(_values(net, lat, desc), act), targets[0]))
+    result.history.append(_round(net, 0, train, val, targets[1], desc, (prior, top0), [td0], [0.0], t0))
     with Progress("route-q", s.iterations * s.steps, report=report) as progress:
         for it in range(1, s.iterations + 1):
             t0 = time.perf_counter()
-            target_net = copy.deepcopy(net)
-            g = torch.from_numpy(_targets(target_net, train, desc, s)).float()
+            if it > 1:  # the target network re-synced: the targets made again from the values learnt so far
+                target_net = copy.deepcopy(net)
+                targets = (_targets(target_net, train.episodes, desc, s), _targets(target_net, val.episodes, desc, s))
+            g = targets[0]
             tds, anchors = [], []
             for _ in range(s.steps):
                 idx = torch.randint(0, lat.shape[0], (min(s.batch, lat.shape[0]),), generator=gen)
                 values = _values(net, lat[idx], desc)
-                td = F.smooth_l1_loss(values.gather(1, act[idx, None]).squeeze(1), g[idx])
+                td = F.smooth_l1_loss(_driven(values, act[idx]), g[idx])
                 anchor = F.mse_loss(_centred(values), prior[idx])
                 loss = td + s.anchor_weight * anchor
                 opt.zero_grad()
@@ -276,14 +295,13 @@ def train_route_q(
                 tds.append(float(td.detach()))
                 anchors.append(float(anchor.detach()))
                 progress.advance()
-            result.history.append(_round(net, it, train, val, target_net, desc, s, (prior, top0), tds, anchors, t0))
+            result.history.append(_round(net, it, train, val, targets[1], desc, (prior, top0), tds, anchors, t0))
             r = result.history[-1]
             progress.say(
                 f"route-q iteration {it}/{s.iterations}: TD {r.td_loss:.4f} (held out {r.val_td_loss:.4f}), "
                 f"anchor {r.anchor:.4f}, best candidate changed at {r.changed:.1%} of the states"
             )
-    for p in params:
-        p.grad = None
+    opt.zero_grad()  # the trained network carries no gradients
     result.wall_s = time.perf_counter() - t_all
     return result
 
@@ -291,27 +309,22 @@ def train_route_q(
 def _round(
     net: LvdNet,
     it: int,
-    train: Sequence[Experience],
-    val: Sequence[Experience],
-    target_net: LvdNet,
+    train: _Part,
+    val: _Part,
+    val_targets: Tensor,
     desc: Tensor,
-    s: RouteQSettings,
     imitation: tuple[Tensor, Tensor],
     tds: Sequence[float],
     anchors: Sequence[float],
     t0: float,
 ) -> RouteQRound:
     with torch.no_grad():
-        lat = torch.from_numpy(np.concatenate([e.latent for e in train]))
         prior, top0 = imitation
-        best = net.route_values(lat, desc).argmax(dim=1, keepdim=True)
+        best = net.route_values(train.latent, desc).argmax(dim=1, keepdim=True)
         changed = float((prior.gather(1, best).squeeze(1) < top0 - CHANGE_MARGIN).float().mean())
         val_td = math.nan
-        if val:
-            vl = torch.from_numpy(np.concatenate([e.latent for e in val]))
-            va = torch.from_numpy(np.concatenate([e.action for e in val]))
-            vg = torch.from_numpy(_targets(target_net, val, desc, s)).float()
-            val_td = float(_td(net, vl, va, vg, desc))
+        if val.episodes:
+            val_td = float(F.smooth_l1_loss(_driven(_values(net, val.latent, desc), val.action), val_targets))
     return RouteQRound(it, float(np.mean(tds)), val_td, float(np.mean(anchors)), changed, time.perf_counter() - t0)
 
 

@@ -74,6 +74,8 @@ class ExploringPolicy:
         self.learner, self.settings, self.rng = learner, settings, rng
         self.params = learner.params
         self.perception: LvdPerception = learner.perception
+        offsets = np.abs(candidate_grid(learner.candidates)[0])
+        self.deviation = offsets / max(float(offsets.max()), 1e-9)  # [K] each candidate's |offset| over the widest
         self.reset()
 
     def reset(self) -> None:
@@ -177,11 +179,9 @@ def episode_experience(policy: ExploringPolicy, world: World, rec: TrialRecord) 
     progress = np.diff(s, append=s[-1]) / (p.max_speed * frame_period)
     pose = [(float(x[k]), float(y[k]), float(heading[k]), float(stamps[k])) for k in range(1, rows.size)]
     gaps = [clearance(world, *q) for q in pose]
-    offsets = np.abs(candidate_grid(policy.learner.candidates)[0]) if policy.learner.candidates else np.zeros(1)
     actions = np.array(policy.actions, np.int64)
-    deviation = offsets[actions] / max(float(offsets.max()), 1e-9)
     gap = np.array([*gaps, math.inf])
-    return Experience(np.stack(policy.latents), actions, progress, gap, deviation, rec.outcome.name)
+    return Experience(np.stack(policy.latents), actions, progress, gap, policy.deviation[actions], rec.outcome.name)
 
 
 def collect_experience(
