@@ -43,6 +43,8 @@ from replay.route_q_stage import (
     settings_from,
 )
 from replay.train_stages import (
+    CURVE_REPEAT,
+    CURVE_ROUTES,
     FREE_DAGGER_SEED,
     FREE_DAGGER_WEIGHT,
     dagger_stage,
@@ -179,6 +181,19 @@ def _add_all(sub: Any) -> None:
         help="weight of the free-distance loss in those rounds' fine-tuning (default "
         f"{FREE_DAGGER_WEIGHT:g}; the free-distance fine-tuning's is 1)",
     )
+    al.add_argument(
+        "--curve-rounds",
+        type=int,
+        default=0,
+        help="of the free-distance DAgger rounds, the last N drive only the tight curves "
+        f"({', '.join(CURVE_ROUTES)}) (default 0)",
+    )
+    al.add_argument(
+        "--curve-repeat",
+        type=int,
+        default=CURVE_REPEAT,
+        help=f"those rounds' fine-tuning lists the curves' training episodes N times an epoch (default {CURVE_REPEAT})",
+    )
     al.add_argument("--dagger-lr", type=float, default=2.5e-4, help="Adam's learning rate of the fine-tuning")
     al.add_argument(
         "--dagger-seed", type=int, default=DAGGER_SEED, help=f"first training world of round 1 (default {DAGGER_SEED})"
@@ -223,6 +238,9 @@ def ablation(
 def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if args.free_tune_epochs > 0 and args.free_epochs > 0:  # before any stage runs
         raise ValueError("--free-tune-epochs and --free-epochs both train the free-distance head: give one of them")
+    if args.curve_rounds < 0 or args.curve_repeat < 1:
+        got = f"{args.curve_rounds}, {args.curve_repeat}"
+        raise ValueError(f"--curve-rounds must be >= 0 and --curve-repeat >= 1, got {got}")
     if args.free_dagger_rounds > 0 and args.free_tune_epochs <= 0:  # the rounds drive with the head
         say("train all: --free-tune-epochs 0 (no free-distance head): the free-distance DAgger rounds are skipped")
     t_all = time.perf_counter()

@@ -40,6 +40,10 @@ FREE_DAGGER_SEED = 510_000
 # the free-distance loss's weight in their fine-tuning (1 in the free-distance fine-tuning before):
 # the near labels are what the rounds add, and at 1 the head's near-range error moved little
 FREE_DAGGER_WEIGHT = 4.0
+# the routes of the curve rounds (`--curve-rounds`): where the network read a box at a bend's start on
+# the wrong side of the road (its free-distance head and scores both mirrored: docs/training/report.md)
+CURVE_ROUTES = ("arc-left-r30", "arc-right-r30", "circle", "s-bend")
+CURVE_REPEAT = 2  # their training episodes listed this many times an epoch in the curve rounds' fine-tuning
 
 
 def checkpoint_epoch(path: Path) -> int:
@@ -108,6 +112,15 @@ class Rounds:
     free_weight: float | None = None  # the fine-tuning's free-distance loss weight (None: the default)
     # epochs of the last round's fine-tuning (the network the rounds end with); None: `--dagger-epochs`
     last_epochs: int | None = None
+    # the last `focus_rounds` rounds drive only `focus` (routes), and their fine-tuning lists those
+    # routes' training episodes `focus_repeat` times an epoch (ImitationSettings.focus_routes)
+    focus_rounds: int = 0
+    focus: tuple[str, ...] = ()
+    focus_repeat: int = 1
+
+    def focused(self, r: int) -> bool:
+        """Round `r` (1-based) is one of the focus rounds."""
+        return r > self.count - self.focus_rounds
 
 
 @dataclass(frozen=True)
@@ -136,10 +149,11 @@ def run_rounds(
     fine-tunes a copy of that checkpoint as `<name>-<r>.ckpt` on `data_dirs` and every round so far;
     a round whose shards or epochs exist is resumed, not redone. Returns the last checkpoint, the
     rounds' directories, the epochs trained and the rounds' summaries (`RoundsRun`)."""
-    routes = vehicle_routes(args.preset)
     dirs: list[Path] = []
     done: list[DaggerRound] = []
     for r in range(1, rounds.count + 1):
+        focus = rounds.focus if rounds.focused(r) else ()
+        routes = list(focus) or vehicle_routes(args.preset)
         rdir = work / f"{rounds.name}-{r}"
         rdir.mkdir(parents=True, exist_ok=True)
         learner = rdir / "learner.pt"
@@ -153,7 +167,8 @@ def run_rounds(
         dirs.append(rdir)
         ckpt = work / f"{rounds.name}-{r}.ckpt"
         more = rounds.last_epochs if r == rounds.count and rounds.last_epochs is not None else args.dagger_epochs
-        result = fine_tune(args, before, ckpt, [*data_dirs, *dirs], epochs, config, rounds.free_weight, more)
+        over = (focus, rounds.focus_repeat if focus else 1)
+        result = fine_tune(args, before, ckpt, [*data_dirs, *dirs], epochs, config, rounds.free_weight, more, over)
         done.append(DaggerRound(r, rounds.settings.beta(r), collected, result))
         before, epochs = ckpt, epochs + more
     return RoundsRun(before, dirs, epochs, done)
@@ -230,15 +245,19 @@ def fine_tune(
     config: LvdNetConfig,
     free_weight: float | None = None,
     more: int | None = None,
+    focus: tuple[tuple[str, ...], int] = ((), 1),
 ) -> ImitationResult | None:
     """`more` (default `--dagger-epochs`) more epochs on `data` into `ckpt`, a copy of the checkpoint
     `before` made once (a resumed run continues it), at `--dagger-lr` with the schedule restarted at
-    `epochs`; `free_weight`: the free-distance loss's weight (default ImitationSettings')."""
+    `epochs`; `free_weight`: the free-distance loss's weight (default ImitationSettings'); `focus`:
+    (routes, repeat), those routes' training episodes listed `repeat` times an epoch."""
     if not ckpt.exists():
         shutil.copyfile(before, ckpt)
     settings = tune_settings(args, epochs, args.dagger_epochs if more is None else more)
     if free_weight is not None:
         settings = dataclasses.replace(settings, free_weight=free_weight)
+    if focus[0]:
+        settings = dataclasses.replace(settings, focus_routes=focus[0], focus_repeat=focus[1])
     return run_imitation(data, ckpt, config, settings, resume=True)
 
 
@@ -263,7 +282,8 @@ def free_dagger_stage(
     `--free-dagger-beta` (halved each round); each fine-tuning `--dagger-epochs` with the head on
     `data_dirs` and every round so far, the free-distance loss weighted `--free-dagger-weight`, the
     last round's `--final-epochs` (the network shipped: its schedule's low-rate end measured fewer
-    crashes). Returns the last checkpoint."""
+    crashes). The last `--curve-rounds` of them drive only `CURVE_ROUTES`, their fine-tuning listing
+    those routes' episodes `--curve-repeat` times an epoch. Returns the last checkpoint."""
     settings = DaggerSettings(
         episodes=args.free_dagger_episodes,
         beta0=args.free_dagger_beta,
@@ -272,7 +292,15 @@ def free_dagger_stage(
     )
     stages = ("free-tune", "free-tune+free-dagger")
     rounds = Rounds(
-        "free-dagger", args.free_dagger_rounds, settings, stages, args.free_dagger_weight, args.final_epochs
+        "free-dagger",
+        args.free_dagger_rounds,
+        settings,
+        stages,
+        args.free_dagger_weight,
+        args.final_epochs,
+        min(args.curve_rounds, args.free_dagger_rounds),
+        CURVE_ROUTES,
+        args.curve_repeat,
     )
     run = run_rounds(rounds, args, work, summary, data_dirs, before, checkpoint_epoch(before), config)
     summary.free_dagger.extend(run.rounds)
@@ -280,6 +308,8 @@ def free_dagger_stage(
 
 
 __all__ = [
+    "CURVE_REPEAT",
+    "CURVE_ROUTES",
     "FREE_DAGGER_SEED",
     "FREE_DAGGER_WEIGHT",
     "Rounds",

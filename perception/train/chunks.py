@@ -7,6 +7,7 @@ tau_i-frame windows without copying each frame tau_i times. `collate` stacks chu
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -24,13 +25,29 @@ def c_unit(length: float) -> float:
 
 
 class ChunkSet(Dataset[dict[str, NDArray[Any]]]):
-    """Chunks (episode, start) of `chunk` consecutive targets over the chosen episodes."""
+    """Chunks (episode, start) of `chunk` consecutive targets over the chosen episodes; an episode
+    whose route `repeat` names is listed that many times (over-sampled within an epoch)."""
 
-    def __init__(self, data: LvdDataset, episodes: list[int], chunk: int, lengths: dict[str, float]) -> None:
+    def __init__(
+        self,
+        data: LvdDataset,
+        episodes: list[int],
+        chunk: int,
+        lengths: dict[str, float],
+        repeat: Mapping[str, int] | None = None,
+    ) -> None:
+        times = repeat or {}
+        if any(n < 1 for n in times.values()):
+            raise ValueError(f"ChunkSet repeats must be >= 1, got {dict(times)}")
         self.data = data
         self.chunk = chunk
         self.lengths = lengths
-        self.items = [(e, s) for e in episodes for s in range(0, len(data.episodes[e]), chunk)]
+        self.items = [
+            (e, s)
+            for e in episodes
+            for _ in range(times.get(data.episodes[e].route, 1))
+            for s in range(0, len(data.episodes[e]), chunk)
+        ]
 
     def __len__(self) -> int:
         return len(self.items)

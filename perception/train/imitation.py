@@ -71,6 +71,10 @@ class ImitationSettings:
     # colour jitter of the training frames (`jitter`): per channel gain 1 +- j and offset +- j (of
     # the [-1, 1] range): lightings the dataset's worlds did not have
     colour_jitter: float = 0.15
+    # the training episodes of these routes are listed `focus_repeat` times an epoch (`ChunkSet`):
+    # the tight curves, where the network read a box on the wrong side of the road
+    focus_routes: tuple[str, ...] = ()
+    focus_repeat: int = 1
     max_steps: int | None = None  # per epoch (tests, smoke runs); None: the whole epoch
     log_every: int = 20  # steps between progress lines
     threads: int = 1  # torch threads of a single process (1 measured 2x faster than 2 on the shared cores)
@@ -230,7 +234,8 @@ def train_imitation(
         start_epoch = _start_from(net, Path(init), result)
         say(f"imitation: starting from the weights of {init} (epoch {start_epoch}), a fresh optimizer")
     ddp_model = wrap(model, info)
-    chunks = ChunkSet(data, train_eps, settings.chunk, lengths)
+    repeat = dict.fromkeys(settings.focus_routes, settings.focus_repeat)
+    chunks = ChunkSet(data, train_eps, settings.chunk, lengths, repeat)
     sampler: DistributedSampler[dict[str, NDArray[Any]]] = DistributedSampler(
         chunks, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=settings.seed, drop_last=True
     )

@@ -1,5 +1,5 @@
 """`lvd train all` end to end on tiny data: every stage, one DAgger round, the fine-tuning with the
-free-distance head, one DAgger round driven with that head, the route candidates' Q-learning, the
+free-distance head, one DAgger round driven with that head (on the curves only), the route candidates' Q-learning, the
 report and the weights; run again, every stage resumes from what it wrote instead of redoing it."""
 
 from __future__ import annotations
@@ -13,13 +13,15 @@ import torch
 
 from bridge.cli.main import main
 from perception.weights import load_lvd
+from replay.train_stages import CURVE_ROUTES
 
 SMOKE = [
     "train", "all", "--seed", "0", "--episodes", "2", "--epochs", "1", "--pilot-epochs", "1",
     "--max-steps", "1", "--max-time", "6.0", "--dagger-rounds", "1", "--dagger-episodes", "1",
     "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune", "--free-tune-epochs", "1",
     "--free-dagger-rounds", "1", "--free-dagger-episodes", "1", "--free-dagger-seed", "510000",
-    "--final-epochs", "2", "--route-q-episodes", "1", "--route-q-iterations", "1", "--route-q-steps", "5",
+    "--final-epochs", "2", "--curve-rounds", "1", "--route-q-episodes", "1", "--route-q-iterations", "1",
+    "--route-q-steps", "5",
 ]  # fmt: skip
 
 
@@ -56,6 +58,7 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     # the round after it drove with the head: its learner file has one, its shards the free labels
     free_round = json.loads((work / "free-dagger-1" / "meta.json").read_text())
     assert free_round["episodes"] == 1 and free_round["beta"] == 0.25 and free_round["samples"] > 0
+    assert free_round["routes"] == list(CURVE_ROUTES)  # --curve-rounds 1: the last (here the only) round
     learner, learner_meta = load_lvd(work / "free-dagger-1" / "learner.pt")
     assert learner.free_head is not None and learner_meta["stage"] == "free-tune"
     with np.load(next((work / "free-dagger-1").glob("dagger-1-*-510000.npz"))) as z:
@@ -64,6 +67,9 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     # the last round (here the only one) fine-tuned --final-epochs 2, not --dagger-epochs 1: 4 + 2
     assert again["epoch"] == 6 and np.isfinite(again["history"][-1]["val_mae_free"])
     assert again["settings"]["free_weight"] == 4.0 and tuned["settings"]["free_weight"] == 1.0
+    # its fine-tuning over-sampled the curves' episodes; the free-distance fine-tuning before did not
+    assert list(again["settings"]["focus_routes"]) == list(CURVE_ROUTES) and again["settings"]["focus_repeat"] == 2
+    assert list(tuned["settings"]["focus_routes"]) == [] and tuned["settings"]["focus_repeat"] == 1
     assert "## DAgger with the free-distance head" in report and "| free-dagger |" in report
     assert "## DAgger" in report and "Round 1: the teacher's share beta 0.50" in report
     assert "## Relabelled for a sight of 20 m" in report
@@ -94,3 +100,10 @@ def test_a_second_run_resumes_every_stage(trained: tuple[Path, Path, str], capfd
     assert "resumed" in err and shard.stat().st_mtime_ns == stamp
     assert "resumed free-tune.ckpt" in err.replace(str(work) + "/", "")
     assert "resumed free-dagger-1.ckpt" in err.replace(str(work) + "/", "")
+
+
+@pytest.mark.parametrize("bad", [["--curve-rounds", "-1"], ["--curve-repeat", "0"]])
+def test_bad_curve_round_options_are_refused_before_any_stage(tmp_path: Path, bad: list[str]) -> None:
+    work = tmp_path / "work"
+    assert main(["train", "all", *bad, "-o", str(tmp_path / "models"), "--work", str(work)]) == 2
+    assert not work.exists()  # nothing was started

@@ -149,3 +149,25 @@ def test_the_q_layers_learn_the_candidate_ranking_in_imitation(tiny: Path, tmp_p
     train_imitation(tiny, tmp_path / "b.ckpt", tiny_config(), replace(SETTINGS, score_weight=0.0))
     still, _ = net_from_checkpoint(tmp_path / "b.ckpt")
     assert all(torch.equal(v, still.state_dict()[k]) for k, v in init.items())
+
+
+def test_chunk_set_lists_the_focus_routes_episodes_repeat_times(tiny: Path) -> None:
+    """The over-sampled routes' chunks appear `repeat` times an epoch, every other episode's once;
+    a repeat below 1 is refused."""
+    from perception.train.chunks import ChunkSet
+
+    data = LvdDataset(tiny, tiny_config())
+    episodes = list(range(len(data.episodes)))
+    routes = [data.episodes[e].route for e in episodes]
+    focus = routes[0]
+    plain = ChunkSet(data, episodes, 6, vehicle_lengths())
+    over = ChunkSet(data, episodes, 6, vehicle_lengths(), {focus: 3})
+    for e in episodes:
+        once = plain.items.count((e, 0))
+        assert once == 1
+        assert over.items.count((e, 0)) == (3 if routes[e] == focus else 1)
+    extra = sum(len(range(0, len(data.episodes[e]), 6)) for e in episodes if routes[e] == focus)
+    assert len(over) == len(plain) + 2 * extra > len(plain)
+    assert over[len(over) - 1]["frames"].shape[1:] == plain[len(plain) - 1]["frames"].shape[1:]
+    with pytest.raises(ValueError, match=">= 1"):
+        ChunkSet(data, episodes, 6, vehicle_lengths(), {focus: 0})
