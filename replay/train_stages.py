@@ -167,8 +167,10 @@ def run_rounds(
         dirs.append(rdir)
         ckpt = work / f"{rounds.name}-{r}.ckpt"
         more = rounds.last_epochs if r == rounds.count and rounds.last_epochs is not None else args.dagger_epochs
-        over = (focus, rounds.focus_repeat if focus else 1)
-        result = fine_tune(args, before, ckpt, [*data_dirs, *dirs], epochs, config, rounds.free_weight, more, over)
+        repeat = rounds.focus_repeat if focus else 1  # recorded in the checkpoint's settings as used
+        result = fine_tune(
+            args, before, ckpt, [*data_dirs, *dirs], epochs, config, rounds.free_weight, more, focus, repeat
+        )
         done.append(DaggerRound(r, rounds.settings.beta(r), collected, result))
         before, epochs = ckpt, epochs + more
     return RoundsRun(before, dirs, epochs, done)
@@ -245,19 +247,19 @@ def fine_tune(
     config: LvdNetConfig,
     free_weight: float | None = None,
     more: int | None = None,
-    focus: tuple[tuple[str, ...], int] = ((), 1),
+    focus_routes: tuple[str, ...] = (),
+    focus_repeat: int = 1,
 ) -> ImitationResult | None:
     """`more` (default `--dagger-epochs`) more epochs on `data` into `ckpt`, a copy of the checkpoint
     `before` made once (a resumed run continues it), at `--dagger-lr` with the schedule restarted at
-    `epochs`; `free_weight`: the free-distance loss's weight (default ImitationSettings'); `focus`:
-    (routes, repeat), those routes' training episodes listed `repeat` times an epoch."""
+    `epochs`; `free_weight`: the free-distance loss's weight (default ImitationSettings');
+    `focus_routes`' training episodes listed `focus_repeat` times an epoch."""
     if not ckpt.exists():
         shutil.copyfile(before, ckpt)
     settings = tune_settings(args, epochs, args.dagger_epochs if more is None else more)
+    settings = dataclasses.replace(settings, focus_routes=focus_routes, focus_repeat=focus_repeat)
     if free_weight is not None:
         settings = dataclasses.replace(settings, free_weight=free_weight)
-    if focus[0]:
-        settings = dataclasses.replace(settings, focus_routes=focus[0], focus_repeat=focus[1])
     return run_imitation(data, ckpt, config, settings, resume=True)
 
 
@@ -298,9 +300,9 @@ def free_dagger_stage(
         stages,
         args.free_dagger_weight,
         args.final_epochs,
-        min(args.curve_rounds, args.free_dagger_rounds),
-        CURVE_ROUTES,
-        args.curve_repeat,
+        focus_rounds=args.curve_rounds,
+        focus=CURVE_ROUTES,
+        focus_repeat=args.curve_repeat,
     )
     run = run_rounds(rounds, args, work, summary, data_dirs, before, checkpoint_epoch(before), config)
     summary.free_dagger.extend(run.rounds)

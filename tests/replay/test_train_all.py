@@ -1,6 +1,7 @@
 """`lvd train all` end to end on tiny data: every stage, one DAgger round, the fine-tuning with the
-free-distance head, one DAgger round driven with that head (on the curves only), the route candidates' Q-learning, the
-report and the weights; run again, every stage resumes from what it wrote instead of redoing it."""
+free-distance head, one DAgger round driven with that head (on the curves only), the route
+candidates' Q-learning, the report and the weights; run again, every stage resumes from what it
+wrote instead of redoing it."""
 
 from __future__ import annotations
 
