@@ -6,6 +6,8 @@ obstacles drawn, 640 x 360 RGB), then times per frame, after a warm-up, on the s
                   augmented memory, the LSTMs and heads (c, w, the 36 candidates' scores, the
                   free distances: the shipped network's shape), the large layers in int8
                   (perception.int8_linear: what the daemon runs on x86)
+  lvd + route map - the same with the route's offset map as a fourth input channel
+                  (perception.route_map, drawn from the pose every frame: what the map costs)
   lvd float32   - the same network in float32 throughout (the peer of int8)
   lvd re-encode - float32 with reencode=True: the CNN runs on all tau_i frames every frame (the peer)
   pilotnet      - perception.inference.PilotNetPerception.on_frame (one frame -> steering)
@@ -14,7 +16,7 @@ the daemon's 10 Hz ("@10Hz": the weights are cold in the caches at every call, a
 The machine has 2 cores, shared: others use the CPU too, so run it a few times; wall time and
 this process's CPU time per call are both shown, with the load average when each row finished.
 The weights are random: latency does not depend on them.
-Target: lvd cached p99 <= 5 ms. Last line: lvd_p99_ms=<n> lvd_float_p99_ms=<n> pilotnet_p99_ms=<n>
+Target: lvd cached p99 <= 5 ms. Last line: lvd_p99_ms=<n> lvd_map_p99_ms=<n> lvd_float_p99_ms=<n> pilotnet_p99_ms=<n>
 (back to back, the default thread count) and lvd_10hz_p99_ms=<n> (int8, paced).
 
 Usage: .venv/bin/python bench/inference.py [--frames 200] [--calls 400] [--repeats 2] [--threads 1,2]
@@ -24,6 +26,7 @@ Usage: .venv/bin/python bench/inference.py [--frames 200] [--calls 400] [--repea
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -114,12 +117,16 @@ def main() -> None:
     config = LvdNetConfig.for_vehicle(params, free_outputs=len(CANDIDATES.offsets), free_range=FREE_RANGE)
     lvd = LvdNet(config).eval()
     lvd8 = quantize_for_inference(lvd) if available() else lvd
+    # the same with the route's offset map as a fourth input channel (drawn every frame: its cost)
+    mapped_config = dataclasses.replace(config, route_map=True)
+    mapped = LvdNet(mapped_config).eval()
+    mapped8 = quantize_for_inference(mapped) if available() else mapped
     pilot = PilotNet(PilotNetConfig(steer_scale=params.max_steer)).eval()
     n_frames = len(frames)
     print(f"input {config.image_width}x{config.image_height}, tau_i={config.tau_i}, features={lvd.feature_dim}")
 
     def lvd_perception(net: LvdNet, threads: int, reencode: bool = False) -> LvdPerception:
-        return LvdPerception(net, config, params, num_threads=threads, reencode=reencode, candidates=CANDIDATES)
+        return LvdPerception(net, net.config, params, num_threads=threads, reencode=reencode, candidates=CANDIDATES)
 
     def lvd_call(p: LvdPerception) -> Callable[[int], object]:
         def call(k: int) -> object:
@@ -143,6 +150,7 @@ def main() -> None:
         for rep in range(args.repeats):
             calls: list[tuple[str, Callable[[int], object]]] = [
                 ("lvd cached", lvd_call(lvd_perception(lvd8, threads))),
+                ("lvd + route map", lvd_call(lvd_perception(mapped8, threads))),
                 ("lvd float32", lvd_call(lvd_perception(lvd, threads))),
                 ("lvd re-encode", lvd_call(lvd_perception(lvd, threads, reencode=True))),
                 ("pilotnet", pilot_call(PilotNetPerception(pilot, num_threads=threads))),
@@ -153,7 +161,8 @@ def main() -> None:
                 cpu_med, cpu_p99 = (float(v) for v in np.percentile(cpu, [50, 99]))
                 rows.append((name, threads, rep, len(ms), med, p99, mx, cpu_med, cpu_p99, os.getloadavg()[0]))
                 if threads == DEFAULT_THREADS:
-                    key = {"lvd cached": "lvd", "lvd float32": "lvd_float", "pilotnet": "pilotnet"}.get(name)
+                    keys = {"lvd cached": "lvd", "lvd + route map": "lvd_map", "lvd float32": "lvd_float"}
+                    key = {**keys, "pilotnet": "pilotnet"}.get(name)
                     if key is not None:
                         headline[key] = min(headline.get(key, float("inf")), p99)  # best run: least disturbed
     # paced as in the daemon (the network at 10 Hz): the caches lose the weights between calls
@@ -182,7 +191,8 @@ def main() -> None:
         f"float32 p99 {headline['lvd_float_10hz']:.2f} ms"
     )
     print(
-        f"lvd_p99_ms={headline['lvd']:.2f} lvd_float_p99_ms={headline['lvd_float']:.2f} "
+        f"lvd_p99_ms={headline['lvd']:.2f} lvd_map_p99_ms={headline['lvd_map']:.2f} "
+        f"lvd_float_p99_ms={headline['lvd_float']:.2f} "
         f"pilotnet_p99_ms={headline['pilotnet']:.2f} lvd_10hz_p99_ms={headline['lvd_10hz']:.2f}"
     )
 

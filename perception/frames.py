@@ -90,16 +90,23 @@ def network_frame(
 ) -> Image:
     """RGB uint8 H x W x 3 -> uint8 height x width x 3: the sky crop area-averaged to the input size,
     or `fovea`'s three bands each area-averaged to its rows."""
-    img = check_image(image)
+    return network_layout(check_image(image), width, height, fovea)
+
+
+def network_layout(
+    img: Image, width: int = INPUT_WIDTH, height: int = INPUT_HEIGHT, fovea: Fovea | None = None
+) -> Image:
+    """`network_frame`'s layout of any uint8 H x W (x C) image (a channel drawn at the camera's
+    resolution too: `perception.route_map`)."""
     if fovea is None:
         return cast(Image, cv2.resize(crop_sky(img), (width, height), interpolation=cv2.INTER_AREA))
     rows = (fovea.sky_rows, fovea.far_rows, height - fovea.sky_rows - fovea.far_rows)
     if min(rows) < 1:
         raise ValueError(f"a {height}-row input cannot hold the fovea's {fovea.sky_rows} + {fovea.far_rows} rows")
-    out = np.empty((height, width, 3), np.uint8)
+    out = np.empty((height, width, *img.shape[2:]), np.uint8)
     r = 0
     for (ys, xs), n in zip(fovea.bands(img.shape[0], img.shape[1]), rows, strict=True):
-        out[r : r + n] = cv2.resize(img[ys, xs], (width, n), interpolation=cv2.INTER_AREA)
+        out[r : r + n] = cv2.resize(img[ys, xs], (width, n), interpolation=cv2.INTER_AREA).reshape(out[r : r + n].shape)
         r += n
     return out
 

@@ -35,6 +35,8 @@ from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.memory import AugmentedMemory
 from perception.pilotnet import PilotNet, pilotnet_preprocess
 from perception.route_line import check_route
+from perception.route_map import offset_map
+from vehicle.camera import CameraGeometry
 from vehicle.params import VehicleParams
 
 FloatArray = NDArray[np.float64]
@@ -118,10 +120,13 @@ class LvdPerception:
         self.params = params
         self.reencode = reencode
         self.memory = AugmentedMemory(self.config, params.max_speed, max_gap_s)
+        # the camera the offset map is drawn for (the simulated one the network was trained with)
+        self._map_geometry = CameraGeometry.for_vehicle(params) if self.config.route_map else None
         self._frames: deque[torch.Tensor] = deque(maxlen=self.config.tau_i)
         self._last_inputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self._last: VisionOutput | None = None
         self._latent: torch.Tensor | None = None  # [reduced] the last frame's latent (what the Q layers read)
+        self._input: torch.Tensor | None = None  # [C, h, w] the last frame as the network got it
         self.errors: Counter[str] = Counter()
         self.frames = 0
         # what the Q layers are told of each candidate (the settings the daemon builds them with);
@@ -137,6 +142,13 @@ class LvdPerception:
         self._last_inputs = None
         self._last = None
         self._latent = None
+        self._input = None
+
+    @property
+    def last_input(self) -> NDArray[np.float32] | None:
+        """[C, h, w] the last frame as the network got it, in [-1, 1]: the colour frame and, where
+        the config has `route_map`, the route's offset map; None before a frame."""
+        return None if self._input is None else self._input.cpu().numpy()
 
     @property
     def last_latent(self) -> NDArray[np.float32] | None:
@@ -171,12 +183,18 @@ class LvdPerception:
             check_route(route_xy_world)  # before the frame enters the memory (cached: no cost per frame)
         except ValueError as exc:
             raise self._fail("bad_route", str(exc)) from exc
+        if self._map_geometry is not None:  # the route's offset map as the fourth channel
+            m = offset_map(
+                self._map_geometry, route_xy_world, (st[0], st[1], st[2]), cfg.fovea, cfg.image_width, cfg.image_height
+            )
+            x = torch.cat((x, torch.from_numpy(m).float().mul_(1.0 / 127.5).sub_(1.0).unsqueeze(0)))
         x = x.to(self.device).unsqueeze(0)
         with torch.inference_mode():
             # Cached per frame: the CNN features' share of the first latent layer (LvdNet.frame_projection).
             feat = self.net.frame_projection(self.net.encode_frames(x))[0]
             self.memory.push(stamp, feat, st)
             self._frames.append(x[0])
+            self._input = x[0]
             feats, states, ref = self.memory.inputs(route_xy_world, st[:3])
             if self.reencode:
                 frames = list(self._frames)

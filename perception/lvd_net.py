@@ -68,6 +68,9 @@ class LvdNetConfig:
     # labels were made for); 0 outputs: no head (the weights trained before it)
     free_outputs: int = 0
     free_range: float = 35.0
+    # a fourth input channel, the route's offset map (perception.route_map): where each lateral
+    # offset of the route runs in the frame; False: the colour frame alone (the weights before it)
+    route_map: bool = False
 
     def __post_init__(self) -> None:
         positive = ("tau_i", "ref_points", "state_dim", "image_height", "image_width", "latent", "reduced")
@@ -88,6 +91,11 @@ class LvdNetConfig:
     @property
     def fovea(self) -> Fovea | None:
         return None if self.fovea_horizon is None else Fovea(self.fovea_horizon)
+
+    @property
+    def input_channels(self) -> int:
+        """Channels of a network input frame: RGB, and the offset map with `route_map`."""
+        return 4 if self.route_map else 3
 
     @property
     def n_candidates(self) -> int:
@@ -138,10 +146,10 @@ class FrameEncoder(nn.Module):
     (160 x 64 -> 40 x 16 -> 20 x 8 -> 10 x 4 -> 10 x 4): stride 4 on the 7x7 layer cuts the encode
     from about 2.1 to 0.8 ms on one core, which the 5 ms perception budget needs."""
 
-    def __init__(self, grid: tuple[int, int]) -> None:
+    def __init__(self, grid: tuple[int, int], channels: int = 3) -> None:
         super().__init__()
         self.layers = nn.Sequential(
-            nn.Conv2d(3, 64, 7, stride=4, padding=3),
+            nn.Conv2d(channels, 64, 7, stride=4, padding=3),
             nn.ReLU(inplace=True),
             nn.Conv2d(64, 32, 5, stride=2, padding=2),
             nn.ReLU(inplace=True),
@@ -236,7 +244,7 @@ class LvdNet(nn.Module):
         super().__init__()
         cfg = config or LvdNetConfig()
         self.config = cfg
-        self.encoder = FrameEncoder(cfg.feature_grid)
+        self.encoder = FrameEncoder(cfg.feature_grid, cfg.input_channels)
         self.feature_dim = self.encoder.out_features
         self.state_lstm = nn.LSTM(cfg.state_dim, cfg.state_hidden, batch_first=True)
         self.ref_lstm = nn.LSTM(2, cfg.ref_hidden, batch_first=True)
@@ -270,9 +278,11 @@ class LvdNet(nn.Module):
 
     # -- pieces ---------------------------------------------------------------------------------
     def encode_frames(self, frames: Tensor) -> Tensor:
-        """[B, 3, h, w] preprocessed frames -> [B, F] features (what the augmented memory caches)."""
-        if frames.dim() != 4 or frames.shape[1] != 3:
-            raise ValueError(f"encode_frames expects [B, 3, h, w], got {tuple(frames.shape)}")
+        """[B, C, h, w] preprocessed frames (C = config.input_channels) -> [B, F] features (what the
+        augmented memory caches)."""
+        ch = self.config.input_channels
+        if frames.dim() != 4 or frames.shape[1] != ch:
+            raise ValueError(f"encode_frames expects [B, {ch}, h, w], got {tuple(frames.shape)}")
         return self.encoder(frames)  # type: ignore[no-any-return]
 
     def frame_projection(self, features: Tensor) -> Tensor:
@@ -336,9 +346,9 @@ class LvdNet(nn.Module):
         return self.heads(self.latent_projected(frame_part, states, reference))
 
     def forward(self, frames: Tensor, states: Tensor, reference: Tensor) -> Tensor:
-        """Frames [B, T, 3, h, w] + states + reference -> [B, 2] (c in 1/m, w in [0, 1])."""
+        """Frames [B, T, C, h, w] + states + reference -> [B, 2] (c in 1/m, w in [0, 1])."""
         if frames.dim() != 5:
-            raise ValueError(f"forward expects frames [B, T, 3, h, w], got {tuple(frames.shape)}")
+            raise ValueError(f"forward expects frames [B, T, C, h, w], got {tuple(frames.shape)}")
         b, t = frames.shape[:2]
         feats = self.encode_frames(frames.reshape(b * t, *frames.shape[2:])).reshape(b, t, -1)
         return self.forward_features(feats, states, reference)

@@ -47,9 +47,11 @@ from replay.train_stages import (
     CURVE_ROUTES,
     FREE_DAGGER_SEED,
     FREE_DAGGER_WEIGHT,
+    ROUTE_MAP_EPOCHS,
     dagger_stage,
     free_dagger_stage,
     free_tune_stage,
+    route_map_stage,
     sight_stage,
     weights_meta,
 )
@@ -194,6 +196,13 @@ def _add_all(sub: Any) -> None:
         default=CURVE_REPEAT,
         help=f"those rounds' fine-tuning lists the curves' training episodes N times an epoch (default {CURVE_REPEAT})",
     )
+    al.add_argument(
+        "--route-map-epochs",
+        type=int,
+        default=ROUTE_MAP_EPOCHS,
+        help="after the free-distance DAgger rounds, give the network the route's offset map as a fourth input "
+        f"channel and fine-tune it N epochs on all the data (default {ROUTE_MAP_EPOCHS}; 0: no map)",
+    )
     al.add_argument("--dagger-lr", type=float, default=2.5e-4, help="Adam's learning rate of the fine-tuning")
     al.add_argument(
         "--dagger-seed", type=int, default=DAGGER_SEED, help=f"first training world of round 1 (default {DAGGER_SEED})"
@@ -238,6 +247,8 @@ def ablation(
 def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     if args.free_tune_epochs > 0 and args.free_epochs > 0:  # before any stage runs
         raise ValueError("--free-tune-epochs and --free-epochs both train the free-distance head: give one of them")
+    if args.route_map_epochs < 0:
+        raise ValueError(f"--route-map-epochs must be >= 0, got {args.route_map_epochs}")
     if args.curve_rounds < 0 or args.curve_repeat < 1:
         got = f"{args.curve_rounds}, {args.curve_repeat}"
         raise ValueError(f"--curve-rounds must be >= 0 and --curve-repeat >= 1, got {got}")
@@ -297,8 +308,13 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         summary.wall_s["free-tune"] = time.perf_counter() - t0
         if args.free_dagger_rounds > 0:
             t0 = time.perf_counter()
-            final_ckpt = free_dagger_stage(args, work, summary, tuned_dirs, final_ckpt, config)
+            final_ckpt, round_dirs = free_dagger_stage(args, work, summary, tuned_dirs, final_ckpt, config)
+            tuned_dirs = [*tuned_dirs, *round_dirs]
             summary.wall_s["free-dagger"] = time.perf_counter() - t0
+        if args.route_map_epochs > 0:
+            t0 = time.perf_counter()
+            final_ckpt, config = route_map_stage(args, work, tuned_dirs, final_ckpt, config, summary)
+            summary.wall_s["route-map"] = time.perf_counter() - t0
     if args.free_epochs > 0:
         t0 = time.perf_counter()
         free_settings = FreeHeadSettings(epochs=args.free_epochs, seed=args.seed)
@@ -353,6 +369,8 @@ def cmd_all(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         last, stage = summary.free_tuning, f"{stage}+free-tune"
     if summary.free_dagger:
         last, stage = summary.free_dagger[-1].result, f"{stage}+free-dagger"
+    if summary.route_map is not None:
+        last, stage = summary.route_map, f"{stage}+route-map"
     if summary.free_head is not None:
         stage = f"{stage}+free-head"
     if summary.route_q is not None:

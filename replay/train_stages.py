@@ -44,6 +44,8 @@ FREE_DAGGER_WEIGHT = 4.0
 # the wrong side of the road (its free-distance head and scores both mirrored: docs/training/report.md)
 CURVE_ROUTES = ("arc-left-r30", "arc-right-r30", "circle", "s-bend")
 CURVE_REPEAT = 2  # their training episodes listed this many times an epoch in the curve rounds' fine-tuning
+# epochs of the fine-tuning with the route's offset map after the rounds (`--route-map-epochs`; 0: no map)
+ROUTE_MAP_EPOCHS = 0
 
 
 def checkpoint_epoch(path: Path) -> int:
@@ -270,6 +272,29 @@ def tune_settings(args: argparse.Namespace, epochs: int, more: int) -> Imitation
     )
 
 
+def route_map_stage(
+    args: argparse.Namespace,
+    work: Path,
+    data_dirs: list[Path],
+    before: Path,
+    config: LvdNetConfig,
+    summary: TrainingSummary,
+) -> tuple[Path, LvdNetConfig]:
+    """`--route-map-epochs`: the network of `before` given the route's offset map as a fourth input
+    channel (`perception.route_map`; its first-layer weights start at zero, so it starts as
+    `before`'s network), fine-tuned that many epochs on `data_dirs` at `--dagger-lr`, the
+    free-distance loss weighted `--free-dagger-weight`, the schedule restarted at the epochs
+    `before` has trained, a fresh optimizer; returns its checkpoint and config."""
+    epochs = checkpoint_epoch(before)
+    mapped = dataclasses.replace(config, route_map=True)
+    settings = dataclasses.replace(
+        tune_settings(args, epochs, args.route_map_epochs), free_weight=args.free_dagger_weight
+    )
+    ckpt = work / "route-map.ckpt"
+    summary.route_map = run_imitation(data_dirs, ckpt, mapped, settings, resume=True, init=before)
+    return ckpt, mapped
+
+
 def free_dagger_stage(
     args: argparse.Namespace,
     work: Path,
@@ -277,7 +302,7 @@ def free_dagger_stage(
     data_dirs: list[Path],
     before: Path,
     config: LvdNetConfig,
-) -> Path:
+) -> tuple[Path, list[Path]]:
     """`--free-dagger-rounds` rounds after the free-distance fine-tuning (module docstring,
     `run_rounds`: `free-dagger-<r>/`): the learner drives with its head live, on
     `--free-dagger-episodes` training worlds from `--free-dagger-seed` with the teacher's share
@@ -285,7 +310,8 @@ def free_dagger_stage(
     `data_dirs` and every round so far, the free-distance loss weighted `--free-dagger-weight`, the
     last round's `--final-epochs` (the network shipped: its schedule's low-rate end measured fewer
     crashes). The last `--curve-rounds` of them drive only `CURVE_ROUTES`, their fine-tuning listing
-    those routes' episodes `--curve-repeat` times an epoch. Returns the last checkpoint."""
+    those routes' episodes `--curve-repeat` times an epoch. Returns the last checkpoint and the
+    rounds' shard directories."""
     settings = DaggerSettings(
         episodes=args.free_dagger_episodes,
         beta0=args.free_dagger_beta,
@@ -306,7 +332,7 @@ def free_dagger_stage(
     )
     run = run_rounds(rounds, args, work, summary, data_dirs, before, checkpoint_epoch(before), config)
     summary.free_dagger.extend(run.rounds)
-    return run.last
+    return run.last, run.dirs
 
 
 __all__ = [
@@ -314,6 +340,7 @@ __all__ = [
     "CURVE_ROUTES",
     "FREE_DAGGER_SEED",
     "FREE_DAGGER_WEIGHT",
+    "ROUTE_MAP_EPOCHS",
     "Rounds",
     "RoundsRun",
     "checkpoint_epoch",
@@ -321,6 +348,7 @@ __all__ = [
     "fine_tune",
     "free_dagger_stage",
     "free_tune_stage",
+    "route_map_stage",
     "run_rounds",
     "sight_stage",
     "tune_settings",

@@ -49,13 +49,15 @@ class ChunkModel(nn.Module):
 
 
 def jitter(frames: Tensor, strength: float) -> Tensor:
-    """Frames [F, 3, h, w] in [-1, 1] with one random gain and offset per channel (torch's seeded
-    generator: the same for a seed and epoch), clamped to the range."""
+    """Frames [F, C, h, w] in [-1, 1] with one random gain and offset per colour channel (torch's
+    seeded generator: the same for a seed and epoch), clamped to the range; a fourth channel (the
+    route's offset map) is drawn, not seen, and stays as it is."""
     if strength <= 0.0:
         return frames
     gain = 1.0 + strength * (2.0 * torch.rand(1, 3, 1, 1) - 1.0)
     offset = strength * (2.0 * torch.rand(1, 3, 1, 1) - 1.0)
-    return (frames * gain + offset).clamp(-1.0, 1.0)
+    colour = (frames[:, :3] * gain + offset).clamp(-1.0, 1.0)
+    return colour if frames.shape[1] == 3 else torch.cat((colour, frames[:, 3:]), dim=1)
 
 
 def imitation_loss(

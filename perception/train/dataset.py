@@ -48,7 +48,9 @@ from perception.frames import INPUT_HEIGHT, INPUT_WIDTH, Fovea, decode_jpeg, enc
 from perception.lvd_net import LvdNetConfig
 from perception.memory import history_indices, reference_extent, reference_window, states_in_frame
 from perception.pilotnet import PILOTNET_HEIGHT, PILOTNET_WIDTH, pilotnet_preprocess
+from perception.route_map import offset_maps
 from perception.train.candidate_scores import route_waypoints, truth_labels
+from vehicle.camera import CameraGeometry
 from vehicle.progress import Progress
 from vehicle.sim.expert import Episode as DrivenEpisode
 from vehicle.sim.expert import Expert, ExpertConfig, run_episode
@@ -363,7 +365,7 @@ class Episode:
     seed: int
     vehicle: str
     frames: U8
-    pilot: U8
+    pilot: U8 | None  # None: not loaded (LvdDataset's pilot=False)
     states: F32
     reference: F32
     c: F32
@@ -393,7 +395,11 @@ class LvdDataset:
     """Every shard of one or more dataset directories in memory (the teacher's dataset, then the
     DAgger rounds' shards: `replay.eval.dagger`)."""
 
-    def __init__(self, directory: str | Path | Sequence[str | Path], config: LvdNetConfig) -> None:
+    def __init__(
+        self, directory: str | Path | Sequence[str | Path], config: LvdNetConfig, *, pilot: bool = True
+    ) -> None:
+        """`pilot` False: PilotNet's frames are left on disk (`Episode.pilot` None), half the memory
+        an LVD training needs."""
         roots = [Path(directory)] if isinstance(directory, (str, Path)) else [Path(d) for d in directory]
         if not roots:
             raise ValueError("LvdDataset needs at least one dataset directory")
@@ -413,17 +419,17 @@ class LvdDataset:
                     f"{root}: frames made with fovea_horizon {made}, the network's is {config.fovea_horizon}"
                 )
             for name in meta["shards"]:
-                self.episodes.append(self._load(root, name, config))
+                self.episodes.append(self._load(root, name, config, pilot))
 
     @staticmethod
-    def _load(root: Path, name: str, config: LvdNetConfig) -> Episode:
+    def _load(root: Path, name: str, config: LvdNetConfig, pilot: bool) -> Episode:
         with np.load(root / name) as z:
             ep = Episode(
                 str(z["route"]),
                 int(z["seed"]),
                 str(z["vehicle"]),
                 z["frames"],
-                z["pilot"],
+                z["pilot"] if pilot else None,
                 z["states"],
                 z["reference"],
                 z["c"],
@@ -439,6 +445,8 @@ class LvdDataset:
             raise ValueError(
                 f"{name}: frames {ep.frames.shape[1:3]}, the network wants {config.image_height}x{config.image_width}"
             )
+        if config.route_map:  # the offset map from each frame's pose: a fourth channel of the frames
+            ep.frames = with_route_map(ep.frames, ep.states, ep.route, config)
         return ep
 
     def __len__(self) -> int:
@@ -459,6 +467,16 @@ class LvdDataset:
         idx = history_indices(end, self.config.tau_i)
         states = window_states(ep.states, end, self.config.tau_i, self.config.state_dim)
         return ep.frames[idx], states, ep.reference[end], float(ep.c[end]), float(ep.w[end])
+
+
+def with_route_map(frames: U8, states: F32, route: str, config: LvdNetConfig) -> U8:
+    """[N, h, w, 4]: the frames and, as the fourth channel, the route's offset map from each frame's
+    world pose (`states`' x, y, heading), as the live path draws it (`perception.route_map`)."""
+    params = params_for(route)
+    geometry = CameraGeometry.for_vehicle(params)
+    route_xy = route_waypoints(road(route), params)
+    maps = offset_maps(geometry, route_xy, states, config.fovea, config.image_width, config.image_height)
+    return np.concatenate((frames, maps[..., None]), axis=-1)
 
 
 def vehicle_routes(vehicle: str) -> list[str]:

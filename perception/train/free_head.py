@@ -88,9 +88,18 @@ def with_free_head(net: LvdNet, candidates: CandidateSettings, params: VehiclePa
     return out
 
 
+FIRST_CONV = "encoder.layers.0.weight"  # [64, C, 7, 7]: the input channels are its second axis
+
+
 def load_without_head(net: LvdNet, state: dict[str, torch.Tensor], source: str) -> None:
     """Load `state` into `net`, which may have a free-distance head that `state` lacks (it starts
-    fresh); ValueError (naming `source`) for any other key missing or left over."""
+    fresh) or the route map's input channel (`LvdNetConfig.route_map`: its first-layer weights
+    start at zero, so the network computes what `state`'s did until it learns to use the map);
+    ValueError (naming `source`) for any other key missing or left over."""
+    conv = state.get(FIRST_CONV)
+    want = net.config.input_channels
+    if conv is not None and conv.shape[1] == 3 and want == 4:
+        state = {**state, FIRST_CONV: torch.cat((conv, torch.zeros_like(conv[:, :1])), dim=1)}
     missing, unexpected = net.load_state_dict(state, strict=False)
     if unexpected or any(not k.startswith("free_head.") for k in missing):
         raise ValueError(f"{source}: its weights do not fit this network: missing {missing}, unexpected {unexpected}")
@@ -178,7 +187,7 @@ def train_free_head(
     base = LvdNet(LvdNetConfig.from_dict(src["config"]))
     base.load_state_dict(src["model"])
     dirs = [Path(data_dir)] if isinstance(data_dir, (str, Path)) else [Path(d) for d in data_dir]
-    data = LvdDataset(dirs, base.config)
+    data = LvdDataset(dirs, base.config, pilot=False)
     net = with_free_head(base, candidates, preset(data.episodes[0].vehicle))
     train_eps, val_eps = data.split(cfg.val_fraction, cfg.seed)
     cache = out_path.with_name(out_path.name + ".cache.npz")

@@ -201,7 +201,7 @@ def train_imitation(
     if not info.distributed:
         torch.set_num_threads(settings.threads)
     wall0 = time.perf_counter()
-    data = LvdDataset(data_dir, config)
+    data = LvdDataset(data_dir, config, pilot=False)
     lengths = vehicle_lengths()
     train_eps, val_eps = data.split(settings.val_fraction, settings.seed)
     _seed_all(settings.seed)

@@ -82,7 +82,8 @@ def train_pilotnet(
                 raise ValueError(f"{data_dir}: shard {ep.route}/{ep.seed} has no speed label (regenerate the dataset)")
             speed = ep.speed if ep.speed is not None else np.zeros_like(ep.steer)
             labels.append(np.stack((ep.steer, speed), axis=1))
-        return np.concatenate([data.episodes[e].pilot for e in eps]), np.concatenate(labels)
+        frames = [p for e in eps if (p := data.episodes[e].pilot) is not None]  # the dataset loads them all
+        return np.concatenate(frames), np.concatenate(labels)
 
     x_train, y_train = gather(train_eps)
     x_val, y_val = gather(val_eps)

@@ -52,10 +52,19 @@ class TrainingSummary:
     free_head: FreeHeadResult | None = None  # the free-distance head's frozen stage (`--free-epochs`)
     # the rounds driven with the head (`--free-dagger-rounds`)
     free_dagger: list[DaggerRound] = field(default_factory=list)
+    route_map: ImitationResult | None = None  # the fine-tuning with the route's offset map (`--route-map-epochs`)
     pilotnet: PilotNetResult | None = None
     ablation: list[EvalEpisode] = field(default_factory=list)
     weights: dict[str, str] = field(default_factory=dict)  # file -> sha256
     notes: list[str] = field(default_factory=list)
+
+
+def tuning_section(result: ImitationResult | None, title: str, text: str) -> list[str]:
+    """A fine-tuning stage's section: its title, what it did, its last two epochs' figures and the
+    free-distance MAEs; nothing where the stage did not run."""
+    if result is None or not result.history:
+        return []
+    return [title, "", text, "", *epoch_table(result.history[-2:]), "", *free_mae_table(result.history[-2:]), ""]
 
 
 def write_plots(summary: TrainingSummary, out_dir: Path) -> list[str]:
@@ -265,22 +274,22 @@ def write_report(summary: TrainingSummary, path: Path) -> Path:
         tuned = summary.sight_tuning
         if tuned is not None and tuned.history:
             lines += [*epoch_table(tuned.history[-2:]), ""]
-    tuned = summary.free_tuning
-    if tuned is not None and tuned.history:
-        lines += [
-            "## Fine-tuned with the free-distance head (`--free-tune-epochs`)",
-            "",
-            "The network of the stage before with a free-distance head (per candidate offset, how far the car "
-            "can go on it before an obstacle or the road's edge, within the candidates' sight; "
-            "`candidate_scores.free_distances`), every part trained on all the labels; LVD-NMPC caps its speed "
-            "and steers clear with it. Validation free MAE (m) against the mean predictor's:",
-            "",
-            *epoch_table(tuned.history[-2:]),
-            "",
-            *free_mae_table(tuned.history[-2:]),
-            "",
-        ]
+    lines += tuning_section(
+        summary.free_tuning,
+        "## Fine-tuned with the free-distance head (`--free-tune-epochs`)",
+        "The network of the stage before with a free-distance head (per candidate offset, how far the car "
+        "can go on it before an obstacle or the road's edge, within the candidates' sight; "
+        "`candidate_scores.free_distances`), every part trained on all the labels; LVD-NMPC caps its speed "
+        "and steers clear with it. Validation free MAE (m) against the mean predictor's:",
+    )
     lines += dagger_section(summary.free_dagger, FREE_DAGGER_TITLE)
+    lines += tuning_section(
+        summary.route_map,
+        "## Fine-tuned with the route's offset map (`--route-map-epochs`)",
+        "The network of the stage before given a fourth input channel, the route's offset map "
+        "(`perception.route_map`: each lateral offset of the route drawn on the ground the camera sees), "
+        "its first-layer weights zero at the start, then fine-tuned on every dataset so far:",
+    )
     lines += free_head_section(summary.free_head)
     lines += route_q_section(summary.route_q)
     q = summary.qlearn

@@ -120,3 +120,24 @@ def test_other_input_sizes_are_pooled_to_the_feature_grid(net: LvdNet) -> None:
     with torch.no_grad():
         assert net.encode_frames(torch.zeros(1, 3, 90, 160)).shape == (1, net.feature_dim)
         assert net.encode_frames(torch.zeros(1, 3, 64, 160)).shape == (1, net.feature_dim)
+
+
+def test_the_route_map_is_a_fourth_input_channel(net: LvdNet) -> None:
+    """`route_map` widens the first layer to four channels; the config says so and the frames of
+    the other kind are refused by name, either way round."""
+    cfg = LvdNetConfig(c_scale=0.3, route_map=True)
+    assert cfg.input_channels == 4 and net.config.input_channels == 3
+    assert LvdNetConfig.from_dict(cfg.to_dict()) == cfg
+    torch.manual_seed(0)
+    mapped = LvdNet(cfg).eval()
+    frames, states, ref = _inputs(net)
+    with_map = torch.cat((frames, frames[:, :, :1]), dim=2)
+    with torch.no_grad():
+        assert mapped(with_map, states, ref).shape == (2, 2)
+        moved = with_map.clone()
+        moved[:, :, 3] = -moved[:, :, 3]
+        assert not torch.allclose(mapped(with_map, states, ref), mapped(moved, states, ref))  # the map counts
+    with pytest.raises(ValueError, match=r"\[B, 4, h, w\]"):
+        mapped.encode_frames(frames[:, 0])
+    with pytest.raises(ValueError, match=r"\[B, 3, h, w\]"):
+        net.encode_frames(with_map[:, 0])

@@ -1,7 +1,7 @@
 """`lvd train all` end to end on tiny data: every stage, one DAgger round, the fine-tuning with the
-free-distance head, one DAgger round driven with that head (on the curves only), the route
-candidates' Q-learning, the report and the weights; run again, every stage resumes from what it
-wrote instead of redoing it."""
+free-distance head, one DAgger round driven with that head (on the curves only), the fine-tuning
+with the route's offset map, the route candidates' Q-learning, the report and the weights; run
+again, every stage resumes from what it wrote instead of redoing it."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ SMOKE = [
     "--dagger-epochs", "1", "--dagger-seed", "600000", "--sight", "20", "--sight-tune", "--free-tune-epochs", "1",
     "--free-dagger-rounds", "1", "--free-dagger-episodes", "1", "--free-dagger-seed", "510000",
     "--final-epochs", "2", "--curve-rounds", "1", "--route-q-episodes", "1", "--route-q-iterations", "1",
-    "--route-q-steps", "5",
+    "--route-q-steps", "5", "--route-map-epochs", "1",
 ]  # fmt: skip
 
 
@@ -47,7 +47,7 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     for part in ("dataset", "dagger-1"):  # relabelled for the sight
         assert json.loads((work / "sight-20" / part / "meta.json").read_text())["candidates"]["sight"] == 20.0
     net, meta = load_lvd(out / "lvd.pt")
-    assert meta["stage"] == "imitation+dagger+sight+free-tune+free-dagger+route-q"
+    assert meta["stage"] == "imitation+dagger+sight+free-tune+free-dagger+route-map+route-q"
     assert meta["route_q"]["episodes"] == 1 and len(list((work / "route-q" / "experience").glob("*.npz"))) == 1
     assert "## Q-learning of the route candidates" in report and "| route-q |" in report
     assert meta["route_candidates"]["sight"] == 20.0
@@ -75,12 +75,16 @@ def test_every_stage_writes_its_part(trained: tuple[Path, Path, str]) -> None:
     assert "## DAgger" in report and "Round 1: the teacher's share beta 0.50" in report
     assert "## Relabelled for a sight of 20 m" in report
     assert "| dagger |" in report and "| sight |" in report  # their wall times in the stage table
+    mapped = torch.load(work / "route-map.ckpt", weights_only=False)
+    assert mapped["epoch"] == 7 and mapped["config"]["route_map"] and not again["config"]["route_map"]
+    assert mapped["model"]["encoder.layers.0.weight"].shape[1] == 4 and mapped["settings"]["free_weight"] == 4.0
+    assert net.config.route_map and "## Fine-tuned with the route's offset map" in report and "| route-map |" in report
 
 
 def test_shipped_weights_are_the_last_stages(trained: tuple[Path, Path, str]) -> None:
     out, work, _ = trained
     net, _ = load_lvd(out / "lvd.pt")
-    tuned = torch.load(work / "free-dagger-1.ckpt", weights_only=False)["model"]
+    tuned = torch.load(work / "route-map.ckpt", weights_only=False)["model"]
     imitation = torch.load(work / "imitation.ckpt", weights_only=False)["model"]
     name = "reduce.weight"  # trained in imitation and in the fine-tuning; the Q-learning leaves it
     assert not torch.equal(tuned[name], imitation[name])  # the fine-tuning moved the network
@@ -101,10 +105,11 @@ def test_a_second_run_resumes_every_stage(trained: tuple[Path, Path, str], capfd
     assert "resumed" in err and shard.stat().st_mtime_ns == stamp
     assert "resumed free-tune.ckpt" in err.replace(str(work) + "/", "")
     assert "resumed free-dagger-1.ckpt" in err.replace(str(work) + "/", "")
+    assert "resumed route-map.ckpt" in err.replace(str(work) + "/", "")
 
 
-@pytest.mark.parametrize("bad", [["--curve-rounds", "-1"], ["--curve-repeat", "0"]])
-def test_bad_curve_round_options_are_refused_before_any_stage(tmp_path: Path, bad: list[str]) -> None:
+@pytest.mark.parametrize("bad", [["--curve-rounds", "-1"], ["--curve-repeat", "0"], ["--route-map-epochs", "-1"]])
+def test_bad_round_options_are_refused_before_any_stage(tmp_path: Path, bad: list[str]) -> None:
     work = tmp_path / "work"
     assert main(["train", "all", *bad, "-o", str(tmp_path / "models"), "--work", str(work)]) == 2
     assert not work.exists()  # nothing was started

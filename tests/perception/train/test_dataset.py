@@ -177,3 +177,34 @@ def test_a_dataset_can_span_directories(tiny: Path, tmp_path: Path) -> None:
     assert both.meta == LvdDataset(tiny, tiny_config()).meta  # the first directory's settings
     with pytest.raises(ValueError, match="at least one"):
         LvdDataset([], tiny_config())
+
+
+def test_the_route_map_channel_is_the_one_the_live_path_draws(tiny: Path) -> None:
+    """With `route_map` the loaded frames carry a fourth channel drawn from each frame's pose; the
+    live path, given that frame's state and the route the daemon gets, feeds the network the same."""
+    import dataclasses
+
+    from perception.inference import LvdPerception
+    from perception.lvd_net import LvdNet
+    from perception.train.candidate_scores import route_waypoints
+
+    cfg = dataclasses.replace(tiny_config(), route_map=True)
+    plain, mapped = LvdDataset(tiny, tiny_config()), LvdDataset(tiny, cfg)
+    ep, ep_map = plain.episodes[0], mapped.episodes[0]
+    assert ep_map.frames.shape == (*ep.frames.shape[:3], 4)
+    np.testing.assert_array_equal(ep_map.frames[..., :3], ep.frames)
+    assert ep_map.frames[..., 3].mean(axis=(1, 2)).min() > 20  # the road ahead drawn in every frame
+    params = params_for(ep.route)
+    live = LvdPerception(LvdNet(cfg), cfg, params, num_threads=None)
+    route_xy = route_waypoints(road(ep.route), params)
+    camera_frame = np.zeros((360, 640, 3), np.uint8)  # the colour channels are not what is compared
+    for k in (0, 12, 24):
+        live.on_frame(camera_frame, 0.1 * k, ep.states[k].astype(float), route_xy)
+        seen = live.last_input
+        assert seen is not None and seen.shape == (4, cfg.image_height, cfg.image_width)
+        np.testing.assert_allclose(seen[3], to_input(ep_map.frames[k])[3].numpy(), atol=1e-6)
+
+
+def test_an_lvd_training_can_leave_pilotnets_frames_on_disk(tiny: Path) -> None:
+    data = LvdDataset(tiny, tiny_config(), pilot=False)
+    assert all(e.pilot is None for e in data.episodes) and len(data) == len(LvdDataset(tiny, tiny_config()))
