@@ -50,6 +50,8 @@ from vehicle.sim.world import make_world, training_seeds
 PACED_PERIOD = 0.1  # s, the daemon runs the network at the 10 Hz its memory was trained on
 CANDIDATES = CandidateSettings(sight=FREE_RANGE)  # the shipped weights' route candidates
 PACED_CALLS = 150  # calls per paced run (15 s each)
+# the back-to-back rows whose best p99 is a headline figure, and its key on the last line
+HEADLINE_KEYS = {"lvd cached": "lvd", "lvd + route map": "lvd_map", "lvd float32": "lvd_float", "pilotnet": "pilotnet"}
 
 Frame = tuple[NDArray[np.uint8], float, NDArray[np.float64]]
 
@@ -161,8 +163,7 @@ def main() -> None:
                 cpu_med, cpu_p99 = (float(v) for v in np.percentile(cpu, [50, 99]))
                 rows.append((name, threads, rep, len(ms), med, p99, mx, cpu_med, cpu_p99, os.getloadavg()[0]))
                 if threads == DEFAULT_THREADS:
-                    keys = {"lvd cached": "lvd", "lvd + route map": "lvd_map", "lvd float32": "lvd_float"}
-                    key = {**keys, "pilotnet": "pilotnet"}.get(name)
+                    key = HEADLINE_KEYS.get(name)
                     if key is not None:
                         headline[key] = min(headline.get(key, float("inf")), p99)  # best run: least disturbed
     # paced as in the daemon (the network at 10 Hz): the caches lose the weights between calls

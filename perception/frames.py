@@ -96,8 +96,8 @@ def network_frame(
 def network_layout(
     img: Image, width: int = INPUT_WIDTH, height: int = INPUT_HEIGHT, fovea: Fovea | None = None
 ) -> Image:
-    """`network_frame`'s layout of any uint8 H x W (x C) image (a channel drawn at the camera's
-    resolution too: `perception.route_map`)."""
+    """`network_frame`'s layout of a uint8 H x W x 3 or H x W image (a channel drawn like the
+    camera's frame: `perception.route_map`)."""
     if fovea is None:
         return cast(Image, cv2.resize(crop_sky(img), (width, height), interpolation=cv2.INTER_AREA))
     rows = (fovea.sky_rows, fovea.far_rows, height - fovea.sky_rows - fovea.far_rows)
@@ -106,7 +106,7 @@ def network_layout(
     out = np.empty((height, width, *img.shape[2:]), np.uint8)
     r = 0
     for (ys, xs), n in zip(fovea.bands(img.shape[0], img.shape[1]), rows, strict=True):
-        out[r : r + n] = cv2.resize(img[ys, xs], (width, n), interpolation=cv2.INTER_AREA).reshape(out[r : r + n].shape)
+        out[r : r + n] = cv2.resize(img[ys, xs], (width, n), interpolation=cv2.INTER_AREA)
         r += n
     return out
 

@@ -35,7 +35,7 @@ from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.memory import AugmentedMemory
 from perception.pilotnet import PilotNet, pilotnet_preprocess
 from perception.route_line import check_route
-from perception.route_map import offset_map
+from perception.route_map import drawing_geometry, offset_map
 from vehicle.camera import CameraGeometry
 from vehicle.params import VehicleParams
 
@@ -120,8 +120,9 @@ class LvdPerception:
         self.params = params
         self.reencode = reencode
         self.memory = AugmentedMemory(self.config, params.max_speed, max_gap_s)
-        # the camera the offset map is drawn for (the simulated one the network was trained with)
-        self._map_geometry = CameraGeometry.for_vehicle(params) if self.config.route_map else None
+        # the camera the offset map is drawn by (the simulated one the network was trained with, at its
+        # drawing scale: made once, not per frame)
+        self._map_camera = drawing_geometry(CameraGeometry.for_vehicle(params)) if self.config.route_map else None
         self._frames: deque[torch.Tensor] = deque(maxlen=self.config.tau_i)
         self._last_inputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self._last: VisionOutput | None = None
@@ -183,9 +184,9 @@ class LvdPerception:
             check_route(route_xy_world)  # before the frame enters the memory (cached: no cost per frame)
         except ValueError as exc:
             raise self._fail("bad_route", str(exc)) from exc
-        if self._map_geometry is not None:  # the route's offset map as the fourth channel
+        if self._map_camera is not None:  # the route's offset map as the fourth channel
             m = offset_map(
-                self._map_geometry, route_xy_world, (st[0], st[1], st[2]), cfg.fovea, cfg.image_width, cfg.image_height
+                self._map_camera, route_xy_world, (st[0], st[1], st[2]), cfg.fovea, cfg.image_width, cfg.image_height
             )
             x = torch.cat((x, torch.from_numpy(m).float().mul_(1.0 / 127.5).sub_(1.0).unsqueeze(0)))
         x = x.to(self.device).unsqueeze(0)

@@ -83,7 +83,7 @@ def drawing_geometry(geometry: CameraGeometry) -> CameraGeometry:
 
 
 def offset_map(
-    geometry: CameraGeometry,
+    camera: CameraGeometry,
     route_xy: ArrayLike,
     pose: tuple[float, float, float],
     fovea: Fovea | None,
@@ -91,8 +91,8 @@ def offset_map(
     height: int = INPUT_HEIGHT,
 ) -> U8:
     """uint8 [height, width]: the offset map in the network input's layout (the colour frame's),
-    as the camera `geometry` sees it (drawn at DRAW_SCALE of its resolution)."""
-    return network_layout(draw_offset_map(drawing_geometry(geometry), route_xy, pose), width, height, fovea)
+    drawn by `camera`, the camera at its drawing scale (`drawing_geometry`, made once)."""
+    return network_layout(draw_offset_map(camera, route_xy, pose), width, height, fovea)
 
 
 def offset_maps(
@@ -104,10 +104,10 @@ def offset_maps(
     height: int = INPUT_HEIGHT,
 ) -> U8:
     """uint8 [N, height, width]: the map of each of `poses` [N, >= 3] (x, y, heading) seen by the
-    camera `geometry`."""
+    camera `geometry` (at its own resolution)."""
     p = np.asarray(poses, dtype=float)
-    small = drawing_geometry(geometry)
+    camera = drawing_geometry(geometry)
     out = np.empty((len(p), height, width), np.uint8)
     for i, (x, y, h) in enumerate(p[:, :3]):
-        out[i] = network_layout(draw_offset_map(small, route_xy, (float(x), float(y), float(h))), width, height, fovea)
+        out[i] = offset_map(camera, route_xy, (float(x), float(y), float(h)), fovea, width, height)
     return out

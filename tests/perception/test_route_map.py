@@ -114,7 +114,7 @@ def test_the_map_has_the_network_inputs_layout() -> None:
     geometry, route_xy, pose = _scene("arc-left-r30", 50.0)
     config = LvdNetConfig.for_vehicle(params_for("arc-left-r30"))
     cam = drawing_geometry(geometry)
-    small = offset_map(geometry, route_xy, pose, config.fovea)
+    small = offset_map(cam, route_xy, pose, config.fovea)
     assert small.shape == (config.image_height, config.image_width) and small.dtype == np.uint8
     np.testing.assert_array_equal(small, network_layout(draw_offset_map(cam, route_xy, pose), fovea=config.fovea))
     assert small[config.fovea.sky_rows + config.fovea.far_rows :].mean() > 50  # the near road is drawn
