@@ -213,6 +213,7 @@ def test_missing_interface_is_a_one_line_error() -> None:
     assert proc.stderr.strip().count("\n") == 0 and "does not exist" in proc.stderr
 
 
+@pytest.mark.realtime  # the emulated guest once took over 5 s to bring the steering ECU back after re-engaging
 @pytest.mark.skipif(shutil.which("ip") is None or os.geteuid() != 0, reason="needs root and iproute2")
 async def test_interface_down_then_up_is_survived_and_reconnected(ecus: EcuService) -> None:
     bridge = CanBridge(SETTINGS, PASSENGER_CAR)

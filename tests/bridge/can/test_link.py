@@ -76,6 +76,7 @@ async def test_full_transmit_buffer_is_counted_and_cadence_holds() -> None:
         await service.close()
 
 
+@pytest.mark.realtime  # its cadence check: the full suite on two shared cores once stalled the sender 0.4 s
 async def test_bus_errors_are_counted_then_the_bus_is_reopened() -> None:
     opener = VanishingOpener()
     bridge, service = await _engaged_pair(opener)
