@@ -8,6 +8,9 @@ obstacles drawn, 640 x 360 RGB), then times per frame, after a warm-up, on the s
                   (perception.int8_linear: what the daemon runs on x86)
   lvd + route map - the same with the route's offset map as a fourth input channel
                   (perception.route_map, drawn from the pose every frame: what the map costs)
+  lvd + detector - lvd cached, then LVD-NMPC's detector check on the same frame: the camera
+                  obstacle detector, its tracker and the check's free distances and penalties
+                  (control.policies.detector_check: what `models.lvd_detector_check` adds)
   lvd float32   - the same network in float32 throughout (the peer of int8)
   lvd re-encode - float32 with reencode=True: the CNN runs on all tau_i frames every frame (the peer)
   pilotnet      - perception.inference.PilotNetPerception.on_frame (one frame -> steering)
@@ -16,7 +19,8 @@ the daemon's 10 Hz ("@10Hz": the weights are cold in the caches at every call, a
 The machine has 2 cores, shared: others use the CPU too, so run it a few times; wall time and
 this process's CPU time per call are both shown, with the load average when each row finished.
 The weights are random: latency does not depend on them.
-Target: lvd cached p99 <= 5 ms. Last line: lvd_p99_ms=<n> lvd_map_p99_ms=<n> lvd_float_p99_ms=<n> pilotnet_p99_ms=<n>
+Target: lvd cached p99 <= 5 ms. Last line: lvd_p99_ms=<n> lvd_map_p99_ms=<n> lvd_detector_p99_ms=<n>
+lvd_float_p99_ms=<n> pilotnet_p99_ms=<n>
 (back to back, the default thread count) and lvd_10hz_p99_ms=<n> (int8, paced).
 
 Usage: .venv/bin/python bench/inference.py [--frames 200] [--calls 400] [--repeats 2] [--threads 1,2]
@@ -35,7 +39,10 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from perception.candidates import CandidateSettings
+from control.policies.detector_check import DetectorCheck
+from control.policies.factory import circle_detector
+from control.policies.interface import RouteView, VehicleState
+from perception.candidates import CandidateSettings, build_candidates
 from perception.inference import DEFAULT_THREADS, LvdPerception, PilotNetPerception
 from perception.int8_linear import available, quantize_for_inference
 from perception.lvd_net import LvdNet, LvdNetConfig
@@ -51,7 +58,13 @@ PACED_PERIOD = 0.1  # s, the daemon runs the network at the 10 Hz its memory was
 CANDIDATES = CandidateSettings(sight=FREE_RANGE)  # the shipped weights' route candidates
 PACED_CALLS = 150  # calls per paced run (15 s each)
 # the back-to-back rows whose best p99 is a headline figure, and its key on the last line
-HEADLINE_KEYS = {"lvd cached": "lvd", "lvd + route map": "lvd_map", "lvd float32": "lvd_float", "pilotnet": "pilotnet"}
+HEADLINE_KEYS = {
+    "lvd cached": "lvd",
+    "lvd + route map": "lvd_map",
+    "lvd + detector": "lvd_detector",
+    "lvd float32": "lvd_float",
+    "pilotnet": "pilotnet",
+}
 
 Frame = tuple[NDArray[np.uint8], float, NDArray[np.float64]]
 
@@ -137,6 +150,23 @@ def main() -> None:
 
         return call
 
+    route = RouteView.from_points(args.route, route_xy, width=np.full(len(route_xy), road(args.route).width_at(0.0)))
+    brake = CANDIDATES.brake_fraction * params.max_decel
+
+    def checked_call(p: LvdPerception) -> Callable[[int], object]:
+        check = DetectorCheck(params, circle_detector(params), FREE_RANGE)
+
+        def call(k: int) -> object:
+            img, _, state = frames[k % n_frames]
+            out = p.on_frame(img, 0.05 * k, state, route_xy)
+            pose = (float(state[0]), float(state[1]), float(state[2]))
+            vs = VehicleState(stamp=0.05 * k, x=pose[0], y=pose[1], heading=pose[2], speed=float(state[3]))
+            cand = build_candidates(route_xy, pose, vs.speed, max(vs.speed, 1.0), params, CANDIDATES)
+            check.assess(0.05 * k, check.detect(img, pose), vs, route, cand, brake, FREE_RANGE)
+            return out
+
+        return call
+
     def pilot_call(p: PilotNetPerception) -> Callable[[int], object]:
         def call(k: int) -> object:
             return p.on_frame(frames[k % n_frames][0], 0.05 * k)
@@ -153,6 +183,7 @@ def main() -> None:
             calls: list[tuple[str, Callable[[int], object]]] = [
                 ("lvd cached", lvd_call(lvd_perception(lvd8, threads))),
                 ("lvd + route map", lvd_call(lvd_perception(mapped8, threads))),
+                ("lvd + detector", checked_call(lvd_perception(lvd8, threads))),
                 ("lvd float32", lvd_call(lvd_perception(lvd, threads))),
                 ("lvd re-encode", lvd_call(lvd_perception(lvd, threads, reencode=True))),
                 ("pilotnet", pilot_call(PilotNetPerception(pilot, num_threads=threads))),
@@ -193,6 +224,7 @@ def main() -> None:
     )
     print(
         f"lvd_p99_ms={headline['lvd']:.2f} lvd_map_p99_ms={headline['lvd_map']:.2f} "
+        f"lvd_detector_p99_ms={headline['lvd_detector']:.2f} "
         f"lvd_float_p99_ms={headline['lvd_float']:.2f} "
         f"pilotnet_p99_ms={headline['pilotnet']:.2f} lvd_10hz_p99_ms={headline['lvd_10hz']:.2f}"
     )

@@ -270,6 +270,17 @@ def build_candidates(
     ramp = np.maximum(cfg.min_ramp * params.length, cfg.ramp_time * np.maximum(v0, levels * v_top))  # [K] m
     s = s0 + travelled
     lateral, path = manoeuvre(line, s, s0, d0, offsets[:, None], ramp[:, None])
+    # The profile's speeds are the car's along its own path: an offset beside a curve's centre and the
+    # move's slope make that path longer or shorter than the route's arc length (1 - curvature x
+    # offset: +6 % at 1.75 m outside an R 30 m bend), so each step's arc length is scaled by the
+    # first pass's ratio of the step wanted to the step got. Unscaled, the MPC tracked the faster
+    # points and the next profile started from its command: on the outside of a bend the car sped up past the
+    # curve's limit (10 -> 15 m/s on R 30 m) and left the road.
+    start = frenet_to_world(line, np.array([s0]), np.array([d0]))[0, :2]
+    steps = np.diff(np.concatenate((np.broadcast_to(start, (len(levels), 1, 2)), path[..., :2]), axis=1), axis=1)
+    length = np.linalg.norm(steps, axis=2)  # [K, n] m of path per step
+    s = s0 + np.cumsum(ds * np.where(length > 1e-9, ds / np.maximum(length, 1e-9), 1.0), axis=1)
+    lateral, path = manoeuvre(line, s, s0, d0, offsets[:, None], ramp[:, None])
     return Candidates(offsets, levels, s, lateral, speeds, path, s0, d0, ramp)
 
 

@@ -76,6 +76,23 @@ class TrackerSettings(BaseModel):
         default=12.0, ge=0, description="an established static track seen and still this near (m) is kept unseen"
     )
     keep_lateral: float = Field(default=2.5, ge=0, description="... if at most this far to either side, m")
+    settle_frames: int = Field(
+        default=10,
+        ge=1,
+        description="frames a track must have stayed within moving_distance of where it was first seen "
+        "to count as standing (`standing`: a lead car the filter has not yet seen move is not one)",
+    )
+    stand_range: float = Field(
+        default=12.0,
+        ge=0,
+        description="a track first seen nearer than this (m) never stands: the detector's circles on a box "
+        "that fills the frame's bottom slide and split into tracks of their own",
+    )
+    union: bool = Field(
+        default=True,
+        description="a static track reported as the union of its detections (DWA-NMPC's circles); false: "
+        "its filtered circle (LVD-NMPC's detector check, which needs the box's side, not its cover)",
+    )
 
 
 @dataclass
@@ -97,6 +114,7 @@ class Track:
     ux: float = math.nan  # m, the union of its whole detections (nan: the first circle)
     uy: float = math.nan
     ur: float = math.nan
+    first_range: float = math.inf  # m from the camera where it was first seen
 
     def __post_init__(self) -> None:
         if math.isnan(self.x0):
@@ -190,7 +208,8 @@ class ObstacleTracker:
             kept.append(tr)
         for j in np.nonzero(~used & whole)[0].tolist():  # a cut-off box's circle starts no track
             x, y, r = det[j]
-            kept.append(Track(float(x), float(y), float(r), stamp=stamp, last_seen=stamp))
+            born = float(np.hypot(*(det[j, :2] - self._eye(pose))))
+            kept.append(Track(float(x), float(y), float(r), stamp=stamp, last_seen=stamp, first_range=born))
         self.tracks = kept
         return self.confirmed(stamp)
 
@@ -247,9 +266,26 @@ class ObstacleTracker:
             and math.hypot(tr.x - tr.x0, tr.y - tr.y0) >= s.moving_distance
         )
 
+    def standing(self) -> NDArray[np.bool_]:
+        """[M] for each confirmed track (`confirmed`'s rows): whether it stands, i.e. is not moving,
+        was first seen at least `stand_range` away, has been tracked `settle_frames` frames and is
+        still within `moving_distance` of where it was first seen. A lead car whose velocity the
+        filter has not learnt yet does not stand."""
+        s = self.settings
+        out = [
+            not self._moving(tr)
+            and tr.age >= s.settle_frames
+            and tr.first_range >= s.stand_range
+            and math.hypot(tr.x - tr.x0, tr.y - tr.y0) < s.moving_distance
+            for tr in self.tracks
+            if tr.confirmed
+        ]
+        return np.array(out, dtype=bool)
+
     def confirmed(self, stamp: float) -> FloatArray:
         """[M, 5] (x, y, radius, vx, vy) of the confirmed tracks at `stamp` (constant velocity
-        from their last state; a track not clearly moving is its union circle, zero velocity)."""
+        from their last state; a track not clearly moving is its union circle, or its filtered one
+        without `union`, zero velocity)."""
         rows = []
         for tr in self.tracks:
             if not tr.confirmed:
@@ -257,8 +293,10 @@ class ObstacleTracker:
             if self._moving(tr):
                 dt = stamp - tr.stamp
                 rows.append((tr.x + tr.vx * dt, tr.y + tr.vy * dt, tr.r, tr.vx, tr.vy))
-            else:
+            elif self.settings.union:
                 rows.append((tr.ux, tr.uy, tr.ur, 0.0, 0.0))
+            else:
+                rows.append((tr.x, tr.y, tr.r, 0.0, 0.0))
         return np.array(rows, dtype=float).reshape(-1, 5)
 
 

@@ -231,6 +231,13 @@ class PolicyConfig(BaseModel):
         description="decode LVD-NMPC's JPEG frames at the network's input scale in the DCT domain "
         "(0.6 ms less per frame; c and w within 1e-5 1/m and 1e-4 of a full-size decode); false: full size",
     )
+    lvd_detector_check: bool = Field(
+        default=True,
+        description="LVD-NMPC checks its network against the camera obstacle detector: each candidate "
+        "offset's free distance the shorter of the two, the candidates that run into a standing track "
+        "charged a hit (control.policies.detector_check; the detector's ~7 ms more a frame); false: the "
+        "network alone",
+    )
     perception_nice: int | None = Field(
         default=-10,
         ge=-20,
@@ -424,6 +431,7 @@ def perception_spec(settings: DaemonSettings, params: VehicleParams) -> Percepti
         nice=m.perception_nice,
         int8=m.int8_inference,
         dct_decode=m.jpeg_dct_decode,
+        detector_check=m.lvd_detector_check,
     )
 
 

@@ -57,6 +57,7 @@ class PerceptionSpec:
     nice: int | None = None  # the child's niceness where permitted (lower: favoured for a core)
     int8: bool = True  # the LVD network's large layers in int8 (build_policy's `int8`)
     dct_decode: bool = True  # JPEG frames decoded at the network's scale (build_policy's `dct_decode`)
+    detector_check: bool = False  # LVD-NMPC's detector check (build_policy's `lvd_detector`)
 
 
 def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
@@ -77,6 +78,7 @@ def build_in_child(spec: PerceptionSpec) -> DrivingPolicy:
         torch_threads=spec.torch_threads,
         int8=spec.int8,
         dct_decode=spec.dct_decode,
+        lvd_detector=spec.detector_check,
     ).policy
 
 

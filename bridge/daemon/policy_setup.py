@@ -34,6 +34,7 @@ def build_from_settings(settings: DaemonSettings, params: VehicleParams) -> Buil
         torch_threads=m.torch_threads,
         int8=m.int8_inference,
         dct_decode=m.jpeg_dct_decode,
+        lvd_detector=m.lvd_detector_check,
     )
 
 

@@ -37,7 +37,9 @@ from vehicle.sim.world import Outcome
 DEFAULT_ROUTE = "straight"
 DEFAULT_SEED = 1_000_002  # an evaluation seed (obstacles the networks never saw): two to go round
 # The demo's default policy: the paper's method with the shipped weights (on the ten demo worlds,
-# seeds 1,000,000-009, it ends at the goal or stopped before a wall in each; docs/evaluation.md)
+# seeds 1,000,000-009, it ends at the goal or stopped before a wall in each in simulated time, `lvd
+# eval --fast --routes straight --trials 10`; in real time that holds only where the host keeps the
+# daemon's latency low: docs/evaluation.md)
 DEFAULT_POLICY = "lvd-nmpc"
 REPORT_PERIOD = 1.0  # s between status lines
 SAMPLE_PERIOD = 0.05  # s between trajectory samples for the summary

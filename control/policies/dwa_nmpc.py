@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import ClassVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from control.dwa import Dwa, DwaSettings, RoadLimits
 from control.mpc.settings import MpcSettings
@@ -170,14 +171,22 @@ def on_road(
     """The circles [K, 5] whose centre lies more than `inset` (m) inside the road's edges (width(s):
     edge to edge at arc length s of the path, m)."""
     obs = np.asarray(obstacles, dtype=float).reshape(-1, 5)
+    out: FloatArray = obs[on_road_mask(obs, path, width, hint, inset)]
+    return out
+
+
+def on_road_mask(
+    obstacles: FloatArray, path: Path, width: Callable[[FloatArray], FloatArray], hint: float | None, inset: float
+) -> NDArray[np.bool_]:
+    """[K] which of the circles [K, >= 2] (`on_road`) are centred more than `inset` inside the edges."""
+    obs = np.asarray(obstacles, dtype=float)
     if obs.shape[0] == 0:
-        return obs
+        return np.zeros(0, dtype=bool)
     s = np.atleast_1d(path.project(obs[:, :2], hint, np.inf if hint is None else 500.0))
     ref = path.sample(s)
     lateral = -np.sin(ref[:, 2]) * (obs[:, 0] - ref[:, 0]) + np.cos(ref[:, 2]) * (obs[:, 1] - ref[:, 1])
-    keep = np.abs(lateral) < 0.5 * np.asarray(width(s), dtype=float) - inset
-    out: FloatArray = obs[keep]
-    return out
+    keep: NDArray[np.bool_] = np.abs(lateral) < 0.5 * np.asarray(width(s), dtype=float) - inset
+    return keep
 
 
 def deepen(

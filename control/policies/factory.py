@@ -11,7 +11,8 @@ from pathlib import Path
 
 from control.dwa import DwaSettings
 from control.mpc.settings import MpcSettings
-from control.policies.dwa_nmpc import DwaNmpcPolicy
+from control.policies.detector_check import DetectorCheck
+from control.policies.dwa_nmpc import CircleDetector, DwaNmpcPolicy
 from control.policies.interface import POLICY_NAMES, DrivingPolicy, FloatArray, Image
 from control.policies.lvd_nmpc import LvdNmpcPolicy
 from control.policies.pilotnet import PilotNetPolicy
@@ -47,10 +48,13 @@ def build_policy(
     torch_threads: int = 1,
     int8: bool = True,
     dct_decode: bool = True,
+    lvd_detector: bool = False,
 ) -> BuiltPolicy:
     """The policy `name` (one of POLICY_NAMES) for vehicle `params`. `int8`: the LVD network's large
     layers in int8 where the CPU supports it (perception.int8_linear; float32 elsewhere).
-    `dct_decode`: LVD-NMPC's JPEG frames decoded at the network's scale (LvdNmpcPolicy.input_size)."""
+    `dct_decode`: LVD-NMPC's JPEG frames decoded at the network's scale (LvdNmpcPolicy.input_size).
+    `lvd_detector`: LVD-NMPC checks its free-distance head against the camera obstacle detector
+    (`control.policies.detector_check`; weights with the head only)."""
     if name not in POLICY_NAMES:
         raise PolicyError(f"unknown policy {name!r}: choose one of {', '.join(POLICY_NAMES)}")
     if name == "lvd-nmpc":
@@ -73,7 +77,15 @@ def build_policy(
         period = 1.0 / float(camera_hz) if camera_hz else None
         # the foveated input needs the full-size frame; the uniform one is decoded at its DCT scale
         size = (net.config.image_width, net.config.image_height) if dct_decode and net.config.fovea is None else None
-        policy = LvdNmpcPolicy(params, perception, mpc_settings, frame_period=period, input_size=size, candidates=cands)
+        check = None
+        if lvd_detector:
+            if net.free_head is None or cands is None:
+                raise PolicyError(f"lvd-nmpc: {lvd_weights} has no free-distance head for the detector to check")
+            check = DetectorCheck(params, circle_detector(params), net.config.free_range)
+            size = None  # the detector's thresholds are tuned on full-size frames
+        policy = LvdNmpcPolicy(
+            params, perception, mpc_settings, frame_period=period, input_size=size, candidates=cands, check=check
+        )
         return BuiltPolicy(policy, file_sha256(lvd_weights))
     if name == "pilotnet":
         from perception.inference import PilotNetPerception
@@ -86,6 +98,12 @@ def build_policy(
         return BuiltPolicy(
             PilotNetPolicy(params, PilotNetPerception(pilot, num_threads=torch_threads)), file_sha256(pilotnet_weights)
         )
+    return BuiltPolicy(DwaNmpcPolicy(params, circle_detector(params), mpc_settings, dwa_settings), None)
+
+
+def circle_detector(params: VehicleParams) -> CircleDetector:
+    """The camera obstacle detector of `params`' camera as circles in the map frame (DWA-NMPC's
+    perception, LVD-NMPC's detector check)."""
     from perception.obstacle_detector import ObstacleDetector, to_obstacles
     from vehicle.camera import CameraGeometry
 
@@ -94,4 +112,4 @@ def build_policy(
     def detect(image: Image, pose: tuple[float, float, float]) -> FloatArray:
         return to_obstacles(detector.detect(image), pose)
 
-    return BuiltPolicy(DwaNmpcPolicy(params, detect, mpc_settings, dwa_settings), None)
+    return detect

@@ -14,7 +14,12 @@ Two ways to set the path, chosen by the weight file (`route_candidates` in its m
   tick, its ramp would start flat again and again and the car would drift towards the target far
   slower than the move planned;
 - curvature: z_d = z_ref + z_c from the network's c (the weights trained before the candidates).
-Both track with Q = diag(w), R = diag(1 - w)."""
+Both track with Q = diag(w), R = diag(1 - w).
+
+With a detector check (`detector_check`, `models.lvd_detector_check`) the camera obstacle detector
+runs on the same frame: each offset's free distance is the shorter of the head's and the check's,
+and the candidates that run into a standing track lose the score the teacher charges a hit before
+the scores choose."""
 
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ from numpy.typing import NDArray
 
 from control.mpc.settings import MpcSettings
 from control.policies.candidate_choice import CandidateChooser, ChoiceSettings
+from control.policies.detector_check import Assessment, DetectorCheck
 from control.policies.free_memory import FreeMemory
 from control.policies.interface import (
     CandidateDrive,
@@ -51,6 +57,7 @@ from perception.candidates import (
     candidate_grid,
     free_speed_cap,
     manoeuvre,
+    sight_of,
 )
 from perception.frames import dct_scale
 from perception.geometry import vision_dynamics_term
@@ -98,8 +105,13 @@ class LvdNmpcPolicy:
         input_size: tuple[int, int] | None = None,
         candidates: CandidateSettings | None = None,
         choice: ChoiceSettings | None = None,
+        check: DetectorCheck | None = None,
     ) -> None:
         self.params = params
+        # None: the head's free distances alone; else each offset's is the shorter of the head's and
+        # the camera obstacle detector's (`detector_check`)
+        self.check = check
+        self._checked: tuple[float, Assessment] | None = None  # (frame stamp, the check's assessment there)
         # None: the curvature path; else the route-relative candidates the network scores
         self.candidates = candidates
         self.camera = CameraGeometry.for_vehicle(params)
@@ -144,6 +156,9 @@ class LvdNmpcPolicy:
         self._anchor = None
         self._creeping = False
         self.free_memory.reset()
+        self._checked = None
+        if self.check is not None:
+            self.check.reset()
         if self.chooser is not None:
             self.chooser.reset()
 
@@ -153,7 +168,14 @@ class LvdNmpcPolicy:
         period = self.frame_period
         if last is not None and period is not None and 0.0 <= frame_stamp - last.frame_stamp < 0.75 * period:
             return PerceptionOutput(
-                last.frame_stamp, last.c, last.w, 0.0, fresh=False, scores=last.scores, free=last.free
+                last.frame_stamp,
+                last.c,
+                last.w,
+                0.0,
+                obstacles=last.obstacles,
+                fresh=False,
+                scores=last.scores,
+                free=last.free,
             )
         return None
 
@@ -166,8 +188,15 @@ class LvdNmpcPolicy:
         if skipped is not None:
             return skipped
         out = self.perception.on_frame(image, frame_stamp, _memory_state(state), route.xy)
+        circles = np.zeros((0, 3)) if self.check is None else self.check.detect(image, state.pose)
         self._last = PerceptionOutput(
-            frame_stamp, float(out.c), float(out.w), time.perf_counter() - t0, scores=out.scores, free=out.free
+            frame_stamp,
+            float(out.c),
+            float(out.w),
+            time.perf_counter() - t0,
+            obstacles=circles,
+            scores=out.scores,
+            free=out.free,
         )
         return self._last
 
@@ -218,14 +247,17 @@ class LvdNmpcPolicy:
                 allowed_speed(route.xy, state.pose, state.speed, limit, p, cfg, self.camera),
             )
         top = self._allowed[1]
-        k = chooser.choose(perception.scores)
+        scores, checked = self._checked_scores(state, route, perception, v0, top)
+        k = chooser.choose(scores)
         offsets, levels = self._grid
         if w < STOP_WIDTH:  # that offset's stop
             k = int(np.argmin(np.abs(offsets - offsets[k]) + 10.0 * levels))
         driven = cfg
         if perception.free is not None:  # a stop short of what the chosen offset runs into; car following
+            # the head's free distances, or where the detector check is on, the shorter of its and the check's
+            seen = perception.free if checked is None else np.minimum(perception.free, checked)
             # the cap brakes for what the head saw and has lost since (FreeMemory)
-            free = self.free_memory.update(perception.frame_stamp, s0, perception.free, _lateral(route, s0, state))
+            free = self.free_memory.update(perception.frame_stamp, s0, seen, _lateral(route, s0, state))
             limits = [free_speed_cap(float(f), v0, p, cfg) for f in free]  # per offset
             if w >= STOP_WIDTH:  # steer clear of what the chosen offset cannot stop short of
                 k = self._creep(k, state.speed, limits[k // len(cfg.levels)][0])
@@ -233,8 +265,8 @@ class LvdNmpcPolicy:
                 # the memory filled in): a remembered reading may be a flicker at the edge of the head's
                 # range, and steering for it can leave the road where braking costs only speed
                 caps = np.array([c for c, _ in limits])
-                blocked = np.repeat((caps < v0) & np.isfinite(perception.free), len(cfg.levels))
-                k = chooser.avoid(k, perception.scores, blocked)
+                blocked = np.repeat((caps < v0) & np.isfinite(seen), len(cfg.levels))
+                k = chooser.avoid(k, scores, blocked)
             else:
                 self._creeping = False
             cap, fraction = limits[k // len(cfg.levels)]
@@ -253,6 +285,25 @@ class LvdNmpcPolicy:
         out: FloatArray = path
         out[:, 2] = align_heading(out[:, 2], state.heading)
         return out
+
+    def _checked_scores(
+        self, state: VehicleState, route: RouteView, perception: PerceptionOutput, v0: float, top: float
+    ) -> tuple[FloatArray, FloatArray | None]:
+        """The scores to choose by and the detector check's free distance per offset (None: no check):
+        the network's scores as they are, or less the check's collision penalties (its assessment
+        made once a frame, on the candidates from that frame's first tick)."""
+        assert perception.scores is not None and self.candidates is not None
+        if self.check is None or perception.free is None:
+            return perception.scores, None
+        if self._checked is None or self._checked[0] != perception.frame_stamp:
+            cfg = self.candidates
+            cand = build_candidates(route.xy, state.pose, v0, top, self.params, cfg)
+            brake = cfg.brake_fraction * self.params.max_decel
+            sight = sight_of(cfg, self.params)
+            found = self.check.assess(perception.frame_stamp, perception.obstacles, state, route, cand, brake, sight)
+            self._checked = (perception.frame_stamp, found)
+        found = self._checked[1]
+        return perception.scores - found.penalty, found.free
 
     def _creep(self, k: int, speed: float, cap: float) -> int:
         """The candidate to drive for the chosen `k`: its offset's lowest moving level where `k` is a

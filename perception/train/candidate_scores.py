@@ -27,7 +27,7 @@ not an average of left and right.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -40,39 +40,25 @@ from perception.candidates import (
     CandidateSettings,
     allowed_speed,
     build_candidates,
-    lateral_ramp,
     sight_of,
 )
+from perception.free_space import COLLISION, HIT_MARGIN, OFF_ROAD, Span, charge, free_along, stop_meets
 from vehicle.params import VehicleParams
 from vehicle.sim.routes import Road
 from vehicle.sim.world import World
 
 FloatArray = NDArray[np.float64]
 
-COLLISION = 2.0  # score lost by a candidate that hits an obstacle at its first point
-OFF_ROAD = 1.5  # lost by one that leaves the road at its first point
+# COLLISION and OFF_ROAD (perception.free_space): lost by a candidate that hits an obstacle or
+# leaves the road at its first point
 CLEARANCE = 0.3  # lost at zero lateral clearance alongside an obstacle
 CLEARANCE_SCALE = 0.5  # m: the clearance penalty falls by 1/e per half metre
 DEVIATION = 0.3  # lost at the widest offset: the lane centre wins, clearly at the softmax temperature
 TEMPERATURE = SCORE_TEMPERATURE  # of the softmax over scores
 DECISION_MARGIN = 0.3  # score units: where the lane centre at full speed is this much worse, a decision frame
 FREE_RANGE = 35.0  # m: the free distances' default sight (the driven candidates' `--sight`)
-FREE_STEP = 0.5  # m between the arc lengths a free distance is searched at (its resolution)
-# of the car's width: a candidate passing an obstacle closer than this counts as hitting it. The
-# controller does not follow a candidate to the centimetre (the passenger car's closed loop: ~0.2 m
-# off it in a sidestep, and yawed, so its footprint is wider than its width); with a zero margin the
-# teacher ranked first passes that the car then grazed
-HIT_MARGIN = 0.15
-
-
-@dataclass(frozen=True)
-class _Span:
-    """An obstacle in the road's Frenet frame at one time: arc-length and lateral extent, m."""
-
-    s_lo: float
-    s_hi: float
-    d_lo: float
-    d_hi: float
+# HIT_MARGIN (perception.free_space): a pass closer than that share of the car's width counts as a
+# hit; with a zero margin the teacher ranked first passes that the car then grazed
 
 
 class _Obstacles:
@@ -82,15 +68,15 @@ class _Obstacles:
     def __init__(self, world: World) -> None:
         self.world = world
         road = world.road
-        self.static: list[_Span] = []
+        self.static: list[Span] = []
         for ob in world.static:
             corners = ob.box.corners()
             proj = road.project(corners[:, 0], corners[:, 1], s_hint=ob.s, window=4.0 * world.params.length)
             self.static.append(
-                _Span(float(proj.s.min()), float(proj.s.max()), float(proj.lateral.min()), float(proj.lateral.max()))
+                Span(float(proj.s.min()), float(proj.s.max()), float(proj.lateral.min()), float(proj.lateral.max()))
             )
 
-    def spans(self, t: float, s_near: float, reach: float, moving: bool = True, seen: float = np.inf) -> list[_Span]:
+    def spans(self, t: float, s_near: float, reach: float, moving: bool = True, seen: float = np.inf) -> list[Span]:
         """The obstacles (with `moving`, the other cars too) within [s_near - reach, s_near + 2 reach]
         at t whose near end lies at most `seen` m beyond s_near (m)."""
         lo, hi = s_near - reach, min(s_near + 2.0 * reach, s_near + seen)
@@ -102,7 +88,7 @@ class _Obstacles:
                     continue
                 s_c = car.s_at(t)
                 d_c = car.lateral_at(s_c)
-                sp = _Span(s_c - 0.5 * car.length, s_c + 0.5 * car.length, d_c - 0.5 * car.width, d_c + 0.5 * car.width)
+                sp = Span(s_c - 0.5 * car.length, s_c + 0.5 * car.length, d_c - 0.5 * car.width, d_c + 0.5 * car.width)
                 if sp.s_hi >= lo and sp.s_lo <= hi:
                     out.append(sp)
         return out
@@ -175,10 +161,7 @@ def _contacts(
             hit = np.where(overlap & ~np.isfinite(hit), i, hit)
             gap = np.where(alongside & (clearance >= 0.0), np.minimum(gap, clearance), gap)
     for sp in obstacles.spans(t + n * dt, cand.s0, reach, moving=False, seen=seen):  # the stop after the horizon
-        s_end, d_end = cand.s[:, -1], cand.lateral[:, -1]
-        ahead = (s_end + tail + half_l >= sp.s_lo) & (s_end - half_l <= sp.s_hi)
-        on_line = np.maximum(sp.d_lo - (d_end + half_w), (d_end - half_w) - sp.d_hi) < margin
-        hit = np.where(ahead & on_line & ~np.isfinite(hit), n - 1, hit)
+        hit = np.where(stop_meets(cand, sp, p, tail) & ~np.isfinite(hit), n - 1, hit)
     return hit, off, gap
 
 
@@ -204,8 +187,7 @@ def _score(
     clear = ~np.isfinite(hit) & ~np.isfinite(off)
     ideal = float(np.max(gained[clear])) if clear.any() else allowed_speed * n * dt
     progress = np.clip(gained / max(ideal, 1e-6), 0.0, 1.0)
-    weight_hit = np.where(np.isfinite(hit), 1.0 - 0.5 * np.nan_to_num(hit, posinf=n) / n, 0.0)
-    weight_off = np.where(np.isfinite(off), 1.0 - 0.5 * np.nan_to_num(off, posinf=n) / n, 0.0)
+    weight_hit, weight_off = charge(hit, n), charge(off, n)
     near = np.where(np.isfinite(gap), np.exp(-np.nan_to_num(gap, posinf=0.0) / CLEARANCE_SCALE), 0.0)
     widest = max(float(np.max(np.abs(cand.offset))), 1e-6)
     deviation = DEVIATION * np.abs(cand.offset) / widest
@@ -247,25 +229,10 @@ def free_distances(
     where they are, so a lead car's gap) or leaves the road; `sight` (m, finite) where nothing
     within `sight` of the car's front is in the way. What the network's free-distance head learns
     and LVD-NMPC's speed cap (`perception.candidates.free_speed_cap`) reads."""
-    if not np.isfinite(sight) or sight <= 0.0:
-        raise ValueError(f"free_distances needs a finite positive sight, got {sight}")
     p = world.params
     obs = obstacles or _Obstacles(world)
-    first = np.sort(np.unique(cand.offset, return_index=True)[1])  # each offset's first row: its top level
-    target, ramp = cand.offset[first], cand.ramp[first]
-    travel = np.arange(0.0, sight + FREE_STEP, FREE_STEP)  # m the centre travels
-    s_c = cand.s0 + travel
-    lateral = cand.d0 + (target[:, None] - cand.d0) * lateral_ramp(travel[None, :] / ramp[:, None])  # [O, M]
-    half_l, band = 0.5 * p.length, (0.5 + HIT_MARGIN) * p.width
-    # the road's edge ends it too (a narrowing): where the footprint would leave the road
-    beyond = np.abs(lateral) + 0.5 * p.width > 0.5 * world.road.width_at(s_c)[None, :]
-    out = np.where(beyond.any(axis=1), travel[np.argmax(beyond, axis=1)], float(sight))
-    for sp in obs.spans(t, cand.s0, sight + p.length, seen=half_l + sight):
-        along = (s_c + half_l >= sp.s_lo) & (s_c - half_l <= sp.s_hi)  # [M]
-        meet = along[None, :] & (sp.d_lo < lateral + band) & (sp.d_hi > lateral - band)
-        reached = meet.any(axis=1)
-        out = np.where(reached, np.minimum(out, travel[np.argmax(meet, axis=1)]), out)
-    return out
+    spans = obs.spans(t, cand.s0, sight + p.length, seen=0.5 * p.length + sight) if np.isfinite(sight) else []
+    return free_along(cand, spans, world.road.width_at, sight, p)
 
 
 def soft_targets(scores: FloatArray, temperature: float = TEMPERATURE) -> FloatArray:

@@ -48,8 +48,9 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from perception.candidates import SCORE_TEMPERATURE
+from perception.free_space import COLLISION, OFF_ROAD
 from perception.lvd_net import LvdNet
-from perception.train.candidate_scores import CLEARANCE, CLEARANCE_SCALE, COLLISION, DEVIATION, OFF_ROAD
+from perception.train.candidate_scores import CLEARANCE, CLEARANCE_SCALE, DEVIATION
 from perception.train.returns import n_step_targets
 from vehicle.progress import Progress
 from vehicle.sim.world import Outcome

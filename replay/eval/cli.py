@@ -60,6 +60,9 @@ def add_eval_commands(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     ev.add_argument("--choice-audit", action="store_true",
                     help="judge LVD-NMPC's candidate at every frame on the simulator's truth: why it crashed "
                     "(--fast; a report section)")  # fmt: skip
+    ev.add_argument("--no-detector-check", dest="lvd_detector_check", action="store_false", default=None,
+                    help="LVD-NMPC's network alone, without its detector check (models.lvd_detector_check: "
+                    "on by default)")  # fmt: skip
     ev.add_argument("--fresh", action="store_true",
                     help="run every trial again (default: reuse the finished trials kept in OUT/trials)")  # fmt: skip
     ev.add_argument("--routes", default="all", help="comma-separated route names, or all (the 10-route set)")
@@ -169,6 +172,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             pilotnet_weights=args.pilotnet_weights,
             overrides=tuple(args.overrides),
             choice_audit=args.choice_audit,
+            lvd_detector=args.lvd_detector_check,
         )
         if args.choice_audit and not args.fast:
             raise EvaluationError("--choice-audit needs --fast (it judges each frame on the simulated world)")
@@ -210,6 +214,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
         policies=list(args.policies),
         routes=routes,
         workers=args.workers,
+        detector_check=_detector_check(args.lvd_detector_check),
     )
     md, js = write_report(
         args.out, records, run, detector=detector, figures=figures, plots=not args.no_plots, audit=scenario
@@ -218,12 +223,25 @@ def _closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _detector_check(flag: bool | None) -> bool:
+    """Whether LVD-NMPC ran with its detector check: the flag, else the daemon's default."""
+    from bridge.daemon.config import DaemonSettings
+
+    return DaemonSettings().models.lvd_detector_check if flag is None else flag
+
+
 def _maker(args: argparse.Namespace, name: str, params: object) -> object:
     from replay.eval.trial_setup import make_policy
     from vehicle.params import VehicleParams
 
     assert isinstance(params, VehicleParams)
-    return make_policy(name, params, lvd_weights=args.lvd_weights, pilotnet_weights=args.pilotnet_weights)
+    return make_policy(
+        name,
+        params,
+        lvd_weights=args.lvd_weights,
+        pilotnet_weights=args.pilotnet_weights,
+        lvd_detector=getattr(args, "lvd_detector_check", None),
+    )
 
 
 def _offline(args: argparse.Namespace) -> int:

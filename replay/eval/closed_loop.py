@@ -92,6 +92,7 @@ def run_trial(
     log_dir: Path | None = None,
     overrides: Sequence[str] = (),
     choice_audit: bool = False,
+    lvd_detector: bool | None = None,
 ) -> TrialRecord:
     """One trial of `policy_name` on `route`'s world of `seed` (or the given `world`), as a
     `TrialRecord` with one sample per control step (true pose, actuated speed and steering),
@@ -103,7 +104,8 @@ def run_trial(
     (the daemon builds its own policy); its daemon log goes to `log_dir` (a temporary folder) and
     `overrides` (`key=value`, as `lvd run --set`) change the daemon's configuration. `choice_audit`
     (fast mode, a policy driving route candidates): `extra["choice_audit"]`, the candidates driven
-    judged on the truth (`replay.eval.choice_audit`)."""
+    judged on the truth (`replay.eval.choice_audit`). `lvd_detector`: LVD-NMPC's detector check
+    (`models.lvd_detector_check`; None: the daemon's default, on)."""
     warn_seed(seed)
     if world is None:
         if route not in ROUTES:
@@ -116,14 +118,21 @@ def run_trial(
             raise EvaluationError(f"{policy_name} knows the simulated world: it runs only in fast mode")
         if policy is not None or on_frame is not None or route not in ROUTES or world.road is not road(route):
             raise EvaluationError("transport mode runs a shipped policy on a named route's world")
-        weights = (f"models.lvd_weights={lvd_weights}", f"models.pilotnet_weights={pilotnet_weights}")
+        weights: tuple[str, ...] = (f"models.lvd_weights={lvd_weights}", f"models.pilotnet_weights={pilotnet_weights}")
+        if lvd_detector is not None:
+            weights += (f"models.lvd_detector_check={str(lvd_detector).lower()}",)
         record = _transport_trial(policy_name, route, seed, limit, camera_hz, log_dir, weights + tuple(overrides))
     else:
         if policy is None and is_world_method(policy_name):
             policy = build_world_method(policy_name, world)
         if policy is None:
             policy = make_policy(
-                policy_name, p, lvd_weights=lvd_weights, pilotnet_weights=pilotnet_weights, torch_threads=torch_threads
+                policy_name,
+                p,
+                lvd_weights=lvd_weights,
+                pilotnet_weights=pilotnet_weights,
+                torch_threads=torch_threads,
+                lvd_detector=lvd_detector,
             )
         audit = _choice_audit(world, policy) if choice_audit else None
         hook = on_frame if audit is None else _both(audit, on_frame)
@@ -252,6 +261,7 @@ def _run_job(job: TrialJob) -> TrialRecord:
         pilotnet_weights=job.pilotnet_weights,
         overrides=job.overrides,
         choice_audit=job.choice_audit,
+        lvd_detector=job.lvd_detector,
     )
 
 
@@ -267,6 +277,7 @@ def plan_jobs(
     pilotnet_weights: Path = DEFAULT_PILOTNET_WEIGHTS,
     overrides: tuple[str, ...] = (),
     choice_audit: bool = False,
+    lvd_detector: bool | None = None,
 ) -> list[TrialJob]:
     """Every (policy, route, seed) trial, grouped by world so that the methods meet the same ones."""
     for name in policies:
@@ -278,7 +289,7 @@ def plan_jobs(
         raise EvaluationError("no policies given")
     seeds = trial_seeds(seed, trials)
     return [
-        TrialJob(pol, r, s, fast, max_time, lvd_weights, pilotnet_weights, overrides, choice_audit)
+        TrialJob(pol, r, s, fast, max_time, lvd_weights, pilotnet_weights, overrides, choice_audit, lvd_detector)
         for r in routes
         for s in seeds
         for pol in policies

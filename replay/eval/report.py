@@ -74,6 +74,7 @@ class RunInfo:
     policies: list[str]
     routes: list[str]
     workers: int = 1
+    detector_check: bool = True  # LVD-NMPC with its detector check (`models.lvd_detector_check`)
 
 
 @dataclass
@@ -195,6 +196,7 @@ def report_data(
         "seed_set": seed_split(run.seed).value,
         "trials_per_route": run.trials,
         "workers": run.workers,
+        "detector_check": run.detector_check,
         "policies": run.policies,
         "routes": run.routes,
         "evaluation_set": list(EVAL_ROUTES),
@@ -244,7 +246,12 @@ def render_markdown(
         f"{run.seed:,} (trial i: seed {run.seed:,} + i, the same worlds for every method); "
         f"{run.workers} worker(s); routes: {', '.join(run.routes)}; trials per method: "
         + ", ".join(f"{m} {n}" for m, n in per_method.items())
-        + ".",
+        + "."
+        + (
+            f" LVD-NMPC {'with' if run.detector_check else 'without'} its detector check (`models.lvd_detector_check`)."
+            if "lvd-nmpc" in per_method
+            else ""
+        ),
         "",
         "## Results (the paper's GridSim row in brackets)",
         "",

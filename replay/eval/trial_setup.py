@@ -113,14 +113,19 @@ def make_policy(
     lvd_weights: Path = DEFAULT_LVD_WEIGHTS,
     pilotnet_weights: Path = DEFAULT_PILOTNET_WEIGHTS,
     torch_threads: int = 1,
+    lvd_detector: bool | None = None,
 ) -> DrivingPolicy:
     """The policy as the daemon builds it from its default settings (`build_from_settings`), with
-    these weight files and intra-op threads and the MPC deadline off."""
+    these weight files and intra-op threads, the MPC deadline off and `lvd_detector` as
+    `models.lvd_detector_check` (None: the daemon's default)."""
     from bridge.daemon.config import DaemonSettings
     from bridge.daemon.policy_setup import build_from_settings
 
     base = DaemonSettings()
-    files = {"lvd_weights": lvd_weights, "pilotnet_weights": pilotnet_weights, "torch_threads": torch_threads}
+    files: dict[str, object] = {"lvd_weights": lvd_weights, "pilotnet_weights": pilotnet_weights}
+    files["torch_threads"] = torch_threads
+    if lvd_detector is not None:
+        files["lvd_detector_check"] = lvd_detector
     settings = base.model_copy(
         update={"policy": name, "models": base.models.model_copy(update=files), "mpc": fast_mpc_settings()}
     )
@@ -224,3 +229,4 @@ class TrialJob:
     pilotnet_weights: Path = DEFAULT_PILOTNET_WEIGHTS
     overrides: tuple[str, ...] = ()  # daemon configuration (transport mode)
     choice_audit: bool = False  # LVD-NMPC's candidates judged on the truth each frame (`replay.eval.choice_audit`)
+    lvd_detector: bool | None = None  # `models.lvd_detector_check` (None: the daemon's default)

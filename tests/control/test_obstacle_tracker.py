@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception.obstacle_tracker import ObstacleTracker
+from perception.obstacle_tracker import ObstacleTracker, TrackerSettings
 from vehicle.camera import CameraGeometry
 from vehicle.params import PASSENGER_CAR
 
@@ -149,3 +149,40 @@ def test_an_established_box_the_car_stands_close_before_is_kept_unseen() -> None
     for k in range(12, 200):
         out = tr.update(0.05 * k, (0.0, 0.0, 0.0), np.zeros((0, 3)))
     assert out.shape[0] == 0
+
+
+def test_without_the_union_a_static_track_is_its_filtered_circle() -> None:
+    # the same drift as above: the detector check's tracker reports where the filter has the
+    # circle (between the first and the last place), not the cover of both
+    tr = ObstacleTracker(CameraGeometry.for_vehicle(PASSENGER_CAR), TrackerSettings(union=False))
+    for k in range(30):
+        y = 2.0 + 0.8 * k / 29
+        out = tr.update(0.05 * k, (0.3 * k, 0.0, 0.0), np.array([[40.0 + 2.0 * k / 29, y, 1.0]]))
+    assert out.shape == (1, 5) and np.allclose(out[0, 3:], 0.0)
+    assert abs(out[0, 2] - 1.0) < 0.05  # the detections' radius, not a union's
+    assert 2.0 < out[0, 1] <= 2.8
+
+
+def test_a_track_stands_once_settled_and_a_lead_car_never_does() -> None:
+    tr = _tracker()
+    settle = tr.settings.settle_frames
+    for k in range(settle + 5):
+        tr.update(0.05 * k, (0.0, 0.0, 0.0), np.array([[40.0, 2.0, 1.0], [30.0 + 0.5 * k, 0.0, 0.9]]))
+        standing = tr.standing()
+        assert standing.shape == (tr.confirmed(0.05 * k).shape[0],)
+        if k == settle - 2:  # both confirmed, neither tracked long enough yet
+            assert standing.tolist() == [False, False]
+    # the box has stood still; the car ahead (10 m/s) has gone more than moving_distance
+    assert standing.tolist() == [True, False]
+
+
+def test_a_track_first_seen_close_ahead_never_stands() -> None:
+    # a circle that starts a track at a few metres (a box filling the frame's bottom, its circle
+    # sliding off it) is kept, but the detector check does not charge candidates for it
+    tr = _tracker()
+    near = tr.settings.stand_range - 4.0  # m ahead of the camera
+    eye_x = tr.camera.mount.forward
+    for k in range(tr.settings.settle_frames + 5):
+        tr.update(0.05 * k, (0.0, 0.0, 0.0), np.array([[eye_x + near, 1.5, 0.8], [40.0, -2.0, 1.0]]))
+    assert tr.confirmed(1.0).shape[0] == 2
+    assert tr.standing().tolist() == [False, True]

@@ -78,6 +78,20 @@ def test_on_a_curve_the_offsets_follow_the_curve() -> None:
     assert np.max(np.abs(np.angle(np.exp(1j * (chord - mid))))) < 0.01
 
 
+def test_the_path_is_driven_at_the_profiles_speed_beside_a_curve_and_in_the_move() -> None:
+    # the MPC takes the speed from the points' spacing: 2.5 m outside a 60 m circle the route's arc
+    # length is 4 % shorter than the path, and the move's slope lengthens it as well
+    for start in ((0.0, -R, 0.0), (0.0, -R + 2.5, 0.0)):  # on the centre; 2.5 m inside
+        cand = build_candidates(CIRCLE, start, 10.0, 10.0, P, CandidateSettings())
+        begin = frenet_to_world(polyline(CIRCLE), [cand.s0], [cand.d0])[0, :2]
+        for k in (cand.index(-2.5, 1.0), cand.index(2.5, 1.0), cand.index(-2.5, 0.5)):
+            points = np.concatenate((begin[None], cand.path[k, :, :2]))
+            driven = np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))  # m along the path
+            mean = 0.5 * (cand.speed[k] + np.concatenate(([10.0], cand.speed[k, :-1])))  # m/s over each step
+            # within the polyline's offset points' jumps at its vertices (~2 cm); 4 % off unscaled
+            assert driven == pytest.approx(np.cumsum(mean) * CandidateSettings().dt, abs=0.05)
+
+
 def test_speed_levels_within_the_cars_limits() -> None:
     cfg = CandidateSettings()
     cand = build_candidates(STRAIGHT, (20.0, 0.0, 0.0), 12.0, 20.0, P, cfg)

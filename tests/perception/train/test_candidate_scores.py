@@ -8,10 +8,9 @@ import pytest
 import torch
 
 from perception.candidates import Candidates, CandidateSettings, build_candidates, candidate_descriptors
+from perception.free_space import FREE_STEP, HIT_MARGIN
 from perception.lvd_net import LvdNet, LvdNetConfig
 from perception.train.candidate_scores import (
-    FREE_STEP,
-    HIT_MARGIN,
     CandidateScorer,
     decision_weights,
     free_distances,

@@ -108,6 +108,11 @@ def test_a_crash_is_scored_over_the_whole_route(tmp_path: Path) -> None:
     data = json.loads(js.read_text())
     assert data["methods"]["lvd-nmpc"]["e_xy"] > 5.0  # 10 m/s x up to 3 s behind, held at the crash
     assert data["methods"]["dwa-nmpc"]["e_xy"] == pytest.approx(0.3)
+    assert data["detector_check"] is True
+    assert "LVD-NMPC with its detector check" in (tmp_path / "report.md").read_text()
+    off = RunInfo("lvd eval --no-detector-check", 1.0, SEED, 1, True, ["lvd-nmpc"], ["straight"], detector_check=False)
+    md, _ = write_report(tmp_path / "off", [early], off, plots=False)
+    assert "LVD-NMPC without its detector check" in md.read_text()
 
 
 def test_model_car_world_has_one_passable_obstacle_at_5_m() -> None:
