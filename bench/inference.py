@@ -8,20 +8,28 @@ obstacles drawn, 640 x 360 RGB), then times per frame, after a warm-up, on the s
                   (perception.int8_linear: what the daemon runs on x86)
   lvd + route map - the same with the route's offset map as a fourth input channel
                   (perception.route_map, drawn from the pose every frame: what the map costs)
-  lvd + detector - lvd cached, then LVD-NMPC's detector check on the same frame: the camera
-                  obstacle detector, its tracker and the check's free distances and penalties
-                  (control.policies.detector_check: what `models.lvd_detector_check` adds)
+  lvd + detector - lvd cached with LVD-NMPC's detector check as the perception child runs it: after
+                  the network the camera obstacle detector starts on this frame on the check's
+                  thread and the last frame's circles are read (control.policies.detector_check,
+                  `models.lvd_detector_check`: the detection runs a frame behind, back to back
+                  beside the next call's network, at 10 Hz in the time between frames)
+  lvd + detector serial - the same with this frame's detection after the network (the peer: the
+                  detector on the frame's latency)
+  check on control - the check's work once a frame on the control side (the daemon's main process):
+                  the candidates built and the tracks' free distances and penalties
   lvd float32   - the same network in float32 throughout (the peer of int8)
   lvd re-encode - float32 with reencode=True: the CNN runs on all tau_i frames every frame (the peer)
   pilotnet      - perception.inference.PilotNetPerception.on_frame (one frame -> steering)
-Each is measured with 1 and 2 torch threads, back to back, and once more at one thread paced at
-the daemon's 10 Hz ("@10Hz": the weights are cold in the caches at every call, as in the daemon).
+Each is measured with 1 and 2 torch threads, back to back, and lvd cached, float32 and the two
+detector rows once more at one thread paced at the daemon's 10 Hz ("@10Hz": the weights are cold in
+the caches at every call, as in the daemon, and the detection a frame behind has finished).
 The machine has 2 cores, shared: others use the CPU too, so run it a few times; wall time and
 this process's CPU time per call are both shown, with the load average when each row finished.
 The weights are random: latency does not depend on them.
 Target: lvd cached p99 <= 5 ms. Last line: lvd_p99_ms=<n> lvd_map_p99_ms=<n> lvd_detector_p99_ms=<n>
 lvd_float_p99_ms=<n> pilotnet_p99_ms=<n>
-(back to back, the default thread count) and lvd_10hz_p99_ms=<n> (int8, paced).
+(back to back, the default thread count), lvd_10hz_p99_ms=<n> (int8, paced) and
+lvd_detector_10hz_p99_ms=<n> (int8 with the detector check, paced: the daemon's case).
 
 Usage: .venv/bin/python bench/inference.py [--frames 200] [--calls 400] [--repeats 2] [--threads 1,2]
                                           [--route s-bend] [--preset passenger-car]
@@ -35,13 +43,14 @@ import os
 import time
 from collections.abc import Callable
 
+import cv2
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
 from control.policies.detector_check import DetectorCheck
 from control.policies.factory import circle_detector
-from control.policies.interface import RouteView, VehicleState
+from control.policies.interface import RouteView, Sighting, VehicleState
 from perception.candidates import CandidateSettings, build_candidates
 from perception.inference import DEFAULT_THREADS, LvdPerception, PilotNetPerception
 from perception.int8_linear import available, quantize_for_inference
@@ -123,6 +132,7 @@ def main() -> None:
     ap.add_argument("--preset", default="passenger-car")
     args = ap.parse_args()
 
+    cv2.setNumThreads(1)  # as the daemon's perception child: the detector's OpenCV on one thread
     params = preset(args.preset)
     t0 = time.perf_counter()
     frames, route_xy = render_frames(args.route, params, args.frames)
@@ -153,19 +163,35 @@ def main() -> None:
     route = RouteView.from_points(args.route, route_xy, width=np.full(len(route_xy), road(args.route).width_at(0.0)))
     brake = CANDIDATES.brake_fraction * params.max_decel
 
-    def checked_call(p: LvdPerception) -> Callable[[int], object]:
+    def checked_call(p: LvdPerception, behind: bool = True) -> Callable[[int], object]:
+        """The perception stage with the detector check, as the perception child runs it."""
         check = DetectorCheck(params, circle_detector(params), FREE_RANGE)
 
         def call(k: int) -> object:
             img, _, state = frames[k % n_frames]
-            out = p.on_frame(img, 0.05 * k, state, route_xy)
-            pose = (float(state[0]), float(state[1]), float(state[2]))
-            vs = VehicleState(stamp=0.05 * k, x=pose[0], y=pose[1], heading=pose[2], speed=float(state[3]))
-            cand = build_candidates(route_xy, pose, vs.speed, max(vs.speed, 1.0), params, CANDIDATES)
-            check.assess(0.05 * k, check.detect(img, pose), vs, route, cand, brake, FREE_RANGE)
+            stamp, pose = 0.05 * k, (float(state[0]), float(state[1]), float(state[2]))
+            out = p.on_frame(img, stamp, state, route_xy)
+            if behind:
+                check.detect_behind(img, stamp, pose)
+            else:
+                check.detect(img, pose)
             return out
 
         return call
+
+    # the check's per-frame work on the control side (the daemon's main process): the candidates
+    # built at the frame's first control tick and the tracks' assessment, on the sightings of the frames
+    sighted = DetectorCheck(params, circle_detector(params), FREE_RANGE)
+    sightings = [Sighting(0.05 * k, (float(s[0]), float(s[1]), float(s[2])), sighted.detect(im, tuple(s[:3])))
+                 for k, (im, _, s) in enumerate(frames)]  # fmt: skip
+
+    def assess_call(k: int) -> object:
+        sg = sightings[k % n_frames]
+        stamp = sg.stamp + 0.05 * n_frames * (k // n_frames)  # stamps increase across cycles
+        _, _, state = frames[k % n_frames]
+        vs = VehicleState(stamp=stamp, x=sg.pose[0], y=sg.pose[1], heading=sg.pose[2], speed=float(state[3]))
+        cand = build_candidates(route_xy, sg.pose, vs.speed, max(vs.speed, 1.0), params, CANDIDATES)
+        return sighted.assess(Sighting(stamp, sg.pose, sg.circles), vs, route, cand, brake, FREE_RANGE)
 
     def pilot_call(p: PilotNetPerception) -> Callable[[int], object]:
         def call(k: int) -> object:
@@ -184,6 +210,8 @@ def main() -> None:
                 ("lvd cached", lvd_call(lvd_perception(lvd8, threads))),
                 ("lvd + route map", lvd_call(lvd_perception(mapped8, threads))),
                 ("lvd + detector", checked_call(lvd_perception(lvd8, threads))),
+                ("lvd + detector serial", checked_call(lvd_perception(lvd8, threads), behind=False)),
+                ("check on control", assess_call),
                 ("lvd float32", lvd_call(lvd_perception(lvd, threads))),
                 ("lvd re-encode", lvd_call(lvd_perception(lvd, threads, reencode=True))),
                 ("pilotnet", pilot_call(PilotNetPerception(pilot, num_threads=threads))),
@@ -199,19 +227,26 @@ def main() -> None:
                         headline[key] = min(headline.get(key, float("inf")), p99)  # best run: least disturbed
     # paced as in the daemon (the network at 10 Hz): the caches lose the weights between calls
     paced_calls = min(args.calls, PACED_CALLS)
-    for name, net in (("lvd cached", lvd8), ("lvd float32", lvd)):
-        call = lvd_call(LvdPerception(net, config, params, num_threads=DEFAULT_THREADS, candidates=CANDIDATES))
+    # (the detector check's detection then runs between the frames: what a frame waits for is the rest)
+    paced = [
+        ("lvd cached", lvd_call(lvd_perception(lvd8, DEFAULT_THREADS)), "lvd_10hz"),
+        ("lvd float32", lvd_call(lvd_perception(lvd, DEFAULT_THREADS)), "lvd_float_10hz"),
+        ("lvd + detector", checked_call(lvd_perception(lvd8, DEFAULT_THREADS)), "lvd_detector_10hz"),
+        ("lvd + detector serial", checked_call(lvd_perception(lvd8, DEFAULT_THREADS), behind=False), None),
+    ]
+    for name, call, paced_key in paced:
         ms, cpu = time_calls(call, paced_calls, args.warmup, args.max_seconds, period=PACED_PERIOD)
         med, p99, mx = (float(v) for v in np.percentile(ms, [50, 99, 100]))
         cpu_med, cpu_p99 = (float(v) for v in np.percentile(cpu, [50, 99]))
         rows.append((f"{name} @10Hz", DEFAULT_THREADS, 0, len(ms), med, p99, mx, cpu_med, cpu_p99, os.getloadavg()[0]))
-        headline[{"lvd cached": "lvd_10hz", "lvd float32": "lvd_float_10hz"}[name]] = p99
+        if paced_key is not None:
+            headline[paced_key] = p99
 
-    print(f"\n{'path':<19}{'threads':>8}{'run':>4}{'calls':>6}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}", end="")
+    print(f"\n{'path':<28}{'threads':>8}{'run':>4}{'calls':>6}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}", end="")
     print(f"{'cpu med ms':>12}{'cpu p99 ms':>12}{'load':>6}")
     for name, th, rep, n, med, p99, mx, cpu_med, cpu_p99, load in rows:
         print(
-            f"{name:<19}{th:>8}{rep:>4}{n:>6}{med:>11.2f}{p99:>9.2f}{mx:>9.2f}{cpu_med:>12.2f}{cpu_p99:>12.2f}{load:>6.1f}"
+            f"{name:<28}{th:>8}{rep:>4}{n:>6}{med:>11.2f}{p99:>9.2f}{mx:>9.2f}{cpu_med:>12.2f}{cpu_p99:>12.2f}{load:>6.1f}"
         )
     print(f"\ntarget: lvd cached p99 <= 5 ms; headline = best of {args.repeats} runs at {DEFAULT_THREADS} thread(s)")
     print(
@@ -220,13 +255,15 @@ def main() -> None:
     )
     print(
         f"paced at 10 Hz (daemon cadence): int8 p99 {headline['lvd_10hz']:.2f} ms, "
-        f"float32 p99 {headline['lvd_float_10hz']:.2f} ms"
+        f"float32 p99 {headline['lvd_float_10hz']:.2f} ms, int8 with the detector check p99 "
+        f"{headline['lvd_detector_10hz']:.2f} ms"
     )
     print(
         f"lvd_p99_ms={headline['lvd']:.2f} lvd_map_p99_ms={headline['lvd_map']:.2f} "
         f"lvd_detector_p99_ms={headline['lvd_detector']:.2f} "
         f"lvd_float_p99_ms={headline['lvd_float']:.2f} "
-        f"pilotnet_p99_ms={headline['pilotnet']:.2f} lvd_10hz_p99_ms={headline['lvd_10hz']:.2f}"
+        f"pilotnet_p99_ms={headline['pilotnet']:.2f} lvd_10hz_p99_ms={headline['lvd_10hz']:.2f} "
+        f"lvd_detector_10hz_p99_ms={headline['lvd_detector_10hz']:.2f}"
     )
 
 

@@ -235,8 +235,8 @@ class PolicyConfig(BaseModel):
         default=True,
         description="LVD-NMPC checks its network against the camera obstacle detector: each candidate "
         "offset's free distance the shorter of the two, the candidates that run into a standing track "
-        "charged a hit (control.policies.detector_check; the detector's ~7 ms more a frame); false: the "
-        "network alone",
+        "charged a hit (control.policies.detector_check; the detector runs on a thread of its own a "
+        "frame behind the network: ~4-6 ms of CPU a frame, off the frame's latency); false: the network alone",
     )
     perception_nice: int | None = Field(
         default=-10,

@@ -89,6 +89,7 @@ def perception_record(frame: CameraFrame, state: VehicleState, out: PerceptionOu
         "w": out.w,
         "steer": out.steer,
         "obstacles": [[float(v) for v in row] for row in out.obstacles],
+        "obstacles_stamp": None if out.sighting is None else out.sighting.stamp,
         "scores": None if out.scores is None else [float(v) for v in out.scores],
         "compute_ms": 1e3 * out.compute_s,
         "fresh": out.fresh,

@@ -30,7 +30,14 @@ class Perception(_Record):
     c: float = Field(description="road curvature estimate, 1/m")
     w: float = Field(ge=0.0, le=1.0, description="traversable width / speed fraction, 0..1")
     steer: float | None = Field(description="PilotNet: the network's steering angle, rad; else null")
-    obstacles: list[list[float]] = Field(description="DWA-NMPC: tracked obstacles [x, y, radius] (m, map frame)")
+    obstacles: list[list[float]] = Field(
+        description="DWA-NMPC, LVD-NMPC's detector check: the camera detector's obstacles [x, y, radius] (m, map frame)"
+    )
+    obstacles_stamp: float | None = Field(
+        default=None,
+        description="source stamp of the frame the obstacles were found in where not this one (LVD-NMPC's "
+        "detector check runs a frame behind the network), s since the epoch; null: this frame's",
+    )
     scores: list[float] | None = Field(description="LVD-NMPC: the route-relative candidates' learned scores")
     compute_ms: float = Field(ge=0.0, description="time of the perception stage, ms")
     fresh: bool = Field(description="false: the network skipped this frame, values repeated")

@@ -17,13 +17,14 @@ ranks the candidates and sets the MPC's weights.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from control.policies.dwa_nmpc import CircleDetector, on_road_mask
-from control.policies.interface import FloatArray, Image, RouteView, VehicleState
+from control.policies.interface import FloatArray, Image, RouteView, Sighting, VehicleState
 from perception.candidates import Candidates
 from perception.free_space import HIT_MARGIN, circle_spans, collision_penalty, edge_penalty, free_along
 from perception.obstacle_tracker import ObstacleTracker, TrackerSettings
@@ -80,8 +81,13 @@ class DetectorCheck:
         self._tracked = np.zeros((0, 5))
         self._standing: BoolArray = np.zeros(0, dtype=bool)
         self._tracked_stamp: float | None = None
+        self._worker: ThreadPoolExecutor | None = None  # `detect_behind`'s thread, made at its first call
+        self._pending: tuple[float, tuple[float, float, float], Future[FloatArray]] | None = None  # on that thread
 
     def reset(self) -> None:
+        if self._pending is not None:
+            wait([self._pending[2]])  # the detector's state is then touched by this thread alone
+            self._pending = None
         self.tracker.reset()
         self._tracked = np.zeros((0, 5))
         self._standing = np.zeros(0, dtype=bool)
@@ -92,33 +98,48 @@ class DetectorCheck:
         out: FloatArray = np.asarray(self.detector(image, pose), dtype=float).reshape(-1, 3)
         return out
 
-    def tracks(self, frame_stamp: float, circles: FloatArray, state: VehicleState) -> tuple[FloatArray, BoolArray]:
+    def detect_behind(self, image: Image, stamp: float, pose: tuple[float, float, float]) -> Sighting | None:
+        """Starts `detect` on this frame (`image` seen at `stamp` s from `pose`) on the check's own
+        thread and returns the last frame's, waiting for it where it is not finished (None: the
+        first frame since the reset). Called after the network, the detection runs a frame behind,
+        in the time to the next frame, instead of adding its ~4-6 ms to this frame's latency (or
+        contending with the network for the GIL beside it); the tracker places each frame's circles
+        at its own stamp and pose, and the tracks are carried to the control step's time. The
+        thread is made at the first call, not in a process that may yet fork."""
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix="detector-check")
+        previous = self._pending
+        frame = np.array(image)  # the caller may reuse its buffer while the detector reads this copy
+        self._pending = (stamp, pose, self._worker.submit(self.detect, frame, pose))
+        return None if previous is None else Sighting(previous[0], previous[1], previous[2].result())
+
+    def tracks(self, sighting: Sighting | None, state: VehicleState) -> tuple[FloatArray, BoolArray]:
         """The confirmed tracks [K, 5] (x, y, radius, vx, vy) at the state's time and [K] which of them
-        stand (`ObstacleTracker.standing`), each frame folded in once."""
-        if self._tracked_stamp != frame_stamp:
-            self._tracked = self.tracker.update(frame_stamp, state.pose, circles)
+        stand (`ObstacleTracker.standing`), each sighting folded in once (None: none new)."""
+        if sighting is not None and self._tracked_stamp != sighting.stamp:
+            self._tracked = self.tracker.update(sighting.stamp, sighting.pose, sighting.circles)
             self._standing = self.tracker.standing()
-            self._tracked_stamp = frame_stamp
+            self._tracked_stamp = sighting.stamp
         out = self._tracked.copy()
-        out[:, :2] += out[:, 3:5] * (state.stamp - frame_stamp)
+        if self._tracked_stamp is not None:
+            out[:, :2] += out[:, 3:5] * (state.stamp - self._tracked_stamp)
         return out, self._standing
 
     def assess(
         self,
-        frame_stamp: float,
-        circles: FloatArray,
+        sighting: Sighting | None,
         state: VehicleState,
         route: RouteView,
         cand: Candidates,
         brake: float,
         sight: float,
     ) -> Assessment:
-        """What the detector's tracks say of the candidates `cand` (all of them, built at the state):
-        each offset's free distance and each candidate's collision penalty (`Assessment`); `brake`
-        (m/s^2) the planning deceleration of the stop after a candidate's horizon; `sight` (m): the
-        tracks whose near end lies further beyond the car's front cost no candidate anything (the
-        teacher's sight: `perception.train.candidate_scores`)."""
-        tracks, standing = self.tracks(frame_stamp, circles, state)
+        """What the detector's tracks, with `sighting` folded in, say of the candidates `cand` (all of
+        them, built at the state): each offset's free distance and each candidate's collision
+        penalty (`Assessment`); `brake` (m/s^2) the planning deceleration of the stop after a
+        candidate's horizon; `sight` (m): the tracks whose near end lies further beyond the car's
+        front cost no candidate anything (the teacher's sight: `perception.train.candidate_scores`)."""
+        tracks, standing = self.tracks(sighting, state)
         width = route.width_at if route.width is not None else None
         cfg = self.settings
         if width is not None and tracks.shape[0]:

@@ -115,6 +115,15 @@ def _on_path(path: Path, s: FloatArray, values: ArrayLike | None, name: str) -> 
 
 
 @dataclass(frozen=True)
+class Sighting:
+    """The camera obstacle detector's circles in one frame, with where and when they were seen."""
+
+    stamp: float  # s, source time of the frame the circles were found in
+    pose: tuple[float, float, float]  # the vehicle's (x m, y m, heading rad) then, map frame
+    circles: FloatArray  # [K, 3] x, y, radius (m), map frame
+
+
+@dataclass(frozen=True)
 class PerceptionOutput:
     """What a policy's perception stage saw in one camera frame."""
 
@@ -130,6 +139,9 @@ class PerceptionOutput:
     # LVD-NMPC: [O] m per candidate offset, how far the car can go on it before an obstacle (the
     # free-distance head; inf: nothing seen in the way); None: weights without the head
     free: FloatArray | None = field(default=None, compare=False)
+    # LVD-NMPC's detector check: the detector's last finished frame, a frame behind this one (it runs
+    # on its own thread beside the network); None: no check, or no frame finished yet
+    sighting: Sighting | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True)

@@ -17,9 +17,10 @@ Two ways to set the path, chosen by the weight file (`route_candidates` in its m
 Both track with Q = diag(w), R = diag(1 - w).
 
 With a detector check (`detector_check`, `models.lvd_detector_check`) the camera obstacle detector
-runs on the same frame: each offset's free distance is the shorter of the head's and the check's,
-and the candidates that run into a standing track lose the score the teacher charges a hit before
-the scores choose."""
+runs on each frame on a thread of its own after the network, in the time to the next frame (its
+circles read a frame later, `DetectorCheck.detect_behind`): each offset's free distance is the
+shorter of the head's and the check's, and the candidates that run into a standing track lose the
+score the teacher charges a hit before the scores choose."""
 
 from __future__ import annotations
 
@@ -173,6 +174,7 @@ class LvdNmpcPolicy:
                 last.w,
                 0.0,
                 obstacles=last.obstacles,
+                sighting=last.sighting,
                 fresh=False,
                 scores=last.scores,
                 free=last.free,
@@ -188,15 +190,17 @@ class LvdNmpcPolicy:
         if skipped is not None:
             return skipped
         out = self.perception.on_frame(image, frame_stamp, _memory_state(state), route.xy)
-        circles = np.zeros((0, 3)) if self.check is None else self.check.detect(image, state.pose)
+        # after the network: the detection then runs in the time to the next frame, not beside it
+        sighting = None if self.check is None else self.check.detect_behind(image, frame_stamp, state.pose)
         self._last = PerceptionOutput(
             frame_stamp,
             float(out.c),
             float(out.w),
             time.perf_counter() - t0,
-            obstacles=circles,
+            obstacles=np.zeros((0, 3)) if sighting is None else sighting.circles,
             scores=out.scores,
             free=out.free,
+            sighting=sighting,
         )
         return self._last
 
@@ -300,7 +304,7 @@ class LvdNmpcPolicy:
             cand = build_candidates(route.xy, state.pose, v0, top, self.params, cfg)
             brake = cfg.brake_fraction * self.params.max_decel
             sight = sight_of(cfg, self.params)
-            found = self.check.assess(perception.frame_stamp, perception.obstacles, state, route, cand, brake, sight)
+            found = self.check.assess(perception.sighting, state, route, cand, brake, sight)
             self._checked = (perception.frame_stamp, found)
         found = self._checked[1]
         return perception.scores - found.penalty, found.free

@@ -14,7 +14,7 @@ import torch
 from control.mpc.settings import MpcSettings
 from control.policies.detector_check import DetectorCheck
 from control.policies.factory import circle_detector
-from control.policies.interface import PerceptionOutput, VehicleState
+from control.policies.interface import PerceptionOutput, Sighting, VehicleState
 from control.policies.lvd_nmpc import LvdNmpcPolicy
 from perception.candidates import CandidateSettings, build_candidates, candidate_grid
 from perception.free_space import COLLISION, OFF_ROAD
@@ -64,7 +64,7 @@ def test_the_tracks_make_the_boxs_offsets_short_and_charge_their_candidates_a_hi
     for stamp, pose, image in _frames():
         state = VehicleState(stamp=stamp, x=pose[0], y=pose[1], heading=pose[2], speed=SPEED)
         cand = build_candidates(route.xy, pose, SPEED, SPEED, P, CFG)
-        found = check.assess(stamp, check.detect(image, pose), state, route, cand, brake, RANGE)
+        found = check.assess(Sighting(stamp, pose, check.detect(image, pose)), state, route, cand, brake, RANGE)
     ahead = BOX.x - 0.5 * BOX.length - pose[0]  # m from the car's centre to the box's near face
     right, left = CFG.offsets.index(-1.0), CFG.offsets.index(1.75)
     assert found.free[right] == pytest.approx(ahead - 0.5 * P.length, abs=2.5)
@@ -80,9 +80,8 @@ def test_the_tracks_make_the_boxs_offsets_short_and_charge_their_candidates_a_hi
     for i, (stamp, pose, _) in enumerate(_frames()):
         state = VehicleState(stamp=stamp, x=pose[0], y=pose[1], heading=pose[2], speed=SPEED)
         cand = build_candidates(route.xy, pose, SPEED, SPEED, P, CFG)
-        empty = check.assess(
-            stamp, check.detect(camera.render(rd, pose, [], frame=i), pose), state, route, cand, brake, RANGE
-        )
+        bare = Sighting(stamp, pose, check.detect(camera.render(rd, pose, [], frame=i), pose))
+        empty = check.assess(bare, state, route, cand, brake, RANGE)
     assert np.all(np.isinf(empty.free)) and np.all(empty.penalty == 0.0)
 
 
@@ -96,11 +95,39 @@ def test_a_network_ranking_the_boxs_side_first_is_overruled_only_with_the_check(
     blind = np.full(len(CFG.offsets), np.inf)  # and its head sees nothing
     for stamp, pose, image in _frames():
         state = VehicleState(stamp=stamp, x=pose[0], y=pose[1], heading=pose[2], speed=SPEED)
-        circles = policy.check.detect(image, pose) if policy.check is not None else np.zeros((0, 3))
-        seen = PerceptionOutput(stamp, 0.0, 0.8, 0.0, obstacles=circles, scores=scores, free=blind)
+        sighting = Sighting(stamp, pose, policy.check.detect(image, pose)) if policy.check is not None else None
+        seen = PerceptionOutput(stamp, 0.0, 0.8, 0.0, scores=scores, free=blind, sighting=sighting)
         policy.control(state, route, seen)
     assert policy.chosen is not None
     if check:
         assert OFFSETS[policy.chosen] > 1.0  # round the box's left
     else:
         assert policy.chosen == _k(-1.0)  # into it
+
+
+def test_the_policy_reads_each_frames_detection_a_frame_later_and_a_reset_drops_the_one_running() -> None:
+    """The detector runs on the check's thread a frame behind the network: each fresh perception
+    output carries the circles a detector of its own finds in the frame before (the first output
+    none), at that frame's stamp and pose; after a reset the next frame again has none."""
+    policy = _policy(True)
+    serial = circle_detector(P)  # the same detector run on the calling thread, frame by frame
+    route = route_view(road("straight"), P)
+    frames = _frames(6)
+    previous = np.zeros((0, 3))
+    for i, (stamp, pose, image) in enumerate(frames):
+        state = VehicleState(stamp=stamp, x=pose[0], y=pose[1], heading=pose[2], speed=SPEED)
+        out = policy.perceive(image, stamp, state, route)
+        expected = np.asarray(serial(image, pose), dtype=float).reshape(-1, 3)
+        if i == 0:
+            assert out.sighting is None and out.obstacles.shape == (0, 3)
+        else:
+            assert out.sighting is not None and out.sighting.stamp == frames[i - 1][0]
+            assert out.sighting.pose == frames[i - 1][1]
+            np.testing.assert_array_equal(out.sighting.circles, previous)
+            np.testing.assert_array_equal(out.obstacles, previous)
+        previous = expected
+    assert previous.shape[0] >= 1  # the box is found: the comparison above is not of empty sets
+    policy.reset()
+    stamp, pose, image = frames[0]
+    state = VehicleState(stamp=stamp, x=pose[0], y=pose[1], heading=pose[2], speed=SPEED)
+    assert policy.perceive(image, stamp, state, route).sighting is None

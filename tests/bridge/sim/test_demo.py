@@ -75,13 +75,18 @@ async def test_demo_drives_with_the_shipped_lvd_network(tmp_path: Path) -> None:
     # each fresh vision output's command goes out once, newest last: the vision-triggered step (in
     # the perception thread) and the periodic one (in the control thread) never send an older one
     assert result.log_dir is not None
-    fresh, sent = [], []
+    fresh, sent, seen = [], [], []
     for record in read_log(result.log_dir):
         if record.topic == "/perception" and record.value["fresh"]:
             fresh.append(record.value["frame_stamp"])
+            seen.append(record.value["obstacles_stamp"])
         elif record.topic == "/latency":
             sent.append(record.value["frame_stamp"])
     assert len(fresh) > 40
+    # the detector check (on by default) reads each frame's obstacles a frame behind the network:
+    # a fresh output's are those of the fresh frame before it (none yet at the first, or after a reset)
+    assert all(s is None or s == f for s, f in zip(seen[1:], fresh, strict=False)), (seen, fresh)
+    assert sum(s is not None for s in seen) >= len(seen) - 2
     assert all(a < b for a, b in itertools.pairwise(sent)), "a command from an older vision output"
     # (a command can leave just before the shutdown logs its frame's perception record)
     assert {s for s in sent if s <= fresh[-1]} <= set(fresh)
