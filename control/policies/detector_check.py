@@ -82,11 +82,11 @@ class DetectorCheck:
         self._standing: BoolArray = np.zeros(0, dtype=bool)
         self._tracked_stamp: float | None = None
         self._worker: ThreadPoolExecutor | None = None  # `detect_behind`'s thread, made at its first call
-        self._pending: tuple[float, tuple[float, float, float], Future[FloatArray]] | None = None  # on that thread
+        self._pending: Future[Sighting] | None = None  # the last frame's detection, on that thread
 
     def reset(self) -> None:
         if self._pending is not None:
-            wait([self._pending[2]])  # the detector's state is then touched by this thread alone
+            wait([self._pending])  # the detector's state is then touched by this thread alone
             self._pending = None
         self.tracker.reset()
         self._tracked = np.zeros((0, 5))
@@ -110,8 +110,8 @@ class DetectorCheck:
             self._worker = ThreadPoolExecutor(1, thread_name_prefix="detector-check")
         previous = self._pending
         frame = np.array(image)  # the caller may reuse its buffer while the detector reads this copy
-        self._pending = (stamp, pose, self._worker.submit(self.detect, frame, pose))
-        return None if previous is None else Sighting(previous[0], previous[1], previous[2].result())
+        self._pending = self._worker.submit(lambda: Sighting(stamp, pose, self.detect(frame, pose)))
+        return None if previous is None else previous.result()
 
     def tracks(self, sighting: Sighting | None, state: VehicleState) -> tuple[FloatArray, BoolArray]:
         """The confirmed tracks [K, 5] (x, y, radius, vx, vy) at the state's time and [K] which of them

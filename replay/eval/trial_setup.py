@@ -122,8 +122,11 @@ def make_policy(
     from bridge.daemon.policy_setup import build_from_settings
 
     base = DaemonSettings()
-    files: dict[str, object] = {"lvd_weights": lvd_weights, "pilotnet_weights": pilotnet_weights}
-    files["torch_threads"] = torch_threads
+    files: dict[str, object] = {
+        "lvd_weights": lvd_weights,
+        "pilotnet_weights": pilotnet_weights,
+        "torch_threads": torch_threads,
+    }
     if lvd_detector is not None:
         files["lvd_detector_check"] = lvd_detector
     settings = base.model_copy(
